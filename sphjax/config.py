@@ -1,0 +1,297 @@
+"""Scene files (TOML): schema, defaults, validation and ``--set`` overrides.
+
+Every key is declared here with its type, default, accepted range and meaning; the
+README's config table is generated from ``SCHEMA`` (``python -m sphjax.config``). Errors
+name the key and what is accepted, and never come from deep inside JAX.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from sphjax.spec import EFFECTS
+
+REQUIRED = object()
+
+
+class ConfigError(ValueError):
+    """A scene file or override is invalid. The message names the key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    type: type | tuple
+    default: Any = REQUIRED
+    doc: str = ""
+    lo: float | None = None  # inclusive lower bound
+    hi: float | None = None  # inclusive upper bound
+    gt: float | None = None  # exclusive lower bound
+    choices: tuple | None = None
+    length: int | str | None = None  # list length, or "dim"
+
+
+GEOMETRIES = ("periodic_box", "channel", "tank")
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "scene": {
+        "name": Key(str, "scene", "label written to the output"),
+        "geometry": Key(str, REQUIRED, "particle generator", choices=GEOMETRIES),
+        "dimension": Key(int, REQUIRED, "2 or 3", choices=(2, 3)),
+        "effects": Key(list, [], "effects to simulate (anything else is never traced)",
+                       choices=tuple(EFFECTS)),
+    },
+    "fluid": {
+        "rho0": Key(float, REQUIRED, "reference density (kg/m^3)", gt=0),
+        "nu": Key(float, 0.0, "kinematic viscosity (m^2/s)", lo=0),
+        "c0": Key(float, REQUIRED, "numerical sound speed (m/s), at least 10 v_max", gt=0),
+        "gamma": Key(float, 7.0, "Tait exponent (-)", lo=1, hi=10),
+        "v_max": Key(float, REQUIRED, "estimated maximum flow speed (m/s)", gt=0),
+        "background_pressure": Key(float, 0.0, "added to the equation of state (Pa)", lo=0),
+        "body_force": Key(list, None, "body force / gravity vector (m/s^2)", length="dim"),
+    },
+    "kernel": {
+        "h_over_dx": Key(float, 3.0, "Wendland C2 support radius / dx", lo=1.5, hi=4.0),
+        "viscous_eps": Key(float, 0.1, "epsilon / h of eq. 10 (paper: 0.1, i.e. 0.01 h^2)",
+                           gt=0, hi=1),
+    },
+    "shifting": {
+        "beta": Key(float, 0.04, "shifting coefficient beta of eq. 11", lo=0, hi=1),
+    },
+    "geometry": {
+        "size": Key(list, None, "periodic_box: side lengths (m)", length="dim"),
+        "width": Key(float, None, "channel: gap d; tank: width (m)", gt=0),
+        "length": Key(float, None, "channel: periodic length (m)", gt=0),
+        "depth": Key(float, None, "tank: fluid depth H (m)", gt=0),
+        "height": Key(float, None, "tank: wall height (m)", gt=0),
+        "resolution": Key(int, REQUIRED, "particles along axis 0 / across the channel "
+                          "or depth", lo=4, hi=100000),
+        "wall_layers": Key(int, 3, "wall layer + outer layers (dynamic boundary)", lo=1, hi=8),
+        "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
+    },
+    "initial": {
+        "velocity": Key(str, "rest", "initial velocity field",
+                        choices=("rest", "taylor_green", "uniform")),
+        "amplitude": Key(float, 0.0, "velocity amplitude U (m/s)"),
+        "jitter": Key(float, 0.0, "random position noise, fraction of dx", lo=0, hi=0.45),
+        "hydrostatic": Key(bool, False, "Tait-consistent hydrostatic density (tank)"),
+        "seed": Key(int, 0, "random seed for the jitter"),
+    },
+    "time": {
+        "end_time": Key(float, REQUIRED, "simulated time (s)", gt=0),
+        "scheme": Key(str, "verlet", "time integrator: the paper's Verlet (eqs. 18-19) or "
+                      "symplectic", choices=("verlet", "symplectic")),
+        "dt": Key(float, None, "fixed time step (s); omit for eqs. 20-21", gt=0),
+        "cfl_force": Key(float, 0.25, "coefficient of dt_f in eq. 20", gt=0, hi=1),
+        "cfl_acoustic": Key(float, 0.40, "coefficient of dt_cv in eq. 20", gt=0, hi=1),
+        "length_factor": Key(float, 0.5, "h of eqs. 10 and 20 / support radius", gt=0,
+                             hi=1),
+        "euler_every": Key(int, 40, "Euler step (eq. 19) every N steps; 0 = never", lo=0),
+        "dt_floor": Key(float, None, "stop if dt falls below (s); default 1e-2 of the "
+                        "acoustic step", lo=0),
+    },
+    "neighbors": {
+        "format": Key(str, "dense", "jax-md list format", choices=("dense", "sparse")),
+        "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
+        "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
+    },
+    "run": {
+        "dtype": Key(str, "float32", "floating-point precision", choices=("float32", "float64")),
+        "chunk_steps": Key(int, 100, "steps per scanned, jitted chunk", lo=1, hi=100000),
+    },
+    "output": {
+        "every_steps": Key(int, 500, "snapshot interval (steps), a multiple of chunk_steps",
+                           lo=1),
+    },
+}
+
+GEOMETRY_KEYS = {
+    "periodic_box": {"size", "resolution"},
+    "channel": {"width", "length", "resolution", "wall_layers", "top_wall_velocity"},
+    "tank": {"width", "depth", "height", "resolution", "wall_layers"},
+}
+
+
+def _check_type(name: str, value, key: Key):
+    want = key.type
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if want is bool and not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    if want is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"{name}: expected an integer, got {value!r}")
+    if not isinstance(value, want):
+        raise ConfigError(f"{name}: expected {want.__name__}, got {value!r}")
+    return value
+
+
+def _check_range(name: str, value, key: Key):
+    vals = value if isinstance(value, list) else [value]
+    for v in vals:
+        if key.choices is not None and v not in key.choices:
+            raise ConfigError(f"{name}: {v!r} is not accepted; choose from {list(key.choices)}")
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if v != v:
+                raise ConfigError(f"{name}: NaN is not accepted")
+            if key.gt is not None and not v > key.gt:
+                raise ConfigError(f"{name}: must be > {key.gt}, got {v!r}")
+            if key.lo is not None and v < key.lo:
+                raise ConfigError(f"{name}: must be >= {key.lo}, got {v!r}")
+            if key.hi is not None and v > key.hi:
+                raise ConfigError(f"{name}: must be <= {key.hi}, got {v!r}")
+
+
+def validate(raw: dict) -> dict:
+    """Fill defaults and validate a parsed scene; returns a new, resolved dict."""
+    if not isinstance(raw, dict):
+        raise ConfigError("scene: the file must be a TOML table")
+    unknown = set(raw) - set(SCHEMA)
+    if unknown:
+        raise ConfigError(f"unknown section(s) {sorted(unknown)}; accepted: {sorted(SCHEMA)}")
+    out: dict[str, dict] = {}
+    for section, keys in SCHEMA.items():
+        given = raw.get(section, {})
+        if not isinstance(given, dict):
+            raise ConfigError(f"[{section}]: must be a table, got {given!r}")
+        bad = set(given) - set(keys)
+        if bad:
+            raise ConfigError(
+                f"[{section}]: unknown key(s) {sorted(bad)}; accepted: {sorted(keys)}"
+            )
+        out[section] = {}
+        for name, key in keys.items():
+            full = f"{section}.{name}"
+            if name in given:
+                value = _check_type(full, given[name], key)
+                if isinstance(value, list):
+                    value = [_check_elem(full, v, key) for v in value]
+                _check_range(full, value, key)
+            elif key.default is REQUIRED:
+                raise ConfigError(f"{full}: required ({key.doc})")
+            else:
+                value = copy.deepcopy(key.default)
+            out[section][name] = value
+    _check_consistency(out, raw)
+    return out
+
+
+def _check_elem(name, v, key: Key):
+    if key.choices is not None:
+        if not isinstance(v, str):
+            raise ConfigError(f"{name}: entries must be strings, got {v!r}")
+        return v
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{name}: entries must be numbers, got {v!r}")
+    return float(v)
+
+
+def _check_consistency(cfg: dict, raw: dict):
+    dim = cfg["scene"]["dimension"]
+    geom = cfg["scene"]["geometry"]
+    gkeys = GEOMETRY_KEYS[geom]
+    given = set(raw.get("geometry", {}))
+    extra = given - gkeys
+    if extra:
+        raise ConfigError(
+            f"[geometry]: key(s) {sorted(extra)} do not apply to geometry '{geom}'; "
+            f"accepted: {sorted(gkeys)}"
+        )
+    for name in sorted(gkeys):
+        if cfg["geometry"][name] is None:
+            raise ConfigError(f"geometry.{name}: required for geometry '{geom}'")
+    for section, name in (("fluid", "body_force"), ("geometry", "size")):
+        v = cfg[section][name]
+        if v is not None and len(v) != dim:
+            raise ConfigError(f"{section}.{name}: needs {dim} components (dimension = {dim}), "
+                              f"got {len(v)}")
+    if geom in ("channel", "tank") and dim != 2:
+        raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
+    effects = cfg["scene"]["effects"]
+    if len(set(effects)) != len(effects):
+        raise ConfigError(f"scene.effects: listed twice in {effects}")
+    if geom in ("channel", "tank") and "walls" not in effects:
+        raise ConfigError(f"scene.effects: geometry '{geom}' has walls; add \"walls\"")
+    if "no_slip" in effects and ("walls" not in effects or "viscosity" not in effects):
+        raise ConfigError("scene.effects: \"no_slip\" needs \"walls\" and \"viscosity\"")
+    if geom in ("periodic_box", "channel") and "periodic" not in effects:
+        raise ConfigError(f"scene.effects: geometry '{geom}' is periodic; add \"periodic\"")
+    if geom == "tank" and "periodic" in effects:
+        raise ConfigError("scene.effects: geometry 'tank' has no periodic axis; "
+                          "remove \"periodic\"")
+    fl = cfg["fluid"]
+    if fl["c0"] < 10 * fl["v_max"]:
+        raise ConfigError(
+            f"fluid.c0: must be at least 10 v_max = {10 * fl['v_max']:g} m/s for weak "
+            f"compressibility, got {fl['c0']:g}"
+        )
+    if "walls" in effects:
+        layers = cfg["geometry"]["wall_layers"]
+        if cfg["kernel"]["h_over_dx"] > layers:
+            raise ConfigError(
+                f"kernel.h_over_dx: {cfg['kernel']['h_over_dx']:g} exceeds geometry.wall_layers "
+                f"= {layers}; wall layers must cover the kernel support"
+            )
+    if geom == "tank" and cfg["geometry"]["height"] < cfg["geometry"]["depth"]:
+        raise ConfigError("geometry.height: must be at least geometry.depth")
+    if cfg["output"]["every_steps"] % cfg["run"]["chunk_steps"]:
+        raise ConfigError(
+            f"output.every_steps: {cfg['output']['every_steps']} is not a multiple of "
+            f"run.chunk_steps = {cfg['run']['chunk_steps']}"
+        )
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """'section.key=value' -> (section, key, value); value parsed as a TOML literal."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    path, value_text = text.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: key must look like section.key (e.g. time.end_time)")
+    try:
+        value = tomllib.loads(f"v = {value_text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = value_text.strip()
+    return parts[0], parts[1], value
+
+
+def load(path: str | Path, overrides: list[str] = ()) -> tuple[dict, str]:
+    """Read, override and validate a scene file. Returns (resolved config, source text)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scene file ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return resolve(raw, overrides), text
+
+
+def resolve(raw: dict, overrides: list[str] = ()) -> dict:
+    raw = copy.deepcopy(raw)
+    for item in overrides:
+        section, name, value = parse_override(item)
+        raw.setdefault(section, {})
+        if not isinstance(raw[section], dict):
+            raise ConfigError(f"[{section}]: must be a table")
+        raw[section][name] = value
+    return validate(raw)
+
+
+def schema_markdown() -> str:
+    rows = ["| key | default | meaning |", "| --- | --- | --- |"]
+    for section, keys in SCHEMA.items():
+        for name, key in keys.items():
+            default = "required" if key.default is REQUIRED else repr(key.default)
+            extra = f" (one of {', '.join(map(str, key.choices))})" if key.choices else ""
+            rows.append(f"| `{section}.{name}` | {default} | {key.doc}{extra} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(schema_markdown())

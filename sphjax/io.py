@@ -1,0 +1,97 @@
+"""HDF5 output. One file ``DIR/run.h5`` per run; the format is documented in the README.
+
+Layout::
+
+    /                      attrs: config (resolved TOML as JSON), source (scene file text),
+                                  versions (JSON: sphjax, jax, jax-md, numpy, h5py),
+                                  dx, h, dim
+    /snapshots/NNNNNN/     attrs: time (s), step
+        position (N, d) m, velocity (N, d) m/s, density (N,) kg/m^3,
+        pressure (N,) Pa, kind (N,) int32 (sphjax.Kind values)
+    /failure               attrs: report (only when a guard stopped the run)
+
+Each snapshot group is written completely and the file is flushed before the run goes
+on, so a killed run leaves every finished snapshot readable.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import metadata
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from sphjax import eos
+from sphjax.state import SimState
+
+
+def versions() -> dict:
+    out = {}
+    for pkg in ("sphjax", "jax", "jaxlib", "jax-md", "numpy", "h5py"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+class RunWriter:
+    """Append snapshots of one run to ``out_dir/run.h5``."""
+
+    def __init__(self, out_dir: str | Path, scene):
+        self.path = Path(out_dir) / "run.h5"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.scene = scene
+        with h5py.File(self.path, "w") as f:
+            f.attrs["config"] = json.dumps(scene.config)
+            f.attrs["source"] = scene.source
+            f.attrs["versions"] = json.dumps(versions())
+            f.attrs["dx"] = scene.spec.dx
+            f.attrs["h"] = scene.spec.h
+            f.attrs["dim"] = scene.spec.dim
+            f.create_group("snapshots")
+
+    def write(self, state: SimState, params) -> str:
+        p = state.particles
+        name = f"{int(state.step):08d}"
+        with h5py.File(self.path, "a") as f:
+            snaps = f["snapshots"]
+            if name in snaps:
+                del snaps[name]
+            g = snaps.create_group(name)
+            g.attrs["time"] = float(state.time)
+            g.attrs["step"] = int(state.step)
+            g["position"] = np.asarray(p.position)
+            g["velocity"] = np.asarray(p.velocity)
+            g["density"] = np.asarray(p.density)
+            g["pressure"] = np.asarray(eos.pressure(p.density, params))
+            g["kind"] = np.asarray(p.kind)
+            f.flush()
+        return name
+
+    def write_failure(self, report: str):
+        with h5py.File(self.path, "a") as f:
+            g = f.require_group("failure")
+            g.attrs["report"] = report
+
+
+def read_run(path: str | Path) -> dict:
+    """Load a run file: {'config', 'versions', 'snapshots': [dict(time, step, ...)]}."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "run.h5"
+    with h5py.File(path, "r") as f:
+        snaps = []
+        for name in sorted(f["snapshots"]):
+            g = f["snapshots"][name]
+            snap = {k: g[k][()] for k in g}
+            snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]))
+            snaps.append(snap)
+        return {
+            "config": json.loads(f.attrs["config"]),
+            "versions": json.loads(f.attrs["versions"]),
+            "snapshots": snaps,
+            "failure": f["failure"].attrs["report"] if "failure" in f else None,
+        }

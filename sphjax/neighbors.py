@@ -1,0 +1,155 @@
+"""Space (periodic or free) and jax-md neighbour lists, plus the pair gather/reduce.
+
+All particles live inside ``Domain.box`` = [0, L_k) on every axis. Periodic axes wrap at
+L_k; non-periodic axes carry a margin of at least one cut-off on each side so that a
+jax-md periodic space (used whenever any axis is periodic) never couples particles
+across a non-periodic axis. A particle entering the margin is reported as escaped.
+
+Neighbour lists are allocated on the host (``allocate``) and updated inside the jitted
+step; the skin ``dr_threshold`` means jax-md rebuilds only when a particle has moved
+more than half of it. Formats: ``dense`` (N, K) and ``sparse`` (2, E).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax_md import partition, space
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """Static box description.
+
+    box: side lengths of the computational box (m), margins included.
+    periodic: per-axis flag.  lower, upper: physical bounds on non-periodic axes (m);
+    a particle outside them has escaped.
+    """
+
+    box: tuple[float, ...]
+    periodic: tuple[bool, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    @property
+    def dim(self) -> int:
+        return len(self.box)
+
+
+@dataclasses.dataclass(frozen=True)
+class NeighborSpec:
+    """cutoff: kernel support h (m); skin: extra radius (m); format: 'dense'|'sparse'."""
+
+    cutoff: float
+    skin: float
+    capacity_multiplier: float = 1.25
+    format: str = "dense"
+
+
+def make_space(domain: Domain):
+    """(displacement, shift) acting on broadcastable arrays of shape (..., d)."""
+    box = jnp.asarray(domain.box)
+    if any(domain.periodic):
+
+        def displacement(ra, rb):
+            return space.periodic_displacement(box, ra - rb)
+
+        def shift(r, dr):
+            return space.periodic_shift(box, r, dr)
+
+    else:
+
+        def displacement(ra, rb):
+            return ra - rb
+
+        def shift(r, dr):
+            return r + dr
+
+    return displacement, shift
+
+
+def neighbor_fn(domain: Domain, spec: NeighborSpec):
+    """jax-md ``NeighborListFns`` for this domain (cell list, skin, capacity)."""
+    box = jnp.asarray(domain.box)
+    if any(domain.periodic):
+        disp, _ = space.periodic(box)
+    else:
+        disp, _ = space.free()
+    fmt = {"dense": partition.Dense, "sparse": partition.Sparse}[spec.format]
+    return partition.neighbor_list(
+        disp,
+        box,
+        r_cutoff=spec.cutoff,
+        dr_threshold=spec.skin,
+        capacity_multiplier=spec.capacity_multiplier,
+        format=fmt,
+    )
+
+
+def capacity(neighbors) -> int:
+    """Slots per particle (dense) or in total (sparse)."""
+    return int(neighbors.idx.shape[-1])
+
+
+class Pairs(NamedTuple):
+    """Gathered neighbour pairs (a = receiving particle, b = neighbour).
+
+    a, b: index arrays, shape (N, K) for dense or (E,) for sparse.
+    mask: True for real pairs.  x_ab: (..., d) displacement x_a - x_b.  r: |x_ab|.
+    """
+
+    a: jax.Array
+    b: jax.Array
+    mask: jax.Array
+    x_ab: jax.Array
+    r: jax.Array
+
+
+def gather_pairs(idx, position, displacement, dense: bool = True) -> Pairs:
+    """Pairs from a neighbour index array: dense (N, K) or sparse (2, E), padding = N.
+
+    Padded slots get b = a (so r = 0) and mask False; every per-pair value computed
+    from them must be multiplied by (or selected with) the mask.
+    """
+    n = position.shape[0]
+    if dense:
+        a = jnp.broadcast_to(jnp.arange(n)[:, None], idx.shape)
+        b = idx
+    else:
+        a, b = idx[0], idx[1]
+    mask = b < n
+    a_safe = jnp.where(mask, a, 0)
+    b_safe = jnp.where(mask, b, a_safe)
+    x_ab = displacement(position[a_safe], position[b_safe])
+    r2 = jnp.sum(x_ab**2, axis=-1)
+    # double-where: sqrt has an infinite derivative at 0 (self / padded slots)
+    r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
+    return Pairs(a_safe, b_safe, mask, x_ab, r)
+
+
+def is_dense(pairs: Pairs) -> bool:
+    return pairs.a.ndim == 2
+
+
+def pair_sum(values, pairs: Pairs, n: int):
+    """Sum per-pair ``values`` (shape pairs.shape + trailing) onto the receiving particle."""
+    if is_dense(pairs):  # dense (N, K): row i is particle i
+        return jnp.sum(values, axis=1)
+    return jax.ops.segment_sum(values, pairs.a, num_segments=n)
+
+
+def pair_max(values, pairs: Pairs, n: int):
+    """Maximum of non-negative per-pair ``values`` over each particle's neighbours."""
+    if is_dense(pairs):
+        return jnp.max(values, axis=1, initial=0.0)
+    return jnp.maximum(jax.ops.segment_max(values, pairs.a, num_segments=n), 0.0)
+
+
+def all_pairs_idx(n: int):
+    """Dense index array listing every other particle: the brute-force reference."""
+    full = jnp.broadcast_to(jnp.arange(n)[None, :], (n, n))
+    keep = ~jnp.eye(n, dtype=bool)
+    return full[keep].reshape(n, n - 1).astype(jnp.int32)

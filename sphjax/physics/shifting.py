@@ -1,0 +1,31 @@
+"""Particle shifting (eqs. 11-12), after Xu, Stansby & Laurence (2009).
+
+Our reading. Printed, eq. 11 is dimensionally inconsistent (it yields 1/s, not m/s) and
+sums over *all* fluid particles, which is O(N^2). We use the form of the reference it
+cites, restricted to kernel neighbours (the far field nearly cancels):
+
+    delta v_a = beta * x0_a^2 * v_max * sum_b x_ab / |x_ab|^3,
+    x0_a = (1/n_a) sum_b |x_ab|          (eq. 12 over the n_a kernel neighbours),
+
+with beta = 0.04. The sum runs over fluid *and* wall neighbours, so particles are not
+shifted into walls. The shift velocity moves fluid positions only (eq. 11 changes
+d x / dt, not the momentum). On a perfect lattice the sum is exactly zero.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from sphjax.neighbors import Pairs, pair_sum
+from sphjax.physics.context import PairContext
+
+
+def shift_velocity(ctx: PairContext, pairs: Pairs, params, n: int):
+    """Shifting velocity delta v_a (m/s), shape (N, d)."""
+    near = ctx.within
+    r_safe = jnp.where(near, ctx.r, 1.0)
+    inv_r3 = jnp.where(near, 1.0 / r_safe**3, 0.0)
+    repulsion = pair_sum(inv_r3[..., None] * ctx.x_ab, pairs, n)
+    count = pair_sum(near.astype(ctx.r.dtype), pairs, n)
+    x0 = pair_sum(jnp.where(near, ctx.r, 0.0), pairs, n) / jnp.maximum(count, 1.0)
+    return (params.shift_beta * params.v_max * x0**2)[:, None] * repulsion

@@ -1,0 +1,162 @@
+"""The time loop: ``lax.scan`` over chunks of steps, overflow recovery between chunks.
+
+* ``make_chunk(spec, neighbor_fn, n)``: a jitted pure function advancing ``n`` steps;
+  compiled once per (spec, n, neighbour capacity).
+* ``simulate(...)``: a pure, differentiable scan of ``n`` steps (no host checks); the
+  caller must check ``neighbors.did_buffer_overflow`` afterwards.
+* ``rollout(...)``: the host loop. After each chunk it checks the neighbour list; on
+  overflow it re-allocates with more capacity and re-runs that chunk from its saved start
+  state, so a run never continues on a truncated list. Guard failures raise
+  ``SimulationError`` carrying the last good state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from sphjax.neighbors import capacity, neighbor_fn as make_neighbor_fn
+from sphjax.spec import Spec
+from sphjax.state import Kind, Params, SimState, Status
+from sphjax.step import make_step
+
+
+class SimulationError(RuntimeError):
+    """A guard fired. ``state`` is the last good state; ``report`` a readable summary."""
+
+    def __init__(self, report: str, state: SimState):
+        super().__init__(report)
+        self.report = report
+        self.state = state
+
+
+def describe_failure(spec: Spec, state: SimState) -> str:
+    flags = Status(int(state.status))
+    names = [f.name for f in Status if f and f in flags]
+    i = int(state.fail_particle)
+    p = state.particles
+    lines = [
+        f"simulation stopped: {', '.join(names)} at step {int(state.fail_step)}, "
+        f"t = {float(state.time):.6g} s (last good state kept)",
+        f"effects active: {', '.join(sorted(spec.effects)) or 'core only'}",
+    ]
+    if i >= 0:
+        lines.append(
+            f"particle {i} ({Kind(int(p.kind[i])).name}): position {p.position[i].tolist()}, "
+            f"velocity {p.velocity[i].tolist()}, density {float(p.density[i]):.6g} (last good)"
+        )
+    if Status.DT_FLOOR in flags:
+        lines.append(f"time step fell below the floor dt_floor = {spec.time.dt_floor:g} s")
+    if Status.DENSITY_RANGE in flags:
+        lines.append(f"fluid density left {spec.time.density_bounds} x rho0")
+    if Status.ESCAPED in flags:
+        lines.append(
+            f"a particle left the physical domain {spec.domain.lower} .. {spec.domain.upper}"
+        )
+    return "\n".join(lines)
+
+
+def make_chunk(spec: Spec, neighbor_fn, n_steps: int):
+    """Jitted ``chunk(params, state, neighbors, t_end) -> (state, neighbors)``."""
+    step = make_step(spec, neighbor_fn)
+
+    @jax.jit
+    def chunk(params: Params, state: SimState, neighbors, t_end):
+        def body(carry, _):
+            return step(params, carry, t_end), None
+
+        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=n_steps)
+        return state, neighbors
+
+    return chunk
+
+
+def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_end=jnp.inf,
+             checkpoint_every: int | None = None):
+    """Pure scan of ``n_steps`` steps, differentiable in ``params`` and ``state``.
+
+    With ``checkpoint_every = k`` the steps run as n/k checkpointed chunks of k steps
+    (memory for reverse mode ~ n/k + k states instead of n).
+    """
+    step = make_step(spec, neighbor_fn)
+    t_end = jnp.asarray(t_end, state.time.dtype)
+
+    def body(carry, _):
+        return step(params, carry, t_end), None
+
+    if checkpoint_every is None:
+        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=n_steps)
+        return state, neighbors
+    if n_steps % checkpoint_every:
+        raise ValueError(f"n_steps={n_steps} must be a multiple of checkpoint_every")
+
+    @jax.checkpoint
+    def inner(carry, _):
+        carry, _ = jax.lax.scan(body, carry, None, length=checkpoint_every)
+        return carry, None
+
+    (state, neighbors), _ = jax.lax.scan(
+        inner, (state, neighbors), None, length=n_steps // checkpoint_every
+    )
+    return state, neighbors
+
+
+@dataclasses.dataclass
+class Runner:
+    """Host-side driver holding the compiled chunk and the neighbour list for one scene."""
+
+    spec: Spec
+    chunk_steps: int = 100
+    neighbor_fn: object = None
+    neighbors: object = None
+    extra_capacity: int = 0
+    reallocations: int = 0
+
+    def __post_init__(self):
+        if self.neighbor_fn is None:
+            self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
+        self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps)
+
+    def allocate(self, state: SimState):
+        self.neighbors = self.neighbor_fn.allocate(
+            state.particles.position, extra_capacity=self.extra_capacity
+        )
+        return self.neighbors
+
+    def advance(self, params: Params, state: SimState, t_end: float) -> SimState:
+        """One chunk, re-run with a larger list until no overflow. Raises on guards."""
+        if self.neighbors is None:
+            self.allocate(state)
+        t_end = jnp.asarray(t_end, state.time.dtype)
+        while True:
+            new_state, new_neighbors = self._chunk(params, state, self.neighbors, t_end)
+            if not bool(new_neighbors.did_buffer_overflow):
+                break
+            old = capacity(self.neighbors)
+            per_particle = old if self.spec.neighbors.format == "dense" else old // state.particles.n
+            self.extra_capacity += max(4, per_particle // 2)
+            self.reallocations += 1
+            self.allocate(state)
+        self.neighbors = new_neighbors
+        if int(new_state.status) != 0:
+            raise SimulationError(describe_failure(self.spec, new_state), new_state)
+        return new_state
+
+    def run(self, params: Params, state: SimState, t_end: float,
+            max_steps: int | None = None,
+            on_chunk: Callable[[SimState], None] | None = None) -> SimState:
+        """Advance to ``t_end`` (or ``max_steps`` steps, rounded up to whole chunks)."""
+        start = int(state.step)
+        while float(state.time) < t_end * (1 - 1e-12):
+            if max_steps is not None and int(state.step) - start >= max_steps:
+                break
+            before = int(state.step)
+            state = self.advance(params, state, t_end)
+            if on_chunk is not None:
+                on_chunk(state)
+            if int(state.step) == before:
+                raise SimulationError("no progress: the time step is zero", state)
+        return state

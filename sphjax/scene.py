@@ -1,0 +1,171 @@
+"""From a validated scene config to the static ``Spec``, ``Params`` and initial state."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax import config as config_mod
+from sphjax import eos, geometry
+from sphjax.neighbors import NeighborSpec
+from sphjax.spec import Spec, TimeSpec
+from sphjax.state import Kind, Params, Particles, SimState
+
+
+@dataclasses.dataclass
+class Scene:
+    """A ready-to-run scene. ``config`` is the resolved (defaults filled) dict."""
+
+    config: dict
+    spec: Spec
+    params: Params
+    particles: Particles
+    layout: geometry.Layout
+    source: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.config["scene"]["name"]
+
+    @property
+    def end_time(self) -> float:
+        return self.config["time"]["end_time"]
+
+    def initial_state(self) -> SimState:
+        return SimState.create(self.particles)
+
+
+def enable_float64_if(dtype: str):
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+
+
+def load(path: str | Path, overrides: list[str] = ()) -> Scene:
+    cfg, text = config_mod.load(path, overrides)
+    return build(cfg, text)
+
+
+def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
+    return build(config_mod.resolve(raw, overrides))
+
+
+def _layout(cfg: dict, margin_over_dx: float) -> geometry.Layout:
+    g = cfg["geometry"]
+    kind = cfg["scene"]["geometry"]
+    if kind == "periodic_box":
+        return geometry.periodic_box(g["size"], g["resolution"])
+    if kind == "channel":
+        dx = g["width"] / g["resolution"]
+        return geometry.channel(g["width"], g["length"], g["resolution"], g["wall_layers"],
+                                (margin_over_dx + 1) * dx, g["top_wall_velocity"],
+                                staggered="no_slip" in cfg["scene"]["effects"])
+    if kind == "tank":
+        dx = g["depth"] / g["resolution"]
+        return geometry.tank(g["width"], g["depth"], g["height"], g["resolution"],
+                             g["wall_layers"], margin_over_dx * dx)
+    raise config_mod.ConfigError(f"scene.geometry: unknown '{kind}'")
+
+
+def build(cfg: dict, source: str = "") -> Scene:
+    dtype_name = cfg["run"]["dtype"]
+    enable_float64_if(dtype_name)
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    dim = cfg["scene"]["dimension"]
+    h_over_dx = cfg["kernel"]["h_over_dx"]
+    skin_over_dx = cfg["neighbors"]["skin_over_dx"]
+    try:
+        layout = _layout(cfg, margin_over_dx=h_over_dx + skin_over_dx + 1.0)
+    except ValueError as exc:
+        raise config_mod.ConfigError(f"[geometry]: {exc}") from None
+    if layout.n == 0 or not np.any(layout.kind == Kind.FLUID):
+        raise config_mod.ConfigError("geometry.resolution: the scene has no fluid particles")
+    dx = layout.dx
+    h = h_over_dx * dx
+    fl = cfg["fluid"]
+    tcfg = cfg["time"]
+    dt_floor = tcfg["dt_floor"]
+    if dt_floor is None:
+        dt_floor = 1e-2 * tcfg["cfl_acoustic"] * tcfg["length_factor"] * h / fl["c0"]
+    spec = Spec(
+        dim=dim,
+        dx=dx,
+        h=h,
+        effects=frozenset(cfg["scene"]["effects"]),
+        domain=layout.domain,
+        neighbors=NeighborSpec(
+            cutoff=h,
+            skin=skin_over_dx * dx,
+            capacity_multiplier=cfg["neighbors"]["capacity_multiplier"],
+            format=cfg["neighbors"]["format"],
+        ),
+        time=TimeSpec(
+            scheme=tcfg["scheme"],
+            cfl_force=tcfg["cfl_force"],
+            cfl_acoustic=tcfg["cfl_acoustic"],
+            length_factor=tcfg["length_factor"],
+            euler_every=tcfg["euler_every"],
+            fixed_dt=tcfg["dt"],
+            dt_floor=dt_floor,
+        ),
+        dtype=dtype_name,
+        eps_factor=cfg["kernel"]["viscous_eps"],
+    )
+    params = Params.create(
+        dim=dim,
+        dtype=dtype,
+        rho0=fl["rho0"],
+        c0=fl["c0"],
+        gamma=fl["gamma"],
+        nu=fl["nu"],
+        v_max=fl["v_max"],
+        background_pressure=fl["background_pressure"],
+        shift_beta=cfg["shifting"]["beta"],
+        body_force=fl["body_force"],
+    )
+    particles = _initial_particles(cfg, layout, dtype)
+    return Scene(cfg, spec, params, particles, layout, source)
+
+
+def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
+    init = cfg["initial"]
+    fl = cfg["fluid"]
+    pos = layout.position.copy()
+    vel = layout.velocity.copy()
+    fluid = layout.kind == Kind.FLUID
+    dim = pos.shape[1]
+    if init["jitter"] > 0:
+        rng = np.random.default_rng(init["seed"])
+        noise = rng.uniform(-1, 1, size=pos.shape) * init["jitter"] * layout.dx
+        pos[fluid] += noise[fluid]
+        box = np.asarray(layout.domain.box)
+        per = np.asarray(layout.domain.periodic)
+        pos[:, per] = np.mod(pos[:, per], box[per])
+    U = init["amplitude"]
+    if init["velocity"] == "taylor_green":
+        if dim != 2:
+            raise config_mod.ConfigError("initial.velocity: taylor_green is 2D (dimension = 2)")
+        L = layout.domain.box[0]
+        kx, ky = 2 * np.pi * pos[:, 0] / L, 2 * np.pi * pos[:, 1] / L
+        vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
+        vel[:, 1] = U * np.sin(kx) * np.cos(ky)
+    elif init["velocity"] == "uniform":
+        vel[fluid, 0] = U
+    rho = np.full(len(pos), fl["rho0"])
+    if init["hydrostatic"]:
+        g = -(fl["body_force"] or [0.0] * dim)[-1]
+        surface = layout.wall_plane["surface"]
+        depth = np.clip(surface - pos[:, -1], 0.0, None)
+        rho = np.asarray(eos.density_from_pressure(fl["rho0"] * g * depth, fl["rho0"], fl["c0"],
+                                                   fl["gamma"]))
+    mass = np.full(len(pos), fl["rho0"] * layout.dx**dim)
+    return Particles(
+        position=jnp.asarray(pos, dtype),
+        velocity=jnp.asarray(vel, dtype),
+        density=jnp.asarray(rho, dtype),
+        mass=jnp.asarray(mass, dtype),
+        kind=jnp.asarray(layout.kind, jnp.int32),
+    )

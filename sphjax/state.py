@@ -1,0 +1,120 @@
+"""Particle state, physical parameters and the integrator state (all registered pytrees).
+
+Separation of concerns (see ``sphjax.scene.Spec``):
+
+* ``Spec`` (static, hashable) says *which* physics runs; changing it recompiles.
+* ``Params`` (arrays) says *how much*; ``jax.grad`` and optax may touch every field.
+* ``Particles`` / ``SimState`` hold the evolving fields.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Kind(enum.IntEnum):
+    """What a particle slot is. Stored as ``int32`` in ``Particles.kind``."""
+
+    FLUID = 0
+    WALL = 1  # dynamic boundary particle (Crespo et al. 2007): fixed or prescribed motion
+    INFLOW = 2  # reserved: inflow zone (open boundaries)
+    OUTFLOW = 3  # reserved: non-reflecting outflow zone
+    PARKED = 4  # reserved: reservoir slot, contributes nothing
+
+
+class Status(enum.IntFlag):
+    """Guard flags raised inside the scanned step and checked on the host."""
+
+    OK = 0
+    NONFINITE = 1
+    DT_FLOOR = 2
+    DENSITY_RANGE = 4
+    ESCAPED = 8
+
+
+class Particles(NamedTuple):
+    """Per-particle fields; ``N`` particles in ``d`` = 2 or 3 dimensions.
+
+    position: (N, d) m.  velocity: (N, d) m/s.  density: (N,) kg/m^3.
+    mass: (N,) kg.  kind: (N,) int32, values of ``Kind``.
+    """
+
+    position: jax.Array
+    velocity: jax.Array
+    density: jax.Array
+    mass: jax.Array
+    kind: jax.Array
+
+    @property
+    def n(self) -> int:
+        return self.position.shape[0]
+
+
+class Params(NamedTuple):
+    """Every physical constant a user may differentiate (all scalars or (d,) arrays).
+
+    rho0: reference density (kg/m^3).  c0: numerical sound speed (m/s).
+    gamma: Tait exponent (-).  nu: kinematic viscosity (m^2/s).
+    body_force: (d,) acceleration, gravity included (m/s^2).
+    background_pressure: added to eq. 3 (Pa), 0 in the paper.
+    shift_beta: shifting coefficient beta of eq. 11 (-), 0.04 in the paper.
+    v_max: estimated maximum flow speed used by shifting (eq. 11) (m/s).
+    """
+
+    rho0: jax.Array
+    c0: jax.Array
+    gamma: jax.Array
+    nu: jax.Array
+    body_force: jax.Array
+    background_pressure: jax.Array
+    shift_beta: jax.Array
+    v_max: jax.Array
+
+    @classmethod
+    def create(cls, *, dim, dtype=jnp.float32, body_force=None, **values) -> Params:
+        defaults = dict(gamma=7.0, nu=0.0, background_pressure=0.0, shift_beta=0.04, v_max=1.0)
+        defaults.update(values)
+        bf = jnp.zeros(dim) if body_force is None else jnp.asarray(body_force)
+        if bf.shape != (dim,):
+            raise ValueError(f"body_force must have {dim} components, got shape {bf.shape}")
+        fields = {k: jnp.asarray(v, dtype) for k, v in defaults.items()}
+        return cls(body_force=bf.astype(dtype), **fields)
+
+
+class SimState(NamedTuple):
+    """Integrator state at step n (Verlet needs step n-1 for velocity and density).
+
+    particles: state at t^n.  velocity_prev, density_prev: v^{n-1}, rho^{n-1}.
+    time: t^n (s).  step: n.  dt: last time step (s).
+    status: ``Status`` bitmask, nonzero freezes the state at the last good step.
+    fail_step, fail_particle: where the first guard fired (-1 if none).
+    """
+
+    particles: Particles
+    velocity_prev: jax.Array
+    density_prev: jax.Array
+    time: jax.Array
+    step: jax.Array
+    dt: jax.Array
+    status: jax.Array
+    fail_step: jax.Array
+    fail_particle: jax.Array
+
+    @classmethod
+    def create(cls, particles: Particles) -> SimState:
+        dtype = particles.position.dtype
+        return cls(
+            particles=particles,
+            velocity_prev=particles.velocity,
+            density_prev=particles.density,
+            time=jnp.zeros((), dtype),
+            step=jnp.zeros((), jnp.int32),
+            dt=jnp.zeros((), dtype),
+            status=jnp.zeros((), jnp.int32),
+            fail_step=-jnp.ones((), jnp.int32),
+            fail_particle=-jnp.ones((), jnp.int32),
+        )

@@ -1,0 +1,81 @@
+"""The pure step ``(params, (state, neighbors), t_end) -> (state, neighbors)`` and guards.
+
+A guard that fires (NaN/inf, dt below the floor, fluid density out of bounds, a particle
+leaving the physical domain) sets a ``Status`` flag, records the step and the particle,
+and freezes the state at the last good step; the host turns that into an exception.
+Once ``time >= t_end`` the step is a no-op, so a chunk may overrun the end safely and the
+run ends exactly at ``t_end`` (the last dt is clipped).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from sphjax import integrate
+from sphjax.physics.rates import fluid_mask, make_rates
+from sphjax.spec import Spec
+from sphjax.state import Params, SimState, Status
+
+
+def guard_flags(spec: Spec, params: Params, new: SimState, dt):
+    """(status bits, per-particle 'bad' mask) for a candidate new state."""
+    p = new.particles
+    finite = (
+        jnp.all(jnp.isfinite(p.position), axis=-1)
+        & jnp.all(jnp.isfinite(p.velocity), axis=-1)
+        & jnp.isfinite(p.density)
+    )
+    lo_rho, hi_rho = spec.time.density_bounds
+    ratio = p.density / params.rho0
+    bad_density = fluid_mask(spec, p) & ((ratio < lo_rho) | (ratio > hi_rho))
+    lower = jnp.asarray(spec.domain.lower, p.position.dtype)
+    upper = jnp.asarray(spec.domain.upper, p.position.dtype)
+    bounded = jnp.asarray([not per for per in spec.domain.periodic])
+    outside = (p.position < lower) | (p.position > upper)
+    escaped = jnp.any(outside & bounded, axis=-1)
+    status = (
+        jnp.where(jnp.all(finite), 0, Status.NONFINITE)
+        | jnp.where(dt < spec.time.dt_floor, Status.DT_FLOOR, 0)
+        | jnp.where(jnp.any(bad_density), Status.DENSITY_RANGE, 0)
+        | jnp.where(jnp.any(escaped), Status.ESCAPED, 0)
+    ).astype(jnp.int32)
+    bad = ~finite | bad_density | escaped
+    return status, bad
+
+
+def make_step(spec: Spec, neighbor_fn):
+    """Build the scanned step for a scene (effects resolved here, at trace time)."""
+    rates_fn = make_rates(spec)
+
+    def step(params: Params, carry, t_end):
+        state, neighbors = carry
+        neighbors = neighbor_fn.update(state.particles.position, neighbors)
+        rates = rates_fn(params, state.particles, neighbors.idx)
+        dt_stable = integrate.time_step(spec, params, state, rates)
+        dt = jnp.minimum(dt_stable, jnp.maximum(t_end - state.time, 0.0)).astype(state.time.dtype)
+        if spec.time.scheme == "symplectic":
+            new = integrate.advance_symplectic(
+                spec, params, state, rates, dt,
+                lambda particles: rates_fn(params, particles, neighbors.idx))
+        else:
+            new = integrate.advance(spec, params, state, rates, dt)
+        status, bad = guard_flags(spec, params, new, dt_stable)
+        failed = status != 0
+        new = new._replace(
+            status=status,
+            fail_step=jnp.where(failed, state.step, -1),
+            fail_particle=jnp.where(failed & jnp.any(bad), jnp.argmax(bad), -1).astype(jnp.int32),
+        )
+        keep_old = (state.status != 0) | (state.time >= t_end)
+        # on failure, keep the last good particles but report the failure
+        frozen_particles = keep_old | failed
+        out = jax.tree.map(lambda o, n: jnp.where(frozen_particles, o, n), state, new)
+        out = out._replace(
+            status=jnp.where(keep_old, state.status, new.status),
+            fail_step=jnp.where(keep_old, state.fail_step, new.fail_step),
+            fail_particle=jnp.where(keep_old, state.fail_particle, new.fail_particle),
+        )
+        return out, neighbors
+
+    return step
