@@ -9,7 +9,8 @@ import time
 from tqdm import tqdm
 
 from sphjax import config as config_mod
-from sphjax import io, scene as scene_mod
+from sphjax import io
+from sphjax import scene as scene_mod
 from sphjax.rollout import Runner, SimulationError
 
 

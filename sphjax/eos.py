@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 
 def reference_pressure(rho0, c0, gamma):
     """p0 = c0^2 rho0 / gamma (Pa)."""

@@ -26,6 +26,12 @@ class Layout:
     dx: float
     wall_plane: dict = dataclasses.field(default_factory=dict)  # named wall coordinates (m)
 
+    def __post_init__(self):
+        # plain Python floats stay weakly typed in JAX (a numpy float64 would promote
+        # float32 arithmetic to float64 whenever x64 is enabled)
+        self.dx = float(self.dx)
+        self.wall_plane = {k: float(v) for k, v in self.wall_plane.items()}
+
     @property
     def n(self) -> int:
         return len(self.kind)

@@ -17,8 +17,8 @@ def time_step(spec: Spec, params: Params, state: SimState, rates: Rates):
         dt_f  = cfl_force    * min_a sqrt(h / |dv_a/dt|)
         dt_cv = cfl_acoustic * min_a h / (c_a + max_b |h x_ab.v_ab / (r_ab^2 + eps^2)| + 2.5 nu / h)
 
-    where h = ``spec.smoothing_length`` (half the support radius by default), c_a from eq. 22, |dv/dt| from
-    eq. 23, minima over fluid particles. A fixed dt bypasses this.
+    where h = ``spec.smoothing_length`` (half the support radius by default), c_a from
+    eq. 22, |dv/dt| from eq. 23, minima over fluid particles. A fixed dt bypasses this.
     """
     if spec.time.fixed_dt is not None:
         return jnp.asarray(spec.time.fixed_dt, state.time.dtype)

@@ -51,14 +51,14 @@ class NeighborSpec:
 
 def make_space(domain: Domain):
     """(displacement, shift) acting on broadcastable arrays of shape (..., d)."""
-    box = jnp.asarray(domain.box)
+    box = domain.box
     if any(domain.periodic):
 
         def displacement(ra, rb):
-            return space.periodic_displacement(box, ra - rb)
+            return space.periodic_displacement(jnp.asarray(box, ra.dtype), ra - rb)
 
         def shift(r, dr):
-            return space.periodic_shift(box, r, dr)
+            return space.periodic_shift(jnp.asarray(box, r.dtype), r, dr)
 
     else:
 

@@ -18,7 +18,8 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from sphjax.neighbors import capacity, neighbor_fn as make_neighbor_fn
+from sphjax.neighbors import capacity
+from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status
 from sphjax.step import make_step
@@ -136,7 +137,8 @@ class Runner:
             if not bool(new_neighbors.did_buffer_overflow):
                 break
             old = capacity(self.neighbors)
-            per_particle = old if self.spec.neighbors.format == "dense" else old // state.particles.n
+            dense = self.spec.neighbors.format == "dense"
+            per_particle = old if dense else old // state.particles.n
             self.extra_capacity += max(4, per_particle // 2)
             self.reallocations += 1
             self.allocate(state)
@@ -150,7 +152,8 @@ class Runner:
             on_chunk: Callable[[SimState], None] | None = None) -> SimState:
         """Advance to ``t_end`` (or ``max_steps`` steps, rounded up to whole chunks)."""
         start = int(state.step)
-        while float(state.time) < t_end * (1 - 1e-12):
+        t_stop = float(jnp.asarray(t_end, state.time.dtype))  # t_end as the state sees it
+        while float(state.time) < t_stop:
             if max_steps is not None and int(state.step) - start >= max_steps:
                 break
             before = int(state.step)

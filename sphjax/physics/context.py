@@ -15,7 +15,8 @@ class PairContext(NamedTuple):
     grad_f: F with grad_a W_ab = F x_ab (1/m^(d+2)).  m_b: neighbour mass (kg).
     rho_a, rho_b: densities (kg/m^3).  p_a, p_b: pressures (Pa).
     v_ab: v_a - v_b (m/s).  v_ab_viscous: the same with the wall velocity seen by the
-    viscous term (equal to v_ab unless the ``no_slip`` effect is on).  h_smooth: smoothing length of eqs. 10 and 20 (m, static),
+    viscous term (equal to v_ab unless the ``no_slip`` effect is on).
+    h_smooth: smoothing length of eqs. 10 and 20 (m, static),
     ``Spec.smoothing_length`` = half the support radius.
     """
 

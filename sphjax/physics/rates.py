@@ -53,8 +53,9 @@ def make_rates(spec: Spec):
         v_ab = particles.velocity[pairs.a] - particles.velocity[pairs.b]
         v_ab_viscous = v_ab
         if spec.has("no_slip"):
-            v_visc = walls.viscous_velocity(particles, pairs, spec.h, spec.dim)
-            v_ab_viscous = v_visc[pairs.a] - v_visc[pairs.b]
+            with jax.named_scope("no_slip"):
+                v_visc = walls.viscous_velocity(particles, pairs, spec.h, spec.dim)
+                v_ab_viscous = v_visc[pairs.a] - v_visc[pairs.b]
         ctx = PairContext(
             mask=pairs.mask,
             within=pairs.mask & (pairs.r < spec.h),
@@ -75,13 +76,18 @@ def make_rates(spec: Spec):
 
         pair_accel = pressure.acceleration(ctx, params)
         if spec.has("viscosity"):
-            pair_accel = pair_accel + viscosity.acceleration(ctx, params)
+            with jax.named_scope("viscosity"):
+                pair_accel = pair_accel + viscosity.acceleration(ctx, params)
         # slot for the sub-particle stress (LES, eq. 10 third term) of a later effect
         accel = pair_sum(pair_accel, pairs, n)
         if spec.has("body_force"):
-            accel = accel + params.body_force
+            with jax.named_scope("body_force"):
+                accel = accel + params.body_force
 
-        shift_v = shifting.shift_velocity(ctx, pairs, params, n) if spec.has("shifting") else None
+        shift_v = None
+        if spec.has("shifting"):
+            with jax.named_scope("shifting"):
+                shift_v = shifting.shift_velocity(ctx, pairs, params, n)
 
         signal = None
         if need_signal:

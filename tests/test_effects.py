@@ -1,0 +1,31 @@
+"""An effect the scene does not name is never traced (it is absent from the program)."""
+
+import jax
+import jax.numpy as jnp
+from helpers import load
+
+from sphjax.neighbors import neighbor_fn
+from sphjax.step import make_step
+
+
+def lowered_text(scene):
+    nf = neighbor_fn(scene.spec.domain, scene.spec.neighbors)
+    nbrs = nf.allocate(scene.particles.position)
+    step = make_step(scene.spec, nf)
+    state = scene.initial_state()
+    lowered = jax.jit(step).lower(scene.params, (state, nbrs), jnp.asarray(1.0, state.time.dtype))
+    jaxpr = jax.make_jaxpr(step)(scene.params, (state, nbrs), jnp.asarray(1.0, state.time.dtype))
+    return lowered.as_text(debug_info=True), len(jaxpr.jaxpr.eqns) + sum(
+        len(e.params["jaxpr"].eqns) for e in jaxpr.jaxpr.eqns if "jaxpr" in e.params
+        and hasattr(e.params["jaxpr"], "eqns"))
+
+
+def test_absent_effects_are_not_traced():
+    full = load("taylor_green")  # viscosity + shifting + periodic
+    bare = load("taylor_green", 'scene.effects=["periodic"]')
+    text_full, n_full = lowered_text(full)
+    text_bare, n_bare = lowered_text(bare)
+    for effect in ("viscosity", "shifting"):
+        assert f"/{effect}/" in text_full
+        assert f"/{effect}/" not in text_bare
+    assert n_bare < n_full
