@@ -55,12 +55,12 @@ def advance(spec: Spec, params: Params, state: SimState, rates: Rates, dt) -> Si
     displacement = dt * drift + 0.5 * dt**2 * rates.acceleration
 
     fluid = fluid_mask(spec, p)[:, None]
-    velocity = jnp.where(fluid, velocity, p.velocity)
     displacement = jnp.where(fluid, displacement, dt * p.velocity)
-    _, shift = make_space(spec.domain)
-    particles = p._replace(
-        position=shift(p.position, displacement), velocity=velocity, density=density
-    )
+    return _next_state(state, _move(spec, p, velocity, density, displacement, fluid), dt)
+
+
+def _next_state(state: SimState, particles, dt) -> SimState:
+    p = state.particles
     return state._replace(
         particles=particles,
         velocity_prev=p.velocity,
@@ -108,12 +108,4 @@ def advance_symplectic(spec: Spec, params: Params, state: SimState, rates: Rates
     disp = jnp.where(fluid, dt * drift, wall_move)
     e = -dt * mid.density_rate / predicted.density
     density = p.density * (2.0 - e) / (2.0 + e)
-    particles = _move(spec, p, velocity, density, disp, fluid)
-    return state._replace(
-        particles=particles,
-        velocity_prev=p.velocity,
-        density_prev=p.density,
-        time=state.time + dt,
-        step=state.step + 1,
-        dt=dt,
-    )
+    return _next_state(state, _move(spec, p, velocity, density, disp, fluid), dt)
