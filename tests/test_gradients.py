@@ -7,12 +7,17 @@ from helpers import load
 import sphjax
 
 
-def test_kinetic_energy_gradient_wrt_viscosity():
-    scene = load("taylor_green", 'run.dtype="float64"', "geometry.resolution=16",
+def float64_taylor_green(resolution):
+    """Scene, neighbour functions, initial state and list for a fixed-dt float64 rollout."""
+    scene = load("taylor_green", 'run.dtype="float64"', f"geometry.resolution={resolution}",
                  "time.dt=0.002")
     nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
     state = scene.initial_state()
-    nbrs = nf.allocate(state.particles.position)
+    return scene, nf, state, nf.allocate(state.particles.position)
+
+
+def test_kinetic_energy_gradient_wrt_viscosity():
+    scene, nf, state, nbrs = float64_taylor_green(16)
 
     def kinetic_energy(nu):
         params = scene.params._replace(nu=nu)
@@ -31,11 +36,7 @@ def test_kinetic_energy_gradient_wrt_viscosity():
 
 
 def test_checkpointed_scan_gives_the_same_gradient():
-    scene = load("taylor_green", 'run.dtype="float64"', "geometry.resolution=12",
-                 "time.dt=0.002")
-    nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
-    state = scene.initial_state()
-    nbrs = nf.allocate(state.particles.position)
+    scene, nf, state, nbrs = float64_taylor_green(12)
 
     def loss(nu, every):
         end, _ = sphjax.simulate(scene.spec, nf, scene.params._replace(nu=nu), state, nbrs, 20,
