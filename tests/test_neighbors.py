@@ -64,7 +64,8 @@ def test_neighbor_sums_equal_brute_force(dim, periodic, fmt):
     assert int(jnp.sum(nbrs.idx < particles.n)) < particles.n * (particles.n - 1)
 
 
-def test_parked_far_away_padding_is_inert_in_gradients():
+def test_gradient_through_padded_neighbour_slots_is_finite():
+    # padded slots have r = 0 (b = a); the double-where must keep their gradient finite
     spec, params, particles = random_scene(2, True, "dense")
     nbrs = neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(particles.position)
     rates = make_rates(spec)
