@@ -32,9 +32,11 @@ class Key:
     gt: float | None = None  # exclusive lower bound
     choices: tuple | None = None
     length: int | str | None = None  # list length, or "dim"
+    pairs: bool = False  # a list of [x, y] number pairs
 
 
-GEOMETRIES = ("periodic_box", "channel", "tank")
+GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe")
+OPEN_GEOMETRIES = ("channel_open", "pipe")
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "scene": {
@@ -63,14 +65,31 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "geometry": {
         "size": Key(list, None, "periodic_box: side lengths (m)", length="dim"),
-        "width": Key(float, None, "channel: gap d; tank: width (m)", gt=0),
-        "length": Key(float, None, "channel: periodic length (m)", gt=0),
+        "width": Key(float, None, "channel, channel_open: gap d; tank: width (m)", gt=0),
+        "diameter": Key(float, None, "pipe: diameter D (m)", gt=0),
+        "length": Key(float, None, "channel: periodic length; channel_open, pipe: length "
+                      "between inlet and outlet planes (m)", gt=0),
         "depth": Key(float, None, "tank: fluid depth H (m)", gt=0),
         "height": Key(float, None, "tank: wall height (m)", gt=0),
-        "resolution": Key(int, REQUIRED, "particles along axis 0 / across the channel "
-                          "or depth", lo=4, hi=100000),
+        "resolution": Key(int, REQUIRED, "particles along axis 0 / across the channel, "
+                          "depth or pipe diameter (pipe: even)", lo=4, hi=100000),
         "wall_layers": Key(int, 3, "wall layer + outer layers (dynamic boundary)", lo=1, hi=8),
         "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
+    },
+    "open": {
+        "inlet_velocity": Key(float, 0.0, "bulk inflow speed v_B (m/s), a Params field",
+                              lo=0),
+        "profile": Key(list, [], "inflow profile as [[r/D, v/v_B], ...] pairs, r/D from "
+                       "0 to 0.5 ascending; [] = plug", pairs=True),
+        "zone_layers": Key(int, 5, "columns in the inflow and outflow zones (paper: 5)",
+                           lo=1, hi=20),
+        "reservoir": Key(int, None, "parked particles at the start; default 2 x the "
+                         "inflow-zone count", lo=0),
+        "parking_spots": Key(int, None, "reservoir capacity; default 2 x reservoir + "
+                             "the inflow-zone count", lo=1),
+        "outflow": Key(str, "convective", "outflow-zone equations: the paper's "
+                       "eqs. 14-16 or also carry outgoing pressure waves",
+                       choices=("convective", "characteristic")),
     },
     "initial": {
         "velocity": Key(str, "rest", "initial velocity field",
@@ -112,6 +131,8 @@ GEOMETRY_KEYS = {
     "periodic_box": {"size", "resolution"},
     "channel": {"width", "length", "resolution", "wall_layers", "top_wall_velocity"},
     "tank": {"width", "depth", "height", "resolution", "wall_layers"},
+    "channel_open": {"width", "length", "resolution", "wall_layers"},
+    "pipe": {"diameter", "length", "resolution", "wall_layers"},
 }
 
 
@@ -166,7 +187,9 @@ def validate(raw: dict) -> dict:
             full = f"{section}.{name}"
             if name in given:
                 value = _check_type(full, given[name], key)
-                if isinstance(value, list):
+                if isinstance(value, list) and key.pairs:
+                    value = [_check_pair(full, v) for v in value]
+                elif isinstance(value, list):
                     value = [_check_elem(full, v, key) for v in value]
                 _check_range(full, value, key)
             elif key.default is REQUIRED:
@@ -176,6 +199,15 @@ def validate(raw: dict) -> dict:
             out[section][name] = value
     _check_consistency(out, raw)
     return out
+
+
+def _check_pair(name, v):
+    if (not isinstance(v, list) or len(v) != 2
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)):
+        raise ConfigError(f"{name}: entries must be [number, number] pairs, got {v!r}")
+    if any(x != x for x in v):
+        raise ConfigError(f"{name}: NaN is not accepted")
+    return [float(v[0]), float(v[1])]
 
 
 def _check_elem(name, v, key: Key):
@@ -207,12 +239,15 @@ def _check_consistency(cfg: dict, raw: dict):
         if v is not None and len(v) != dim:
             raise ConfigError(f"{section}.{name}: needs {dim} components (dimension = {dim}), "
                               f"got {len(v)}")
-    if geom in ("channel", "tank") and dim != 2:
+    if geom in ("channel", "tank", "channel_open") and dim != 2:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
+    if geom == "pipe" and dim != 3:
+        raise ConfigError(f"scene.dimension: geometry 'pipe' is 3D only (got {dim})")
     effects = cfg["scene"]["effects"]
+    _check_open(cfg, geom, effects)
     if len(set(effects)) != len(effects):
         raise ConfigError(f"scene.effects: listed twice in {effects}")
-    if geom in ("channel", "tank") and "walls" not in effects:
+    if geom in ("channel", "tank", *OPEN_GEOMETRIES) and "walls" not in effects:
         raise ConfigError(f"scene.effects: geometry '{geom}' has walls; add \"walls\"")
     if "no_slip" in effects and ("walls" not in effects or "viscosity" not in effects):
         raise ConfigError("scene.effects: \"no_slip\" needs \"walls\" and \"viscosity\"")
@@ -241,6 +276,45 @@ def _check_consistency(cfg: dict, raw: dict):
             f"output.every_steps: {cfg['output']['every_steps']} is not a multiple of "
             f"run.chunk_steps = {cfg['run']['chunk_steps']}"
         )
+
+
+def _check_open(cfg: dict, geom: str, effects: list):
+    is_open = geom in OPEN_GEOMETRIES
+    if is_open and "open_boundaries" not in effects:
+        raise ConfigError(f"scene.effects: geometry '{geom}' has an inlet and an outlet; add "
+                          "\"open_boundaries\"")
+    if not is_open and "open_boundaries" in effects:
+        raise ConfigError(f"scene.effects: \"open_boundaries\" needs geometry "
+                          f"{' or '.join(OPEN_GEOMETRIES)}, not '{geom}'")
+    if is_open and "periodic" in effects:
+        raise ConfigError(f"scene.effects: geometry '{geom}' has no periodic axis; "
+                          "remove \"periodic\"")
+    if not is_open:
+        return
+    op = cfg["open"]
+    if op["zone_layers"] < cfg["kernel"]["h_over_dx"]:
+        raise ConfigError(
+            f"open.zone_layers: {op['zone_layers']} columns do not cover the kernel support "
+            f"kernel.h_over_dx = {cfg['kernel']['h_over_dx']:g}; fluid at the inlet would "
+            "see a gap")
+    prof = op["profile"]
+    if prof:
+        r = [a for a, _ in prof]
+        if r != sorted(r) or len(set(r)) != len(r) or r[0] < 0 or r[-1] > 0.5:
+            raise ConfigError(f"open.profile: r/D must ascend strictly within [0, 0.5], "
+                              f"got {r}")
+        if any(v < 0 for _, v in prof):
+            raise ConfigError("open.profile: v/v_B must be non-negative")
+    peak = op["inlet_velocity"] * (max(v for _, v in prof) if prof else 1.0)
+    if peak > cfg["fluid"]["v_max"]:
+        raise ConfigError(f"fluid.v_max: {cfg['fluid']['v_max']:g} m/s is below the peak "
+                          f"inflow speed {peak:g} m/s")
+    res, spots = op["reservoir"], op["parking_spots"]
+    if res is not None and spots is not None and spots < res:
+        raise ConfigError(f"open.parking_spots: {spots} is below open.reservoir = {res}")
+    if geom == "pipe" and cfg["geometry"]["resolution"] % 2:
+        raise ConfigError(f"geometry.resolution: particles across D must be even for "
+                          f"'pipe', got {cfg['geometry']['resolution']}")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:

@@ -18,6 +18,21 @@ from sphjax.state import Kind
 
 
 @dataclasses.dataclass
+class OpenLayout:
+    """Geometry of the open boundaries of a duct along +x (all in metres)."""
+
+    inlet_point: tuple
+    outlet_point: tuple
+    zone_length: float
+    diameter: float
+    parking_origin: tuple
+    parking_spacing: float
+    parking_counts: tuple
+    containment: dict  # keyword arguments of sphjax.spec.Containment
+    zone_count: int  # particles in the inflow zone
+
+
+@dataclasses.dataclass
 class Layout:
     position: np.ndarray  # (N, d) m
     kind: np.ndarray  # (N,) int32
@@ -25,6 +40,8 @@ class Layout:
     domain: Domain
     dx: float
     wall_plane: dict = dataclasses.field(default_factory=dict)  # named wall coordinates (m)
+    volume: np.ndarray | None = None  # (N,) m^(d), mass / rho0; None means dx^d each
+    open: OpenLayout | None = None  # inlet, outlet and reservoir (open ducts only)
 
     def __post_init__(self):
         # plain Python floats stay weakly typed in JAX (a numpy float64 would promote
@@ -148,3 +165,149 @@ def tank(width, depth, height, resolution: int, wall_layers: int, margin: float)
     return Layout(pos, kind.astype(np.int32), np.zeros_like(pos), domain, dx,
                   {"bottom": off, "left": off, "right": off + nx * dx,
                    "surface": off + (resolution + 0.5) * dx})
+
+
+def _open_duct(section_fluid, mass_fluid, section_wall, mass_wall, dx, length, zone_layers,
+               reservoir, parking_spots, margin, reach, diameter, axis, containment):
+    """A straight duct along +x with inflow zone, outflow zone, walls and parked reservoir.
+
+    section_*: (M, d-1) transverse coordinates of one cross-section (already offset into
+    the box), mass_*: (M,) particle volumes (mass / rho0); axis: transverse coordinates
+    of the duct axis. Columns sit at x = (i + 1/2) dx from the inlet
+    plane; ``zone_layers`` columns of inflow upstream and of outflow downstream; the walls
+    cover all of them. Parking spots lie beyond the outflow zone, ``reach`` (the
+    neighbour-list radius) from everything else and from each other.
+    """
+    nx = int(round(length / dx))
+    if abs(nx * dx - length) > 1e-9 * length:
+        raise ValueError(f"length {length:g} is not a multiple of dx = {dx:g}")
+    zone = zone_layers * dx
+    x_in = margin + zone
+    x_out = x_in + nx * dx
+    cols_in = x_in - dx * (np.arange(zone_layers) + 0.5)
+    cols_fluid = x_in + dx * (np.arange(nx) + 0.5)
+    cols_out = x_out + dx * (np.arange(zone_layers) + 0.5)
+    cols_all = np.concatenate([cols_in[::-1], cols_fluid, cols_out])
+
+    def extrude(cols, section, mass):
+        xs = np.repeat(cols, len(section))
+        tr = np.tile(section, (len(cols), 1))
+        return np.column_stack([xs, tr]), np.tile(mass, len(cols))
+
+    parts = [extrude(cols_fluid, section_fluid, mass_fluid),
+             extrude(cols_in, section_fluid, mass_fluid),
+             extrude(cols_out, section_fluid, mass_fluid),
+             extrude(cols_all, section_wall, mass_wall)]
+    kinds = [Kind.FLUID, Kind.INFLOW, Kind.OUTFLOW, Kind.WALL]
+    zone_count = len(cols_in) * len(section_fluid)
+    if reservoir is None:
+        reservoir = 2 * zone_count
+    if parking_spots is None:
+        parking_spots = 2 * reservoir + zone_count
+    if parking_spots < reservoir:
+        raise ValueError(f"parking_spots = {parking_spots} is below reservoir = {reservoir}")
+
+    # parking lot: a transverse grid of spacing `spacing`, columns stacked along +x
+    spacing = 1.05 * reach
+    tr_all = np.concatenate([section_fluid, section_wall])
+    lo_t, hi_t = tr_all.min(axis=0), tr_all.max(axis=0)
+    per_axis = np.floor((hi_t - lo_t) / spacing).astype(int) + 1
+    per_col = int(np.prod(per_axis))
+    n_cols = -(-parking_spots // per_col)
+    counts = (n_cols, *per_axis.tolist())
+    origin = np.array([cols_all[-1] + 0.5 * dx + reach + spacing, *lo_t])
+    grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
+    spots = origin + spacing * np.stack([g.ravel() for g in grids], axis=-1)
+    parked = spots[:reservoir]
+
+    pos = np.concatenate([p for p, _ in parts] + [parked])
+    mass = np.concatenate([m for _, m in parts] + [np.full(reservoir, mass_fluid.mean())])
+    kind = np.concatenate([np.full(len(p), k) for (p, _), k in zip(parts, kinds, strict=True)]
+                          + [np.full(reservoir, Kind.PARKED)]).astype(np.int32)
+    dim = pos.shape[1]
+    box_hi = spots.max(axis=0) + margin
+    box_hi[1:] = np.maximum(box_hi[1:], hi_t + margin)
+    box = tuple(float(b) for b in box_hi)
+    wall_lo = section_wall.min(axis=0) - 0.5 * dx
+    wall_hi = section_wall.max(axis=0) + 0.5 * dx
+    domain = Domain(
+        box=box,
+        periodic=(False,) * dim,
+        lower=(float(x_in - zone - dx), *map(float, wall_lo)),
+        upper=(float(x_out + zone + dx), *map(float, wall_hi)),
+    )
+    centre = np.asarray(axis, float)
+    layout = Layout(pos, kind, np.zeros_like(pos), domain, dx,
+                    {"inlet": x_in, "outlet": x_out}, volume=mass)
+    layout.open = OpenLayout(
+        inlet_point=(float(x_in), *map(float, centre)),
+        outlet_point=(float(x_out), *map(float, centre)),
+        zone_length=float(zone),
+        diameter=float(diameter),
+        parking_origin=tuple(map(float, origin)),
+        parking_spacing=float(spacing),
+        parking_counts=tuple(int(c) for c in counts),
+        containment=containment(centre),
+        zone_count=int(zone_count),
+    )
+    return layout
+
+
+def open_channel(width, length, resolution: int, wall_layers: int, margin: float,
+                 reach: float, zone_layers: int = 5, reservoir=None,
+                 parking_spots=None) -> Layout:
+    """2D plane channel 0 < y < width with an inflow zone before x = 0 and an outflow zone
+    after x = length (staggered layout: fluid rows at (j + 1/2) dx, wall rows at
+    -(k + 1/2) dx and width + (k + 1/2) dx, dx = width / resolution).
+
+    reach: the neighbour-list radius (cut-off + skin), sets the parking spacing.
+    """
+    dx = width / resolution
+    off = margin + wall_layers * dx
+    ys = off + dx * (np.arange(resolution) + 0.5)
+    ys_wall = np.concatenate([off - dx * (np.arange(wall_layers) + 0.5),
+                              off + width + dx * (np.arange(wall_layers) + 0.5)])
+    m = dx**2  # volume per particle
+    lo, hi = off - 0.5 * dx, off + width + 0.5 * dx
+    return _open_duct(ys[:, None], np.full(resolution, m), ys_wall[:, None],
+                      np.full(len(ys_wall), m), dx, length, zone_layers, reservoir,
+                      parking_spots, margin, reach, width, [off + 0.5 * width],
+                      lambda c: dict(shape="slab", axis=1, lo=float(lo), hi=float(hi)))
+
+
+def pipe_section(radius_cells: int, first_ring: int = 0, rings: int | None = None):
+    """Concentric rings j at r = (j + 1/2) dx with round(2 pi r / dx) particles each
+    (alternate rings rotated half a step). Returns (points / dx, area / dx^2 per point)."""
+    pts, area = [], []
+    last = radius_cells if rings is None else first_ring + rings
+    for j in range(first_ring, last):
+        r = j + 0.5
+        n = max(1, int(round(2 * np.pi * r)))
+        ang = 2 * np.pi * (np.arange(n) + 0.5 * (j % 2)) / n
+        pts.append(np.column_stack([r * np.cos(ang), r * np.sin(ang)]))
+        area.append(np.full(n, np.pi * (2 * j + 1) / n))
+    return np.concatenate(pts), np.concatenate(area)
+
+
+def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, reach: float,
+         zone_layers: int = 5, reservoir=None, parking_spots=None) -> Layout:
+    """3D straight circular pipe along x with inflow and outflow zones.
+
+    ``resolution`` (even) particles across D; dx = D / resolution. The cross-section is
+    ``resolution / 2`` fluid rings (``pipe_section``); the wall layer and the outer layers
+    are the next ``wall_layers`` rings, so the wall surface r = D/2 lies half a spacing
+    inside the wall layer. Particle volumes are (ring area per particle) x dx.
+    """
+    if resolution % 2:
+        raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
+    dx = diameter / resolution
+    J = resolution // 2
+    centre = margin + (J + wall_layers) * dx
+    f_pts, f_area = pipe_section(J)
+    w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
+    radius = diameter / 2 + 0.5 * dx
+    return _open_duct(centre + dx * f_pts, f_area * dx**3, centre + dx * w_pts,
+                      w_area * dx**3, dx, length, zone_layers, reservoir, parking_spots,
+                      margin, reach, diameter, [centre, centre],
+                      lambda c: dict(shape="tube", point=(0.0, *map(float, c)),
+                                     direction=(1.0, 0.0, 0.0), radius=float(radius)))

@@ -5,7 +5,8 @@ Layout::
     /                      attrs: config (resolved TOML as JSON), source (scene file text),
                                   versions (JSON: sphjax, jax, jax-md, numpy, h5py),
                                   dx, h, dim
-    /snapshots/NNNNNN/     attrs: time (s), step
+    /snapshots/NNNNNN/     attrs: time (s), step, mass_in, mass_out (kg, fluid mass
+                                  through the inlet / outlet plane since the start)
         position (N, d) m, velocity (N, d) m/s, density (N,) kg/m^3,
         pressure (N,) Pa, kind (N,) int32 (sphjax.Kind values)
     /failure               attrs: report (only when a guard stopped the run)
@@ -63,6 +64,8 @@ class RunWriter:
             g = snaps.create_group(name)
             g.attrs["time"] = float(state.time)
             g.attrs["step"] = int(state.step)
+            g.attrs["mass_in"] = float(state.mass_in)
+            g.attrs["mass_out"] = float(state.mass_out)
             g["position"] = np.asarray(p.position)
             g["velocity"] = np.asarray(p.velocity)
             g["density"] = np.asarray(p.density)
@@ -87,7 +90,9 @@ def read_run(path: str | Path) -> dict:
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
             snap = {k: g[k][()] for k in g}
-            snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]))
+            snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]),
+                        mass_in=float(g.attrs.get("mass_in", 0.0)),
+                        mass_out=float(g.attrs.get("mass_out", 0.0)))
             snaps.append(snap)
         return {
             "config": json.loads(f.attrs["config"]),

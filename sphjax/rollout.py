@@ -57,6 +57,16 @@ def describe_failure(spec: Spec, state: SimState) -> str:
         lines.append(
             f"a particle left the physical domain {spec.domain.lower} .. {spec.domain.upper}"
         )
+    if Status.THROUGH_WALL in flags:
+        lines.append("a fluid particle went through a wall (it left the region fluid may "
+                     "occupy); walls need at least kernel.h_over_dx layers, a smaller dt or "
+                     "a lower inflow speed may help")
+    if Status.RESERVOIR_EMPTY in flags:
+        lines.append("the reservoir ran dry: the inflow zone could not be refilled; raise "
+                     "open.reservoir")
+    if Status.PARKING_FULL in flags:
+        lines.append("no free parking spot for a particle leaving the outflow zone; raise "
+                     "open.parking_spots")
     return "\n".join(lines)
 
 

@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import config as config_mod
-from sphjax import eos, geometry
+from sphjax import eos, geometry, open_boundary
 from sphjax.neighbors import NeighborSpec
-from sphjax.spec import Spec, TimeSpec
+from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
 from sphjax.state import Kind, Params, Particles, SimState
 
 
@@ -53,9 +53,17 @@ def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
     return build(config_mod.resolve(raw, overrides))
 
 
-def _layout(cfg: dict, margin_over_dx: float) -> geometry.Layout:
+def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.Layout:
     g = cfg["geometry"]
     kind = cfg["scene"]["geometry"]
+    op = cfg["open"]
+    if kind in ("channel_open", "pipe"):
+        size = g["width"] if kind == "channel_open" else g["diameter"]
+        dx = size / g["resolution"]
+        make = geometry.open_channel if kind == "channel_open" else geometry.pipe
+        return make(size, g["length"], g["resolution"], g["wall_layers"],
+                    margin_over_dx * dx, reach_over_dx * dx, op["zone_layers"],
+                    op["reservoir"], op["parking_spots"])
     if kind == "periodic_box":
         return geometry.periodic_box(g["size"], g["resolution"])
     if kind == "channel":
@@ -78,7 +86,8 @@ def build(cfg: dict, source: str = "") -> Scene:
     h_over_dx = cfg["kernel"]["h_over_dx"]
     skin_over_dx = cfg["neighbors"]["skin_over_dx"]
     try:
-        layout = _layout(cfg, margin_over_dx=h_over_dx + skin_over_dx + 1.0)
+        layout = _layout(cfg, margin_over_dx=h_over_dx + skin_over_dx + 1.0,
+                         reach_over_dx=h_over_dx + skin_over_dx)
     except ValueError as exc:
         raise config_mod.ConfigError(f"[geometry]: {exc}") from None
     if layout.n == 0 or not np.any(layout.kind == Kind.FLUID):
@@ -113,6 +122,7 @@ def build(cfg: dict, source: str = "") -> Scene:
         ),
         dtype=dtype_name,
         eps_factor=cfg["kernel"]["viscous_eps"],
+        open=_open_spec(cfg, layout),
     )
     params = Params.create(
         dim=dim,
@@ -125,9 +135,34 @@ def build(cfg: dict, source: str = "") -> Scene:
         background_pressure=fl["background_pressure"],
         shift_beta=cfg["shifting"]["beta"],
         body_force=fl["body_force"],
+        inlet_velocity=cfg["open"]["inlet_velocity"],
     )
     particles = _initial_particles(cfg, layout, dtype)
+    if spec.open is not None:
+        particles = open_boundary.impose_inflow(spec, params, particles)
     return Scene(cfg, spec, params, particles, layout, source)
+
+
+def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
+    o = layout.open
+    if o is None:
+        return None
+    dim = len(o.inlet_point)
+    axis = (1.0,) + (0.0,) * (dim - 1)
+    return OpenSpec(
+        inlet_point=o.inlet_point,
+        inlet_normal=axis,
+        outlet_point=o.outlet_point,
+        outlet_normal=axis,
+        zone_length=o.zone_length,
+        diameter=o.diameter,
+        parking_origin=o.parking_origin,
+        parking_spacing=o.parking_spacing,
+        parking_counts=o.parking_counts,
+        containment=Containment(**o.containment),
+        profile=tuple(tuple(pair) for pair in cfg["open"]["profile"]),
+        outflow=cfg["open"]["outflow"],
+    )
 
 
 def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
@@ -153,7 +188,7 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
         vel[:, 1] = U * np.sin(kx) * np.cos(ky)
     elif init["velocity"] == "uniform":
-        vel[fluid, 0] = U
+        vel[fluid | (layout.kind == Kind.OUTFLOW), 0] = U
     rho = np.full(len(pos), fl["rho0"])
     if init["hydrostatic"]:
         g = -(fl["body_force"] or [0.0] * dim)[-1]
@@ -161,7 +196,8 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         depth = np.clip(surface - pos[:, -1], 0.0, None)
         rho = np.asarray(eos.density_from_pressure(fl["rho0"] * g * depth, fl["rho0"], fl["c0"],
                                                    fl["gamma"]))
-    mass = np.full(len(pos), fl["rho0"] * layout.dx**dim)
+    volume = layout.volume if layout.volume is not None else np.full(len(pos), layout.dx**dim)
+    mass = fl["rho0"] * volume
     return Particles(
         position=jnp.asarray(pos, dtype),
         velocity=jnp.asarray(vel, dtype),

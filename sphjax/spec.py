@@ -18,6 +18,8 @@ EFFECTS = {
     "walls": "dynamic boundary particles (Crespo et al. 2007)",
     "periodic": "periodic axes through jax-md's periodic space",
     "no_slip": "wall velocity extrapolated for the viscous term (Morris 1997; Adami 2012)",
+    "open_boundaries": "inflow zone, non-reflecting outflow zone and particle reservoir",
+    "summation_density": "fluid density from the kernel sum instead of eq. 9 (remedy)",
 }
 
 
@@ -50,10 +52,79 @@ class TimeSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class Containment:
+    """Where fluid may be; a fluid, inflow or outflow particle outside has gone through
+    a wall (``Status.THROUGH_WALL``).
+
+    shape: 'slab' (``lo <= x[axis] <= hi``) or 'tube' (distance from the line through
+      ``point`` along ``direction`` at most ``radius``).
+    """
+
+    shape: str
+    axis: int = 1
+    lo: float = 0.0
+    hi: float = 0.0
+    point: tuple[float, ...] = ()
+    direction: tuple[float, ...] = ()
+    radius: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenSpec:
+    """Open boundaries (section 2.4 and Figure 1 of the seed paper), all static.
+
+    inlet_point, inlet_normal: a point on the inlet plane and the unit normal pointing
+      into the pipe (the inflow direction). The inflow zone is the slab of depth
+      ``zone_length`` behind the plane.
+    outlet_point, outlet_normal: the same for the outlet, the normal pointing out of the
+      pipe; the outflow zone is the slab of depth ``zone_length`` beyond the plane.
+    zone_length: 5 dx in the paper (m).
+    diameter: pipe diameter / channel width (m), the D of the profile table's r/D.
+    profile: ((r/D, v/v_B), ...) sorted by r/D, linearly interpolated, or () for a plug.
+      r is the distance from the inlet axis (the line through ``inlet_point`` along
+      ``inlet_normal``). The inflow speed is ``Params.inlet_velocity`` times this.
+    outflow: 'convective' (eqs. 14-16 as printed: velocity advected with the smoothed
+      streamwise speed, density by eq. 9) or 'characteristic' (also advects the normal
+      velocity and the density with the outgoing acoustic speed v_n + c, so pressure
+      waves leave; see ``sphjax.physics.outflow``).
+    parking_origin, parking_spacing, parking_counts: the lattice of reservoir spots
+      (far from every other particle, one particle per spot, ``parking_spacing`` above the
+      neighbour-list cut-off so parked particles have no neighbours at all).
+    containment: where fluid may be (see ``Containment``).
+    """
+
+    inlet_point: tuple[float, ...]
+    inlet_normal: tuple[float, ...]
+    outlet_point: tuple[float, ...]
+    outlet_normal: tuple[float, ...]
+    zone_length: float
+    diameter: float
+    parking_origin: tuple[float, ...]
+    parking_spacing: float
+    parking_counts: tuple[int, ...]
+    containment: Containment
+    profile: tuple[tuple[float, float], ...] = ()
+    outflow: str = "convective"
+
+    def __post_init__(self):
+        if self.outflow not in ("convective", "characteristic"):
+            raise ValueError(f"outflow must be 'convective' or 'characteristic', "
+                             f"got {self.outflow!r}")
+
+    @property
+    def parking_spots(self) -> int:
+        n = 1
+        for c in self.parking_counts:
+            n *= c
+        return n
+
+
+@dataclasses.dataclass(frozen=True)
 class Spec:
     """dim: 2 or 3.  dx: initial spacing (m).  h: kernel support radius (m).
     effects: names from ``EFFECTS``.  domain, neighbors, time: see their classes.
-    dtype: 'float32' or 'float64'.  eps_factor: epsilon / h of eq. 10 (0.1 = paper)."""
+    dtype: 'float32' or 'float64'.  eps_factor: epsilon / h of eq. 10 (0.1 = paper).
+    open: inlet, outlet and reservoir of the ``open_boundaries`` effect, else None."""
 
     dim: int
     dx: float
@@ -64,6 +135,7 @@ class Spec:
     time: TimeSpec = TimeSpec()
     dtype: str = "float32"
     eps_factor: float = 0.1
+    open: OpenSpec | None = None
 
     def __post_init__(self):
         unknown = set(self.effects) - set(EFFECTS)
@@ -71,6 +143,8 @@ class Spec:
             raise ValueError(f"unknown effects {sorted(unknown)}; accepted: {sorted(EFFECTS)}")
         if self.dim != self.domain.dim:
             raise ValueError(f"dim={self.dim} but the domain has {self.domain.dim} axes")
+        if self.has("open_boundaries") != (self.open is not None):
+            raise ValueError("the 'open_boundaries' effect and Spec.open go together")
 
     @property
     def smoothing_length(self) -> float:

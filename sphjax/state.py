@@ -21,9 +21,9 @@ class Kind(enum.IntEnum):
 
     FLUID = 0
     WALL = 1  # dynamic boundary particle (Crespo et al. 2007): fixed or prescribed motion
-    INFLOW = 2  # reserved: inflow zone (open boundaries)
-    OUTFLOW = 3  # reserved: non-reflecting outflow zone
-    PARKED = 4  # reserved: reservoir slot, contributes nothing
+    INFLOW = 2  # inflow zone: prescribed velocity and density (open boundaries)
+    OUTFLOW = 3  # non-reflecting outflow zone (eqs. 14-17)
+    PARKED = 4  # reservoir slot: at rest on a parking spot, contributes nothing
 
 
 class Status(enum.IntFlag):
@@ -34,6 +34,9 @@ class Status(enum.IntFlag):
     DT_FLOOR = 2
     DENSITY_RANGE = 4
     ESCAPED = 8
+    THROUGH_WALL = 16
+    RESERVOIR_EMPTY = 32
+    PARKING_FULL = 64
 
 
 class Particles(NamedTuple):
@@ -63,6 +66,7 @@ class Params(NamedTuple):
     background_pressure: added to eq. 3 (Pa), 0 in the paper.
     shift_beta: shifting coefficient beta of eq. 11 (-), 0.04 in the paper.
     v_max: estimated maximum flow speed used by shifting (eq. 11) (m/s).
+    inlet_velocity: bulk inflow speed v_B of the open boundaries (m/s).
     """
 
     rho0: jax.Array
@@ -73,10 +77,12 @@ class Params(NamedTuple):
     background_pressure: jax.Array
     shift_beta: jax.Array
     v_max: jax.Array
+    inlet_velocity: jax.Array
 
     @classmethod
     def create(cls, *, dim, dtype=jnp.float32, body_force=None, **values) -> Params:
-        defaults = dict(gamma=7.0, nu=0.0, background_pressure=0.0, shift_beta=0.04, v_max=1.0)
+        defaults = dict(gamma=7.0, nu=0.0, background_pressure=0.0, shift_beta=0.04, v_max=1.0,
+                        inlet_velocity=0.0)
         defaults.update(values)
         bf = jnp.zeros(dim) if body_force is None else jnp.asarray(body_force)
         if bf.shape != (dim,):
@@ -92,6 +98,8 @@ class SimState(NamedTuple):
     time: t^n (s).  step: n.  dt: last time step (s).
     status: ``Status`` bitmask, nonzero freezes the state at the last good step.
     fail_step, fail_particle: where the first guard fired (-1 if none).
+    mass_in, mass_out: fluid mass that has crossed the inlet and (net) the outlet plane
+      since the start (kg; zero without open boundaries).
     """
 
     particles: Particles
@@ -103,6 +111,8 @@ class SimState(NamedTuple):
     status: jax.Array
     fail_step: jax.Array
     fail_particle: jax.Array
+    mass_in: jax.Array
+    mass_out: jax.Array
 
     @classmethod
     def create(cls, particles: Particles) -> SimState:
@@ -117,4 +127,6 @@ class SimState(NamedTuple):
             status=jnp.zeros((), jnp.int32),
             fail_step=-jnp.ones((), jnp.int32),
             fail_particle=-jnp.ones((), jnp.int32),
+            mass_in=jnp.zeros((), dtype),
+            mass_out=jnp.zeros((), dtype),
         )

@@ -12,10 +12,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from sphjax import integrate
+from sphjax import integrate, open_boundary
 from sphjax.physics.rates import fluid_mask, make_rates
 from sphjax.spec import Spec
-from sphjax.state import Params, SimState, Status
+from sphjax.state import Kind, Params, SimState, Status
 
 
 def guard_flags(spec: Spec, params: Params, new: SimState, dt):
@@ -34,13 +34,19 @@ def guard_flags(spec: Spec, params: Params, new: SimState, dt):
     bounded = jnp.asarray([not per for per in spec.domain.periodic])
     outside = (p.position < lower) | (p.position > upper)
     escaped = jnp.any(outside & bounded, axis=-1)
+    through_wall = jnp.zeros_like(escaped)
+    if spec.has("open_boundaries"):
+        escaped = escaped & (p.kind != Kind.PARKED)
+        flowing = (p.kind == Kind.FLUID) | (p.kind == Kind.INFLOW) | (p.kind == Kind.OUTFLOW)
+        through_wall = flowing & ~open_boundary.contained(spec, p.position)
     status = (
         jnp.where(jnp.all(finite), 0, Status.NONFINITE)
         | jnp.where(dt < spec.time.dt_floor, Status.DT_FLOOR, 0)
         | jnp.where(jnp.any(bad_density), Status.DENSITY_RANGE, 0)
         | jnp.where(jnp.any(escaped), Status.ESCAPED, 0)
+        | jnp.where(jnp.any(through_wall), Status.THROUGH_WALL, 0)
     ).astype(jnp.int32)
-    bad = ~finite | bad_density | escaped
+    bad = ~finite | bad_density | escaped | through_wall
     return status, bad
 
 
@@ -51,7 +57,15 @@ def make_step(spec: Spec, neighbor_fn):
     def step(params: Params, carry, t_end):
         state, neighbors = carry
         neighbors = neighbor_fn.update(state.particles.position, neighbors)
+        if spec.has("open_boundaries"):
+            state = state._replace(
+                particles=open_boundary.impose_inflow(spec, params, state.particles))
         rates = rates_fn(params, state.particles, neighbors.idx)
+        if spec.has("summation_density"):  # the kernel sum replaces eq. 9 for fluid
+            state = state._replace(
+                particles=state.particles._replace(density=rates.density),
+                density_prev=jnp.where(state.particles.kind == Kind.FLUID, rates.density,
+                                       state.density_prev))
         dt_stable = integrate.time_step(spec, params, state, rates)
         dt = jnp.minimum(dt_stable, jnp.maximum(t_end - state.time, 0.0)).astype(state.time.dtype)
         if spec.time.scheme == "symplectic":
@@ -60,7 +74,11 @@ def make_step(spec: Spec, neighbor_fn):
                 lambda particles: rates_fn(params, particles, neighbors.idx))
         else:
             new = integrate.advance(spec, params, state, rates, dt)
+        open_status = 0
+        if spec.has("open_boundaries"):
+            new, open_status = open_boundary.recycle(spec, params, new)
         status, bad = guard_flags(spec, params, new, dt_stable)
+        status = status | open_status
         failed = status != 0
         new = new._replace(
             status=status,

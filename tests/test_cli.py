@@ -39,3 +39,17 @@ def test_invalid_scene_exits_with_message(tmp_path, capsys):
                      "--set", "fluid.nu=-1.0"])
     assert code == 1
     assert "fluid.nu: must be >= 0" in capsys.readouterr().err
+
+
+def test_open_channel_runs_from_the_cli_and_records_fluxes(tmp_path):
+    code = cli.main(["run", str(CONFIGS / "channel_open.toml"), "--out", str(tmp_path),
+                     "--set", "geometry.length=1.0", "--set", "geometry.resolution=8",
+                     "--set", "time.end_time=0.3", "--set", "output.every_steps=100",
+                     "--no-progress"])
+    assert code == 0
+    snaps = io.read_run(tmp_path)["snapshots"]
+    last = snaps[-1]
+    assert set(np.unique(last["kind"])) == {0, 1, 2, 3, 4}
+    # plug inflow U = 1 through a gap d = 1 of rho0 = 1 fluid: 0.3 kg per metre in 0.3 s,
+    # counted as whole columns of 8 particles (1/8 kg each)
+    assert abs(last["mass_in"] - 0.3) <= 1.0 / 8 + 1e-6

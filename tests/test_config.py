@@ -51,7 +51,30 @@ def test_malformed_toml_and_missing_file(tmp_path):
         sphjax.load(tmp_path / "nowhere.toml")
 
 
-@pytest.mark.parametrize("name", ["taylor_green", "poiseuille", "couette", "hydrostatic"])
+@pytest.mark.parametrize(("override", "message"), [
+    ('scene.effects=["viscosity", "walls"]', "add \"open_boundaries\""),
+    ("open.zone_layers=2", "open.zone_layers: 2 columns do not cover the kernel support"),
+    ("open.profile=[[0.3, 1.0], [0.1, 1.2]]", "open.profile: r/D must ascend strictly"),
+    ("open.profile=[[0.0, nan]]", "open.profile: NaN is not accepted"),
+    ("open.profile=[1.0, 2.0]", "open.profile: entries must be [number, number] pairs"),
+    ('open.outflow="sponge"', "open.outflow: 'sponge' is not accepted"),
+    ("open.inlet_velocity=2.0", "fluid.v_max: 1.5 m/s is below the peak inflow speed 2"),
+    ("open.parking_spots=10", "open.parking_spots: 10 is below open.reservoir"),
+])
+def test_open_boundary_errors_name_the_key(override, message):
+    with pytest.raises(ConfigError) as info:
+        load("channel_open", "open.reservoir=20", override)
+    assert message in str(info.value)
+
+
+def test_open_boundaries_need_an_open_geometry():
+    with pytest.raises(ConfigError, match="needs geometry channel_open or pipe"):
+        load("poiseuille", 'scene.effects=["viscosity", "walls", "periodic", '
+             '"open_boundaries"]')
+
+
+@pytest.mark.parametrize("name", ["taylor_green", "poiseuille", "couette", "hydrostatic",
+                                  "channel_open", "pipe_straight"])
 def test_shipped_configs_are_valid(name):
     scene = load(name)
     assert scene.particles.n > 0

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from sphjax import eos, kernels
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum
-from sphjax.physics import continuity, pressure, shifting, viscosity, walls
+from sphjax.physics import continuity, outflow, pressure, shifting, viscosity, walls
 from sphjax.physics.context import PairContext
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, Particles
@@ -22,20 +22,34 @@ from sphjax.state import Kind, Params, Particles
 class Rates(NamedTuple):
     """density_rate (N,) kg m^-3 s^-1.  acceleration (N, d) m/s^2.
     shift_velocity (N, d) m/s or None.  signal_speed (N,) m/s: max_b |h x.v/(r^2+eps^2)|
-    of eq. 20 (None with a fixed dt).  pressure (N,) Pa."""
+    of eq. 20 (None with a fixed dt).  pressure (N,) Pa.  density (N,) kg/m^3: the
+    density the rates used (the kernel sum for fluid under ``summation_density``)."""
 
     density_rate: jax.Array
     acceleration: jax.Array
     shift_velocity: jax.Array | None
     signal_speed: jax.Array | None
     pressure: jax.Array
+    density: jax.Array
 
 
 def fluid_mask(spec: Spec, particles: Particles):
-    """Particles that move with the flow equations."""
+    """Particles whose velocity and density are integrated (fluid, and outflow particles
+    with their own equations); walls, inflow and parked particles have prescribed motion."""
+    if spec.has("open_boundaries"):
+        return (particles.kind == Kind.FLUID) | (particles.kind == Kind.OUTFLOW)
     if spec.has("walls"):
         return particles.kind == Kind.FLUID
     return jnp.ones(particles.n, bool)
+
+
+def summed_density(spec: Spec, particles: Particles, pairs):
+    """Fluid density as the kernel sum rho_a = sum_b m_b W_ab (self included); other
+    kinds keep their own. Used instead of eq. 9 by the ``summation_density`` effect."""
+    w = jnp.where(pairs.mask & (pairs.r < spec.h), kernels.w(pairs.r, spec.h, spec.dim), 0.0)
+    w0 = kernels.w(jnp.zeros((), particles.position.dtype), spec.h, spec.dim)
+    rho = pair_sum(w * particles.mass[pairs.b], pairs, particles.n) + w0 * particles.mass
+    return jnp.where(particles.kind == Kind.FLUID, rho, particles.density)
 
 
 def make_rates(spec: Spec):
@@ -48,7 +62,14 @@ def make_rates(spec: Spec):
     def rates(params: Params, particles: Particles, idx) -> Rates:
         n = particles.n
         pairs = gather_pairs(idx, particles.position, displacement, dense)
+        if spec.has("open_boundaries"):
+            # parked particles neither receive nor give anything (exactly, by mask)
+            active = particles.kind != Kind.PARKED
+            pairs = pairs._replace(mask=pairs.mask & active[pairs.a] & active[pairs.b])
         rho = particles.density
+        if spec.has("summation_density"):
+            with jax.named_scope("summation_density"):
+                rho = summed_density(spec, particles, pairs)
         p = eos.pressure(rho, params)
         v_ab = particles.velocity[pairs.a] - particles.velocity[pairs.b]
         v_ab_viscous = v_ab
@@ -73,6 +94,8 @@ def make_rates(spec: Spec):
             eps_factor=spec.eps_factor,
         )
         drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
+        if spec.has("summation_density"):
+            drho = jnp.where(particles.kind == Kind.FLUID, 0.0, drho)
 
         pair_accel = pressure.acceleration(ctx, params)
         if spec.has("viscosity"):
@@ -84,15 +107,31 @@ def make_rates(spec: Spec):
             with jax.named_scope("body_force"):
                 accel = accel + params.body_force
 
+        if spec.has("open_boundaries"):
+            with jax.named_scope("open_boundaries"):
+                kind = particles.kind
+                out_accel, out_drho = outflow.outflow_rates(
+                    ctx, pairs, particles, params, spec.open, spec.h, spec.dim,
+                    spec.has("viscosity"))
+                is_out = kind == Kind.OUTFLOW
+                accel = jnp.where(is_out[:, None], out_accel, accel)
+                if out_drho is not None:
+                    drho = jnp.where(is_out, out_drho, drho)
+                prescribed = (kind == Kind.INFLOW) | (kind == Kind.PARKED)
+                drho = jnp.where(prescribed, 0.0, drho)
+                accel = jnp.where(prescribed[:, None], 0.0, accel)
+
         shift_v = None
         if spec.has("shifting"):
             with jax.named_scope("shifting"):
                 shift_v = shifting.shift_velocity(ctx, pairs, params, n)
+                if spec.has("open_boundaries"):  # shifting moves fluid particles only
+                    shift_v = jnp.where((particles.kind == Kind.FLUID)[:, None], shift_v, 0.0)
 
         signal = None
         if need_signal:
             xv = jnp.abs(jnp.sum(ctx.x_ab * ctx.v_ab, axis=-1)) * h_dt / (ctx.r**2 + ctx.eps2)
             signal = pair_max(jnp.where(ctx.mask, xv, 0.0), pairs, n)
-        return Rates(drho, accel, shift_v, signal, p)
+        return Rates(drho, accel, shift_v, signal, p, rho)
 
     return rates

@@ -25,7 +25,9 @@ from sphjax.state import Kind
 def viscous_velocity(particles, pairs: Pairs, h: float, dim: int):
     """(N, d) velocity used by the viscous term: extrapolated on walls, v elsewhere."""
     n = particles.n
-    fluid_b = (particles.kind[pairs.b] == Kind.FLUID) & pairs.mask
+    kind_b = particles.kind[pairs.b]
+    flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
+    fluid_b = flowing & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
     mean_v = pair_sum(weight[..., None] * particles.velocity[pairs.b], pairs, n)

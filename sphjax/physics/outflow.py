@@ -1,0 +1,94 @@
+"""Non-reflecting outflow zone (eqs. 14-17), generalised to an outlet with any normal n.
+
+Particles of kind OUTFLOW replace the momentum equation by the outgoing-wave equation
+
+    dv_o/dt = -vbar_n,o dv/dn + nu (transverse Laplacian of v)            (eqs. 14-15)
+
+with n the outlet normal (x in the paper) and, on kernel neighbours b,
+
+    dv/dn          = sum_b (m_b / rhobar_ob) (v_b - v_o) (dW_ob/dx_o . n),  rhobar = mean,
+    transverse Lap = 2 sum_b (m_b / rho_b) (v_o - v_b) F_ob |x_ob,perp|^2 / (r^2 + eps^2),
+    vbar_n,o       = sum_b V_b (v_b . n) W_ob / sum_b V_b W_ob,   V_b = m_b / rho_b (eq. 16).
+
+Readings. (1) Printed, eq. 15 has (v_b - v_o) in the viscous sum, which with
+x_ob dW/dx_o = F |x_ob|^2 <= 0 is *anti*-diffusive; we use the diffusive sign of the
+Brookshaw/Lo-Shao Laplacian it is built from. (2) Eq. 16 is Shepard-normalised here: the
+outflow zone is the last slab of particles, so the bare sum would be about half the
+convective speed at its far end. Sums of (1) and (16) run over fluid and outflow
+neighbours (the paper's "both types of particles"); the viscous sum also sees the walls.
+Positions follow eq. 17 (dx/dt = v) in the same loop as the fluid; density follows eq. 9.
+
+``outflow = "characteristic"`` (our extension, not in the paper): eq. 14 advects
+disturbances at the flow speed, which is ~c/10 or less, so a pressure wave meets an
+outflow zone whose velocity barely reacts and reflects as from a closed end (measured in
+tests/test_open_boundaries.py). This mode also carries the outgoing acoustic invariant:
+the normal velocity gets the extra term -c_o d(v.n)/dn n and the density obeys
+d rho_o/dt = -(vbar_n + c_o) d rho/dn instead of eq. 9, with both n-derivatives taken
+one-sided from upstream neighbours (upwind, so the fast advection stays stable):
+
+    D_n phi_o = sum_up w_b (phi_o - phi_b) / sum_up w_b (x_ob . n),  w_b = -V_b F_ob (x_ob . n),
+
+exact for fields linear along n; "up" is b with x_ob . n > 0.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from sphjax import eos, kernels
+from sphjax.neighbors import Pairs, pair_sum
+from sphjax.physics.context import PairContext
+from sphjax.spec import OpenSpec
+from sphjax.state import Kind, Params, Particles
+
+
+def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: Params,
+                  open_spec: OpenSpec, h: float, dim: int, with_viscosity: bool):
+    """(acceleration (N, d), density rate (N,) or None) for outflow particles.
+
+    Rows of other kinds hold values that the caller must discard. The density rate is
+    None in the convective mode (eq. 9 applies unchanged).
+    """
+    n = particles.n
+    dtype = ctx.r.dtype
+    normal = jnp.asarray(open_spec.outlet_normal, dtype)
+    kind_b = particles.kind[pairs.b]
+    flowing = ctx.within & ((kind_b == Kind.FLUID) | (kind_b == Kind.OUTFLOW))
+    vol_b = ctx.m_b / ctx.rho_b
+    vel = particles.velocity
+
+    # eq. 16, Shepard-normalised, self term included
+    w_ab = jnp.where(flowing, vol_b * kernels.w(ctx.r, h, dim), 0.0)
+    vn = vel @ normal
+    w_self = particles.mass / particles.density * kernels.w(jnp.zeros((), dtype), h, dim)
+    v_conv = (pair_sum(w_ab * vn[pairs.b], pairs, n) + w_self * vn) / (
+        pair_sum(w_ab, pairs, n) + w_self)
+
+    s_ab = ctx.x_ab @ normal  # x_ob . n
+    dw_dn = ctx.grad_f * s_ab
+    rho_bar = 0.5 * (ctx.rho_a + ctx.rho_b)
+    coef = jnp.where(flowing, ctx.m_b / rho_bar * dw_dn, 0.0)
+    dv_dn = pair_sum(coef[..., None] * (-ctx.v_ab), pairs, n)
+    accel = -v_conv[:, None] * dv_dn
+
+    if with_viscosity:
+        perp2 = jnp.maximum(ctx.r**2 - s_ab**2, 0.0)
+        lap_coef = jnp.where(ctx.within, vol_b * ctx.grad_f * perp2 / (ctx.r**2 + ctx.eps2), 0.0)
+        accel = accel + 2.0 * params.nu * pair_sum(lap_coef[..., None] * ctx.v_ab_viscous,
+                                                   pairs, n)
+
+    if open_spec.outflow == "convective":
+        return accel, None
+
+    up = flowing & (s_ab > 0)
+    w_up = jnp.where(up, -vol_b * ctx.grad_f * s_ab, 0.0)
+    norm = pair_sum(w_up * s_ab, pairs, n)
+    norm = jnp.where(norm > 0, norm, 1.0)
+
+    def d_dn(phi):
+        return pair_sum(w_up * (phi[pairs.a] - phi[pairs.b]), pairs, n) / norm
+
+    c = eos.sound_speed(particles.density, params)
+    accel = accel - (c * d_dn(vn))[:, None] * normal
+    drho = -(v_conv + c) * d_dn(particles.density)
+    return accel, drho

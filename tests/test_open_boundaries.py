@@ -1,0 +1,249 @@
+"""Open boundaries: inflow zone, outflow zone, reservoir (section 2.4 of the seed paper)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import load
+
+import sphjax
+from sphjax import open_boundary
+from sphjax.physics.rates import make_rates
+from sphjax.rollout import Runner, SimulationError, simulate
+from sphjax.state import Kind, SimState, Status
+
+
+def small_channel(*overrides):
+    return load("channel_open", "geometry.length=1.0", "geometry.resolution=8", *overrides)
+
+
+def kind_counts(state):
+    return np.bincount(np.asarray(state.particles.kind), minlength=5)
+
+
+def test_parked_particles_contribute_nothing_and_use_no_neighbour_slots():
+    sc = small_channel()
+    runner = Runner(sc.spec)
+    nbrs = runner.allocate(sc.initial_state())
+    p = sc.particles
+    parked = np.asarray(p.kind) == Kind.PARKED
+    assert parked.sum() > 0
+    idx = np.asarray(nbrs.idx)
+    # no parked particle has a neighbour, and none is anybody's neighbour
+    assert np.all(idx[parked] == p.n)
+    assert not np.isin(np.flatnonzero(parked), idx[~parked]).any()
+    # garbage in parked slots changes nothing for the others (pairs are masked)
+    rates = make_rates(sc.spec)
+    base = rates(sc.params, p, nbrs.idx)
+    junk = p._replace(velocity=jnp.where(jnp.asarray(parked)[:, None], 1e6, p.velocity),
+                      density=jnp.where(jnp.asarray(parked), 7.0, p.density))
+    other = rates(sc.params, junk, nbrs.idx)
+    for a, b in zip(base[:2], other[:2], strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[~parked], np.asarray(b)[~parked])
+    # the reservoir does not raise the neighbour capacity
+    without = small_channel("open.reservoir=0")
+    nb0 = Runner(without.spec).allocate(without.initial_state())
+    assert nb0.idx.shape[1] == nbrs.idx.shape[1]
+
+
+def test_inflow_profile_table_is_interpolated():
+    sc = small_channel("open.profile=[[0.0, 1.5], [0.5, 0.0]]", "open.inlet_velocity=2.0",
+                       "fluid.v_max=3.0")
+    o = sc.spec.open
+    y = np.array([0.0, 0.25, 0.5]) * o.diameter
+    pos = np.tile(np.asarray(o.inlet_point), (3, 1))
+    pos[:, 1] += y
+    v = np.asarray(open_boundary.inflow_velocity(o, sc.params, jnp.asarray(pos)))
+    np.testing.assert_allclose(v[:, 0], 2.0 * np.array([1.5, 0.75, 0.0]), rtol=1e-6)
+    np.testing.assert_allclose(v[:, 1], 0.0)
+
+
+@pytest.fixture(scope="module")
+def developed_channel():
+    """The channel_open scene (Re 10, plug inflow) run to t = 6 s, ~5,800 steps."""
+    sc = load("channel_open")
+    runner = Runner(sc.spec, chunk_steps=50)
+    state = sc.initial_state()
+    o, dx = sc.spec.open, sc.spec.dx
+    x_in, y0 = o.inlet_point[0], o.inlet_point[1] - 0.5 * o.diameter
+    rows = sc.config["geometry"]["resolution"]
+    acc, cnt = np.zeros(rows), np.zeros(rows)
+    log = {"t": [], "in": [], "out": [], "counts": [], "finite": []}
+
+    def on_chunk(s):
+        p = s.particles
+        k, x, v = (np.asarray(a) for a in (p.kind, p.position, p.velocity))
+        log["t"].append(float(s.time))
+        log["in"].append(float(s.mass_in))
+        log["out"].append(float(s.mass_out))
+        log["counts"].append(np.bincount(k, minlength=5))
+        log["finite"].append(all(np.isfinite(np.asarray(a)).all() for a in p))
+        if float(s.time) >= 4.0:  # time-average the developed profile over t = 4 .. 6 s
+            m = (k == Kind.FLUID) & (x[:, 0] - x_in >= 2.0) & (x[:, 0] - x_in < 2.75)
+            j = np.clip(np.floor((x[m, 1] - y0) / dx).astype(int), 0, rows - 1)
+            np.add.at(acc, j, v[m, 0])
+            np.add.at(cnt, j, 1)
+
+    state = runner.run(sc.params, state, sc.end_time, on_chunk=on_chunk)
+    return sc, state, log, acc / cnt
+
+
+def test_channel_counts_constant_and_finite_over_5000_steps(developed_channel):
+    sc, state, log, _ = developed_channel
+    assert int(state.step) >= 5000
+    counts = np.array(log["counts"])
+    n0 = kind_counts(sc.initial_state())
+    assert np.all(counts.sum(axis=1) == sc.particles.n)
+    assert np.all(counts[:, Kind.WALL] == n0[Kind.WALL])
+    assert np.all(counts[:, Kind.INFLOW] == n0[Kind.INFLOW])  # the zone never thins out
+    flowing = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
+    assert np.all(flowing == flowing[0])
+    assert all(log["finite"])  # parked slots included
+    assert float(state.mass_in) > 5.5  # ~ rho0 U d t = 6 crossed the inlet
+
+
+def test_channel_develops_plane_poiseuille(developed_channel):
+    """Plug inflow at Re 10 develops into u = 1.5 U (1 - eta^2) within 3 % of u_max
+    (entrance length ~0.9 d, sampled 2 .. 2.75 d downstream, time-averaged)."""
+    sc, _, _, profile = developed_channel
+    dx = sc.spec.dx
+    y = (np.arange(len(profile)) + 0.5) * dx
+    exact = 1.5 * (1.0 - (2.0 * y - 1.0) ** 2)
+    assert np.max(np.abs(profile - exact)) < 0.03 * 1.5
+
+
+def test_channel_inflow_equals_outflow_at_steady_state(developed_channel):
+    _, _, log, _ = developed_channel
+    t, m_in, m_out = (np.array(log[k]) for k in ("t", "in", "out"))
+    late = t >= 3.0
+    rate_in = np.polyfit(t[late], m_in[late], 1)[0]
+    rate_out = np.polyfit(t[late], m_out[late], 1)[0]
+    assert abs(rate_in - 1.0) < 0.01  # rho0 U d, by construction of the inflow zone
+    assert abs(rate_out - rate_in) < 0.02 * rate_in
+
+
+def _pulse_signal(outlet: str, length: float):
+    """Probe density of a right-going acoustic pulse in a channel at rest (U = 0).
+
+    outlet: 'convective' / 'characteristic' (outflow zone modes) or 'closed' (the outflow
+    zone turned into fixed wall particles)."""
+    c0 = 20.0
+    mode = "characteristic" if outlet == "closed" else outlet
+    sc = sphjax.from_dict({
+        "scene": {"geometry": "channel_open", "dimension": 2,
+                  "effects": ["viscosity", "walls", "open_boundaries"]},
+        "fluid": {"rho0": 1.0, "nu": 0.01, "c0": c0, "v_max": 2.0},
+        "geometry": {"width": 1.0, "length": length, "resolution": 10},
+        "open": {"outflow": mode},
+        "time": {"end_time": 0.65, "scheme": "symplectic"},
+    })
+    p = sc.particles
+    x_in = sc.spec.open.inlet_point[0]
+    kind = np.asarray(p.kind)
+    x = np.asarray(p.position[:, 0]) - x_in
+    flow = (kind == Kind.FLUID) | (kind == Kind.OUTFLOW)
+    # simple wave: rho' = A g(x), u' = c rho' / rho0 travels to +x only
+    drho = np.where(flow | (kind == Kind.WALL), 0.005 * np.exp(-((x - 3.0) / 0.6) ** 2), 0.0)
+    vel = np.asarray(p.velocity).copy()
+    vel[flow, 0] += c0 * drho[flow]
+    if outlet == "closed":
+        kind = np.where(kind == Kind.OUTFLOW, Kind.WALL, kind)
+        vel[kind == Kind.WALL] = 0.0
+    p = p._replace(density=p.density + jnp.asarray(drho, p.density.dtype),
+                   velocity=jnp.asarray(vel, p.velocity.dtype),
+                   kind=jnp.asarray(kind, jnp.int32))
+    runner = Runner(sc.spec, chunk_steps=5)
+    trace = []
+
+    def on_chunk(s):
+        q = s.particles
+        xx = np.asarray(q.position[:, 0]) - x_in
+        m = (np.abs(xx - 5.0) < 0.15) & (np.asarray(q.kind) == Kind.FLUID)
+        trace.append((float(s.time), float(np.mean(np.asarray(q.density)[m])) - 1.0))
+
+    runner.run(sc.params, SimState.create(p), 0.65, on_chunk=on_chunk)
+    return np.array(trace)
+
+
+def test_pressure_pulse_leaves_through_the_characteristic_outlet():
+    """A pulse from x = 3 passes a probe at x = 5 and meets the outlet at x = 8. The
+    reflected amplitude is the probe signal minus that of a 16-long channel (whose outlet
+    is too far to answer in time), relative to the incident peak."""
+    reference = _pulse_signal("characteristic", 16.0)
+    t, ref = reference.T
+    early = t < 0.25
+    incident = ref[early].max()
+    t_peak = t[early][np.argmax(ref[early])]
+    c_eff = 2.0 / t_peak  # measured wave speed, probe 2 from the source
+    t_back = t_peak + 2 * 3.0 / c_eff
+    window = np.abs(t - t_back) < 0.1
+
+    def reflection(outlet):
+        sig = _pulse_signal(outlet, 8.0)
+        n = min(len(sig), len(ref))
+        diff = np.abs(sig[:n, 1] - ref[:n])
+        return diff[window[:n]].max() / incident
+
+    r_closed = reflection("closed")
+    r_paper = reflection("convective")
+    r_char = reflection("characteristic")
+    assert r_closed > 0.6  # a closed end reflects most of it (measured 0.79)
+    assert r_paper > 0.6  # eq. 14 at U = 0 freezes the outlet: a closed end (0.79)
+    assert r_char < 0.10  # measured 0.07
+
+
+def test_reservoir_exhaustion_is_a_clear_error():
+    sc = small_channel("open.reservoir=0")
+    with pytest.raises(SimulationError) as err:
+        Runner(sc.spec, chunk_steps=20).run(sc.params, sc.initial_state(), 0.5)
+    assert Status.RESERVOIR_EMPTY in Status(int(err.value.state.status))
+    assert "open.reservoir" in err.value.report
+
+
+def test_full_parking_is_a_clear_error():
+    sc = small_channel("open.reservoir=40", "open.parking_spots=40")
+    with pytest.raises(SimulationError) as err:
+        Runner(sc.spec, chunk_steps=20).run(sc.params, sc.initial_state(), 0.5)
+    assert Status.PARKING_FULL in Status(int(err.value.state.status))
+    assert "open.parking_spots" in err.value.report
+
+
+def test_particle_through_a_wall_is_a_clear_error():
+    sc = small_channel()
+    p = sc.particles
+    fluid = np.flatnonzero(np.asarray(p.kind) == Kind.FLUID)
+    y = np.asarray(p.position[fluid, 1])
+    i = fluid[np.argmin(y)]  # a particle of the bottom row, moved between two wall rows
+    p = p._replace(position=p.position.at[i, 1].add(-1.5 * sc.spec.dx))
+    with pytest.raises(SimulationError) as err:
+        Runner(sc.spec, chunk_steps=5).run(sc.params, SimState.create(p), 0.1)
+    assert Status.THROUGH_WALL in Status(int(err.value.state.status))
+    assert int(err.value.state.fail_particle) == i
+    assert "through a wall" in err.value.report
+
+
+def test_outlet_velocity_gradient_through_recycling_matches_finite_differences():
+    """d(mean outflow-zone velocity)/d(inlet velocity) over 100 steps in which inflow
+    columns cross the inlet and outflow particles are parked; float64, central FD."""
+    sc = small_channel("run.dtype=\"float64\"", "time.dt=1e-3")
+    runner = Runner(sc.spec)
+    state0 = sc.initial_state()
+    nbrs = runner.allocate(state0)
+
+    def outlet_velocity(u):
+        params = sc.params._replace(inlet_velocity=u)
+        state, nb = simulate(sc.spec, runner.neighbor_fn, params, state0, nbrs, 100)
+        p = state.particles
+        out = p.kind == Kind.OUTFLOW
+        return jnp.sum(jnp.where(out, p.velocity[:, 0], 0.0)) / jnp.sum(out), (state, nb)
+
+    u0 = jnp.asarray(1.0, jnp.float64)
+    (value, (state, nb)), grad = jax.value_and_grad(outlet_velocity, has_aux=True)(u0)
+    assert not bool(nb.did_buffer_overflow)
+    assert float(state.mass_in) > 0  # recycling happened inside the rollout
+    assert int(jnp.sum(state.particles.kind == Kind.PARKED)) != int(
+        jnp.sum(state0.particles.kind == Kind.PARKED)) or float(state.mass_out) > 0
+    eps = 1e-4
+    fd = (outlet_velocity(u0 + eps)[0] - outlet_velocity(u0 - eps)[0]) / (2 * eps)
+    assert abs(float(grad) - float(fd)) <= 1e-3 * abs(float(fd))
+    assert abs(float(grad)) > 1e-3  # the inlet speed does reach the outlet
