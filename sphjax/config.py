@@ -76,6 +76,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "wall_layers": Key(int, 3, "wall layer + outer layers (dynamic boundary)", lo=1, hi=8),
         "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
     },
+    "les": {
+        "cs": Key(float, 0.12, "Smagorinsky constant C_s of eq. 7 (Params.les_cs)", lo=0),
+        "ci": Key(float, 0.00066, "Yoshizawa constant C_I of eq. 7 as printed "
+                  "(DualSPHysics uses 0.0066)", lo=0),
+        "filter": Key(float, 1.0, "filter width Delta / kernel support radius (paper: 1)",
+                      gt=0),
+    },
     "open": {
         "inlet_velocity": Key(float, 0.0, "bulk inflow speed v_B (m/s), a Params field",
                               lo=0),

@@ -136,6 +136,9 @@ def build(cfg: dict, source: str = "") -> Scene:
         shift_beta=cfg["shifting"]["beta"],
         body_force=fl["body_force"],
         inlet_velocity=cfg["open"]["inlet_velocity"],
+        les_cs=cfg["les"]["cs"],
+        les_ci=cfg["les"]["ci"],
+        les_filter=cfg["les"]["filter"],
     )
     particles = _initial_particles(cfg, layout, dtype)
     if spec.open is not None:

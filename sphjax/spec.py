@@ -20,6 +20,7 @@ EFFECTS = {
     "no_slip": "wall velocity extrapolated for the viscous term (Morris 1997; Adami 2012)",
     "open_boundaries": "inflow zone, non-reflecting outflow zone and particle reservoir",
     "summation_density": "fluid density from the kernel sum instead of eq. 9 (remedy)",
+    "les": "sub-particle stresses: Smagorinsky + Yoshizawa (eqs. 7-8, eq. 10 third term)",
 }
 
 

@@ -29,3 +29,15 @@ def test_absent_effects_are_not_traced():
         assert f"/{effect}/" in text_full
         assert f"/{effect}/" not in text_bare
     assert n_bare < n_full
+
+
+def test_les_and_open_boundaries_are_traced_only_when_named():
+    les = load("taylor_green", 'scene.effects=["periodic", "viscosity", "les"]')
+    text_les, n_les = lowered_text(les)
+    text_plain, n_plain = lowered_text(load("taylor_green",
+                                            'scene.effects=["periodic", "viscosity"]'))
+    assert "/les/" in text_les and "/les/" not in text_plain
+    assert n_plain < n_les
+    text_open, _ = lowered_text(load("channel_open", "geometry.length=1.0",
+                                     "geometry.resolution=8"))
+    assert "/open_boundaries/" in text_open and "/open_boundaries/" not in text_les

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from sphjax import eos, kernels
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum
-from sphjax.physics import continuity, outflow, pressure, shifting, viscosity, walls
+from sphjax.physics import continuity, les, outflow, pressure, shifting, viscosity, walls
 from sphjax.physics.context import PairContext
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, Particles
@@ -101,7 +101,15 @@ def make_rates(spec: Spec):
         if spec.has("viscosity"):
             with jax.named_scope("viscosity"):
                 pair_accel = pair_accel + viscosity.acceleration(ctx, params)
-        # slot for the sub-particle stress (LES, eq. 10 third term) of a later effect
+        if spec.has("les"):
+            with jax.named_scope("les"):
+                grad_v = les.velocity_gradient(pairs, ctx.within, ctx.grad_f,
+                                               particles.velocity, ctx.m_b / ctx.rho_b, n)
+                tau, _, _ = les.stress(grad_v, rho, params, spec.h)
+                fluid = particles.kind == Kind.FLUID
+                tau = jnp.where(fluid[:, None, None], tau, 0.0)
+                pair_accel = pair_accel + les.acceleration(pairs, ctx.within, ctx.grad_f, tau,
+                                                           rho, ctx.m_b)
         accel = pair_sum(pair_accel, pairs, n)
         if spec.has("body_force"):
             with jax.named_scope("body_force"):
