@@ -70,14 +70,6 @@ def impose_inflow(spec: Spec, params: Params, particles):
     return particles._replace(velocity=jnp.where(inflow, v, particles.velocity))
 
 
-def parking_positions(open_spec: OpenSpec, dtype=jnp.float32):
-    """(P, d) coordinates of the parking spots."""
-    counts = open_spec.parking_counts
-    grids = jnp.meshgrid(*[jnp.arange(c) for c in counts], indexing="ij")
-    idx = jnp.stack([g.ravel() for g in grids], axis=-1).astype(dtype)
-    return jnp.asarray(open_spec.parking_origin, dtype) + open_spec.parking_spacing * idx
-
-
 def _spot_of(open_spec: OpenSpec, position):
     """Index of the parking spot a position sits on (meaningful for parked slots only)."""
     counts = jnp.asarray(open_spec.parking_counts)
@@ -111,7 +103,7 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
     n = p.n
     dtype = p.position.dtype
     kind = p.kind
-    s_in, _ = inlet_coordinates(o, p.position)
+    s_in = (p.position - jnp.asarray(o.inlet_point, dtype)) @ jnp.asarray(o.inlet_normal, dtype)
     s_out = outlet_distance(o, p.position)
 
     # inflow particles past the inlet plane become fluid
