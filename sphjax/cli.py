@@ -9,6 +9,7 @@ import time
 from tqdm import tqdm
 
 from sphjax import config as config_mod
+from sphjax import diagnostics
 from sphjax import io
 from sphjax import scene as scene_mod
 from sphjax.rollout import Runner, SimulationError
@@ -17,8 +18,26 @@ from sphjax.rollout import Runner, SimulationError
 def run_scene(path, out, overrides=(), progress=True, max_steps=None) -> int:
     sc = scene_mod.load(path, list(overrides))
     writer = io.RunWriter(out, sc)
+    stations = sc.stations
     runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"])
+    if stations is not None:  # running station sums inside the scan (pipe_bend)
+        runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
+                        observe=diagnostics.make_observer(stations),
+                        sample_every=stations.sample_every,
+                        acc=diagnostics.Accumulators.zeros(stations, sc.particles.position.dtype))
     every = sc.config["output"]["every_steps"]
+
+    def save(s):
+        name = writer.write(s, sc.params)
+        if stations is not None:
+            writer.write_diagnostics(stations, runner.acc, dict(
+                v_bulk=float(sc.params.inlet_velocity), rho0=float(sc.params.rho0),
+                nu=float(sc.params.nu), particles=sc.particles.n,
+                fluid=int((sc.particles.kind == 0).sum()), steps=int(s.step),
+                time=float(s.time), wall_s=time.perf_counter() - start,
+                resolution=sc.config["geometry"]["resolution"]))
+        return name
+
     state = sc.initial_state()
     writer.write(state, sc.params)
     t_end = sc.end_time
@@ -38,20 +57,20 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None) -> int:
         rate = step / max(time.perf_counter() - start, 1e-9)
         bar.set_postfix_str(f"{step} steps, {rate:.0f} steps/s, dt={float(s.dt):.3g}")
         if step // every > last["step"] // every or t >= t_end:
-            writer.write(s, sc.params)
+            save(s)
         last["step"] = step
 
     try:
         state = runner.run(sc.params, state, t_end, max_steps=max_steps, on_chunk=on_chunk)
     except SimulationError as err:
         bar.close()
-        name = writer.write(err.state, sc.params)
+        name = save(err.state)
         writer.write_failure(err.report)
         print(err.report, file=sys.stderr)
         print(f"last good state saved as snapshot {name} in {writer.path}", file=sys.stderr)
         return 2
     bar.close()
-    writer.write(state, sc.params)
+    save(state)
     wall = time.perf_counter() - start
     print(f"done: t = {float(state.time):.6g} s, {int(state.step)} steps in {wall:.1f} s "
           f"(compile included), neighbour re-allocations: {runner.reallocations}; "

@@ -35,8 +35,8 @@ class Key:
     pairs: bool = False  # a list of [x, y] number pairs
 
 
-GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe")
-OPEN_GEOMETRIES = ("channel_open", "pipe")
+GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe", "pipe_bend")
+OPEN_GEOMETRIES = ("channel_open", "pipe", "pipe_bend")
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "scene": {
@@ -66,7 +66,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "geometry": {
         "size": Key(list, None, "periodic_box: side lengths (m)", length="dim"),
         "width": Key(float, None, "channel, channel_open: gap d; tank: width (m)", gt=0),
-        "diameter": Key(float, None, "pipe: diameter D (m)", gt=0),
+        "diameter": Key(float, None, "pipe, pipe_bend: diameter D (m)", gt=0),
+        "bend_radius": Key(float, None, "pipe_bend: centreline radius Rc (m); default 2.8 D",
+                           gt=0),
+        "bend_angle": Key(float, 90.0, "pipe_bend: bend angle (degrees)", gt=0, hi=180),
+        "upstream": Key(float, None, "pipe_bend: straight length before the bend (m); "
+                        "default 5 D", gt=0),
+        "downstream": Key(float, None, "pipe_bend: straight length after the bend (m); "
+                          "default 10 D", gt=0),
         "length": Key(float, None, "channel: periodic length; channel_open, pipe: length "
                       "between inlet and outlet planes (m)", gt=0),
         "depth": Key(float, None, "tank: fluid depth H (m)", gt=0),
@@ -77,11 +84,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
     },
     "les": {
+        "model": Key(str, "paper", "eq. 7 as printed (C_I 0.00066, Delta = h, 2 nu_t S) or "
+                     "DualSPHysics' SPS form (C_I 0.0066, Delta = dx/sqrt 3, 4/3 nu_t S)",
+                     choices=("paper", "dualsphysics")),
         "cs": Key(float, 0.12, "Smagorinsky constant C_s of eq. 7 (Params.les_cs)", lo=0),
-        "ci": Key(float, 0.00066, "Yoshizawa constant C_I of eq. 7 as printed "
-                  "(DualSPHysics uses 0.0066)", lo=0),
-        "filter": Key(float, 1.0, "filter width Delta / kernel support radius (paper: 1)",
-                      gt=0),
+        "ci": Key(float, None, "Yoshizawa constant C_I of eq. 7; default from les.model",
+                  lo=0),
+        "filter": Key(float, None, "filter width Delta / kernel support radius; default "
+                      "from les.model (paper: 1)", gt=0),
     },
     "open": {
         "inlet_velocity": Key(float, 0.0, "bulk inflow speed v_B (m/s), a Params field",
@@ -124,6 +134,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
     },
+    "diagnostics": {
+        "spinup": Key(float, 0.0, "pipe_bend: station sampling starts at this time (s)",
+                      lo=0),
+        "sample_every": Key(int, 10, "pipe_bend: steps between station samples (divides "
+                            "run.chunk_steps)", lo=1),
+        "grid": Key(int, None, "pipe_bend: nodes across D of the station grids (odd); "
+                    "default resolution + 1", lo=3, hi=401),
+    },
     "run": {
         "dtype": Key(str, "float32", "floating-point precision", choices=("float32", "float64")),
         "chunk_steps": Key(int, 100, "steps per scanned, jitted chunk", lo=1, hi=100000),
@@ -140,7 +158,11 @@ GEOMETRY_KEYS = {
     "tank": {"width", "depth", "height", "resolution", "wall_layers"},
     "channel_open": {"width", "length", "resolution", "wall_layers"},
     "pipe": {"diameter", "length", "resolution", "wall_layers"},
+    "pipe_bend": {"diameter", "bend_radius", "bend_angle", "upstream", "downstream",
+                  "resolution", "wall_layers"},
 }
+#: pipe_bend defaults in units of D (the seed paper's geometry)
+BEND_DEFAULTS = {"bend_radius": 2.8, "upstream": 5.0, "downstream": 10.0}
 
 
 def _check_type(name: str, value, key: Key):
@@ -238,6 +260,11 @@ def _check_consistency(cfg: dict, raw: dict):
             f"[geometry]: key(s) {sorted(extra)} do not apply to geometry '{geom}'; "
             f"accepted: {sorted(gkeys)}"
         )
+    g = cfg["geometry"]
+    if geom == "pipe_bend" and g["diameter"] is not None:
+        for name, factor in BEND_DEFAULTS.items():
+            if g[name] is None:
+                g[name] = factor * g["diameter"]
     for name in sorted(gkeys):
         if cfg["geometry"][name] is None:
             raise ConfigError(f"geometry.{name}: required for geometry '{geom}'")
@@ -248,8 +275,10 @@ def _check_consistency(cfg: dict, raw: dict):
                               f"got {len(v)}")
     if geom in ("channel", "tank", "channel_open") and dim != 2:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
-    if geom == "pipe" and dim != 3:
-        raise ConfigError(f"scene.dimension: geometry 'pipe' is 3D only (got {dim})")
+    if geom in ("pipe", "pipe_bend") and dim != 3:
+        raise ConfigError(f"scene.dimension: geometry '{geom}' is 3D only (got {dim})")
+    if geom == "pipe_bend":
+        _check_bend(cfg)
     effects = cfg["scene"]["effects"]
     _check_open(cfg, geom, effects)
     if len(set(effects)) != len(effects):
@@ -319,9 +348,34 @@ def _check_open(cfg: dict, geom: str, effects: list):
     res, spots = op["reservoir"], op["parking_spots"]
     if res is not None and spots is not None and spots < res:
         raise ConfigError(f"open.parking_spots: {spots} is below open.reservoir = {res}")
-    if geom == "pipe" and cfg["geometry"]["resolution"] % 2:
+    if geom in ("pipe", "pipe_bend") and cfg["geometry"]["resolution"] % 2:
         raise ConfigError(f"geometry.resolution: particles across D must be even for "
-                          f"'pipe', got {cfg['geometry']['resolution']}")
+                          f"'{geom}', got {cfg['geometry']['resolution']}")
+
+
+def _check_bend(cfg: dict):
+    g, d = cfg["geometry"], cfg["diagnostics"]
+    D = g["diameter"]
+    if D > 10:
+        raise ConfigError(f"geometry.diameter: {D:g} m is implausible for a pipe; lengths are "
+                          "in metres (the paper's pipe is 0.048)")
+    if g["bend_radius"] <= 0.5 * D:
+        raise ConfigError(f"geometry.bend_radius: {g['bend_radius']:g} m must exceed D/2 = "
+                          f"{0.5 * D:g} m")
+    if g["upstream"] < (1.0 - 1e-9) * D:
+        raise ConfigError(f"geometry.upstream: {g['upstream']:g} m is shorter than the "
+                          f"station S1 (1 D = {D:g} m upstream of the bend)")
+    if g["downstream"] < (6.0 - 1e-9) * D:
+        raise ConfigError(f"geometry.downstream: {g['downstream']:g} m is shorter than the "
+                          f"station S5 (6 D = {6 * D:g} m downstream of the bend)")
+    if d["grid"] is None:
+        d["grid"] = g["resolution"] + 1
+    if d["grid"] % 2 == 0:
+        raise ConfigError(f"diagnostics.grid: must be odd (a node row on each diameter), "
+                          f"got {d['grid']}")
+    if cfg["run"]["chunk_steps"] % d["sample_every"]:
+        raise ConfigError(f"diagnostics.sample_every: {d['sample_every']} does not divide "
+                          f"run.chunk_steps = {cfg['run']['chunk_steps']}")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:

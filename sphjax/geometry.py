@@ -30,6 +30,8 @@ class OpenLayout:
     parking_counts: tuple
     containment: dict  # keyword arguments of sphjax.spec.Containment
     zone_count: int  # particles in the inflow zone
+    inlet_normal: tuple | None = None  # into the pipe; None = +x
+    outlet_normal: tuple | None = None  # out of the pipe; None = +x
 
 
 @dataclasses.dataclass
@@ -42,6 +44,7 @@ class Layout:
     wall_plane: dict = dataclasses.field(default_factory=dict)  # named wall coordinates (m)
     volume: np.ndarray | None = None  # (N,) m^(d), mass / rho0; None means dx^d each
     open: OpenLayout | None = None  # inlet, outlet and reservoir (open ducts only)
+    flow_direction: np.ndarray | None = None  # (N, d) unit vectors for "uniform"; None = +x
 
     def __post_init__(self):
         # plain Python floats stay weakly typed in JAX (a numpy float64 would promote
@@ -287,6 +290,17 @@ def pipe_section(radius_cells: int, first_ring: int = 0, rings: int | None = Non
         pts.append(np.column_stack([r * np.cos(ang), r * np.sin(ang)]))
         area.append(np.full(n, np.pi * (2 * j + 1) / n))
     return np.concatenate(pts), np.concatenate(area)
+
+
+def lattice_section(r_min: float, r_max: float):
+    """Points of the cell-centred square lattice (units of dx, centred on the axis) with
+    r_min <= r < r_max, and their areas (1 each, in dx^2)."""
+    n = int(np.ceil(r_max)) + 1
+    g = np.arange(-n, n) + 0.5
+    pts = np.stack([a.ravel() for a in np.meshgrid(g, g, indexing="ij")], axis=1)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    keep = (r >= r_min) & (r < r_max)
+    return pts[keep], np.ones(int(keep.sum()))
 
 
 def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, reach: float,

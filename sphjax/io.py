@@ -10,6 +10,12 @@ Layout::
         position (N, d) m, velocity (N, d) m/s, density (N,) kg/m^3,
         pressure (N,) Pa, kind (N,) int32 (sphjax.Kind values)
     /failure               attrs: report (only when a guard stopped the run)
+    /diagnostics/          (pipe_bend only) attrs: stations (JSON StationSpec), info (JSON:
+                                  v_B, rho0, wall time, ...); datasets: the running sums
+                                  count, velocity (S, 3, M, M), streamwise_sq (S, M, M),
+                                  coverage (S, M, M), wall_pressure (S, 5) of
+                                  sphjax.diagnostics.Accumulators, rewritten with every
+                                  snapshot
 
 Each snapshot group is written completely and the file is flushed before the run goes
 on, so a killed run leaves every finished snapshot readable.
@@ -17,6 +23,7 @@ on, so a killed run leaves every finished snapshot readable.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from importlib import metadata
 from pathlib import Path
@@ -74,6 +81,18 @@ class RunWriter:
             f.flush()
         return name
 
+    def write_diagnostics(self, stations, acc, info: dict | None = None):
+        """Replace ``/diagnostics`` with the running sums (see ``sphjax.diagnostics``)."""
+        with h5py.File(self.path, "a") as f:
+            if "diagnostics" in f:
+                del f["diagnostics"]
+            g = f.create_group("diagnostics")
+            g.attrs["stations"] = json.dumps(dataclasses.asdict(stations))
+            g.attrs["info"] = json.dumps(info or {})
+            for name, value in acc._asdict().items():
+                g[name] = np.asarray(value)
+            f.flush()
+
     def write_failure(self, report: str):
         with h5py.File(self.path, "a") as f:
             g = f.require_group("failure")
@@ -99,4 +118,18 @@ def read_run(path: str | Path) -> dict:
             "versions": json.loads(f.attrs["versions"]),
             "snapshots": snaps,
             "failure": f["failure"].attrs["report"] if "failure" in f else None,
+            "diagnostics": _read_diagnostics(f),
         }
+
+
+def _read_diagnostics(f):
+    if "diagnostics" not in f:
+        return None
+    from sphjax.diagnostics import Accumulators, StationSpec
+
+    g = f["diagnostics"]
+    st = json.loads(g.attrs["stations"])
+    for k in ("names", "points", "tangents", "outers"):
+        st[k] = tuple(tuple(v) if isinstance(v, list) else v for v in st[k])
+    acc = Accumulators(**{k: g[k][()] for k in Accumulators._fields})
+    return {"stations": StationSpec(**st), "acc": acc, "info": json.loads(g.attrs["info"])}

@@ -180,6 +180,8 @@ def contained(spec: Spec, position):
     if c.shape == "slab":
         x = position[:, c.axis]
         return (x >= c.lo) & (x <= c.hi)
+    if c.shape == "bend":
+        return c.bend.distance(position) <= c.radius
     point = jnp.asarray(c.point, position.dtype)
     direction = jnp.asarray(c.direction, position.dtype)
     rel = position - point

@@ -70,49 +70,74 @@ def describe_failure(spec: Spec, state: SimState) -> str:
     return "\n".join(lines)
 
 
-def make_chunk(spec: Spec, neighbor_fn, n_steps: int):
-    """Jitted ``chunk(params, state, neighbors, t_end) -> (state, neighbors)``."""
+def _observed_body(step, params, t_end, observe, every):
+    """Scan body over ``every`` steps followed by one ``observe`` (or plain steps)."""
+
+    def body(carry, _):
+        state, neighbors, acc = carry
+        if observe is None:
+            return (*step(params, (state, neighbors), t_end), acc), None
+
+        def inner(c, _):
+            return step(params, c, t_end), None
+
+        (state, neighbors), _ = jax.lax.scan(inner, (state, neighbors), None, length=every)
+        return (state, neighbors, observe(params, state, acc)), None
+
+    return body
+
+
+def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1):
+    """Jitted ``chunk(params, state, neighbors, acc, t_end) -> (state, neighbors, acc)``.
+
+    ``observe(params, state, acc) -> acc`` (optional) runs after every ``sample_every``
+    steps inside the scan (running diagnostics); ``acc`` is passed through otherwise.
+    """
     step = make_step(spec, neighbor_fn)
+    every = sample_every if observe is not None else 1
+    if n_steps % every:
+        raise ValueError(f"chunk of {n_steps} steps is not a multiple of sample_every = "
+                         f"{every}")
 
     @jax.jit
-    def chunk(params: Params, state: SimState, neighbors, t_end):
-        def body(carry, _):
-            return step(params, carry, t_end), None
-
-        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=n_steps)
-        return state, neighbors
+    def chunk(params: Params, state: SimState, neighbors, acc, t_end):
+        body = _observed_body(step, params, t_end, observe, every)
+        (state, neighbors, acc), _ = jax.lax.scan(body, (state, neighbors, acc), None,
+                                                  length=n_steps // every)
+        return state, neighbors, acc
 
     return chunk
 
 
 def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_end=jnp.inf,
-             checkpoint_every: int | None = None):
+             checkpoint_every: int | None = None, observe=None, acc=None,
+             sample_every: int = 1):
     """Pure scan of ``n_steps`` steps, differentiable in ``params`` and ``state``.
 
     With ``checkpoint_every = k`` the steps run as n/k checkpointed chunks of k steps
-    (memory for reverse mode ~ n/k + k states instead of n).
+    (memory for reverse mode ~ n/k + k states instead of n). With ``observe`` (see
+    ``make_chunk``) the running diagnostics ``acc`` are carried too and
+    ``(state, neighbors, acc)`` is returned.
     """
     step = make_step(spec, neighbor_fn)
     t_end = jnp.asarray(t_end, state.time.dtype)
-
-    def body(carry, _):
-        return step(params, carry, t_end), None
-
+    every = sample_every if observe is not None else 1
+    body = _observed_body(step, params, t_end, observe, every)
+    k = checkpoint_every or n_steps
+    if n_steps % k or k % every:
+        raise ValueError(f"n_steps={n_steps} must be a multiple of checkpoint_every={k}, "
+                         f"and that of sample_every={every}")
+    carry = (state, neighbors, acc)
     if checkpoint_every is None:
-        (state, neighbors), _ = jax.lax.scan(body, (state, neighbors), None, length=n_steps)
-        return state, neighbors
-    if n_steps % checkpoint_every:
-        raise ValueError(f"n_steps={n_steps} must be a multiple of checkpoint_every")
+        carry, _ = jax.lax.scan(body, carry, None, length=n_steps // every)
+    else:
+        @jax.checkpoint
+        def outer(c, _):
+            c, _ = jax.lax.scan(body, c, None, length=k // every)
+            return c, None
 
-    @jax.checkpoint
-    def inner(carry, _):
-        carry, _ = jax.lax.scan(body, carry, None, length=checkpoint_every)
-        return carry, None
-
-    (state, neighbors), _ = jax.lax.scan(
-        inner, (state, neighbors), None, length=n_steps // checkpoint_every
-    )
-    return state, neighbors
+        carry, _ = jax.lax.scan(outer, carry, None, length=n_steps // k)
+    return carry if observe is not None else carry[:2]
 
 
 @dataclasses.dataclass
@@ -125,11 +150,15 @@ class Runner:
     neighbors: object = None
     extra_capacity: int = 0
     reallocations: int = 0
+    observe: Callable | None = None  # running diagnostics, see make_chunk
+    sample_every: int = 1
+    acc: object = ()  # the diagnostics' running sums (carried between chunks)
 
     def __post_init__(self):
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
-        self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps)
+        self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps,
+                                 self.observe, self.sample_every)
 
     def allocate(self, state: SimState):
         self.neighbors = self.neighbor_fn.allocate(
@@ -143,7 +172,8 @@ class Runner:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
         while True:
-            new_state, new_neighbors = self._chunk(params, state, self.neighbors, t_end)
+            new_state, new_neighbors, new_acc = self._chunk(params, state, self.neighbors,
+                                                            self.acc, t_end)
             if not bool(new_neighbors.did_buffer_overflow):
                 break
             old = capacity(self.neighbors)
@@ -153,8 +183,9 @@ class Runner:
             self.reallocations += 1
             self.allocate(state)
         self.neighbors = new_neighbors
-        if int(new_state.status) != 0:
+        if int(new_state.status) != 0:  # the sums keep their last good chunk
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
+        self.acc = new_acc
         return new_state
 
     def run(self, params: Params, state: SimState, t_end: float,

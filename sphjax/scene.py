@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import config as config_mod
-from sphjax import eos, geometry, open_boundary
+from sphjax import bend, diagnostics, eos, geometry, open_boundary
 from sphjax.neighbors import NeighborSpec
 from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
 from sphjax.state import Kind, Params, Particles, SimState
@@ -26,6 +26,7 @@ class Scene:
     particles: Particles
     layout: geometry.Layout
     source: str = ""
+    stations: diagnostics.StationSpec | None = None  # measuring planes (pipe_bend)
 
     @property
     def name(self) -> str:
@@ -64,6 +65,13 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
         return make(size, g["length"], g["resolution"], g["wall_layers"],
                     margin_over_dx * dx, reach_over_dx * dx, op["zone_layers"],
                     op["reservoir"], op["parking_spots"])
+    if kind == "pipe_bend":
+        dx = g["diameter"] / g["resolution"]
+        lay, _ = bend.layout(g["diameter"], g["bend_radius"], g["bend_angle"], g["upstream"],
+                             g["downstream"], g["resolution"], g["wall_layers"],
+                             margin_over_dx * dx, reach_over_dx * dx, op["zone_layers"],
+                             op["reservoir"], op["parking_spots"])
+        return lay
     if kind == "periodic_box":
         return geometry.periodic_box(g["size"], g["resolution"])
     if kind == "channel":
@@ -136,14 +144,29 @@ def build(cfg: dict, source: str = "") -> Scene:
         shift_beta=cfg["shifting"]["beta"],
         body_force=fl["body_force"],
         inlet_velocity=cfg["open"]["inlet_velocity"],
-        les_cs=cfg["les"]["cs"],
-        les_ci=cfg["les"]["ci"],
-        les_filter=cfg["les"]["filter"],
+        **les_params(cfg),
     )
     particles = _initial_particles(cfg, layout, dtype)
     if spec.open is not None:
         particles = open_boundary.impose_inflow(spec, params, particles)
-    return Scene(cfg, spec, params, particles, layout, source)
+    stations = None
+    if cfg["scene"]["geometry"] == "pipe_bend":
+        d = cfg["diagnostics"]
+        stations = diagnostics.StationSpec.for_bend(
+            layout.open.containment["bend"], d["grid"], h, dx, d["spinup"], d["sample_every"])
+    return Scene(cfg, spec, params, particles, layout, source, stations)
+
+
+def les_params(cfg: dict) -> dict:
+    """C_s, C_I, filter factor and shear factor of the chosen ``les.model``."""
+    les = cfg["les"]
+    if les["model"] == "dualsphysics":
+        ci, filt, shear = 0.0066, 1.0 / (3.0**0.5 * cfg["kernel"]["h_over_dx"]), 2.0 / 3.0
+    else:
+        ci, filt, shear = 0.00066, 1.0, 1.0
+    ci = ci if les["ci"] is None else les["ci"]
+    filt = filt if les["filter"] is None else les["filter"]
+    return dict(les_cs=les["cs"], les_ci=ci, les_filter=filt, les_shear=shear)
 
 
 def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
@@ -154,9 +177,9 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
     axis = (1.0,) + (0.0,) * (dim - 1)
     return OpenSpec(
         inlet_point=o.inlet_point,
-        inlet_normal=axis,
+        inlet_normal=o.inlet_normal or axis,
         outlet_point=o.outlet_point,
-        outlet_normal=axis,
+        outlet_normal=o.outlet_normal or axis,
         zone_length=o.zone_length,
         diameter=o.diameter,
         parking_origin=o.parking_origin,
@@ -191,7 +214,11 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
         vel[:, 1] = U * np.sin(kx) * np.cos(ky)
     elif init["velocity"] == "uniform":
-        vel[fluid | (layout.kind == Kind.OUTFLOW), 0] = U
+        moving = fluid | (layout.kind == Kind.OUTFLOW)
+        if layout.flow_direction is None:
+            vel[moving, 0] = U
+        else:  # along the local pipe axis (bend)
+            vel[moving] = U * layout.flow_direction[moving]
     rho = np.full(len(pos), fl["rho0"])
     if init["hydrostatic"]:
         g = -(fl["body_force"] or [0.0] * dim)[-1]

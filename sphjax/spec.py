@@ -57,8 +57,9 @@ class Containment:
     """Where fluid may be; a fluid, inflow or outflow particle outside has gone through
     a wall (``Status.THROUGH_WALL``).
 
-    shape: 'slab' (``lo <= x[axis] <= hi``) or 'tube' (distance from the line through
-      ``point`` along ``direction`` at most ``radius``).
+    shape: 'slab' (``lo <= x[axis] <= hi``), 'tube' (distance from the line through
+      ``point`` along ``direction`` at most ``radius``) or 'bend' (distance from the
+      centreline of ``bend``, a ``sphjax.bend.Bend``, at most ``radius``).
     """
 
     shape: str
@@ -68,6 +69,7 @@ class Containment:
     point: tuple[float, ...] = ()
     direction: tuple[float, ...] = ()
     radius: float = 0.0
+    bend: object = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -69,6 +69,8 @@ class Params(NamedTuple):
     inlet_velocity: bulk inflow speed v_B of the open boundaries (m/s).
     les_cs, les_ci: Smagorinsky C_s and Yoshizawa C_I of eq. 7 (paper: 0.12, 0.00066).
     les_filter: filter width Delta / kernel support radius h (paper: 1).
+    les_shear: factor on the 2 nu_t S_ij shear term of eq. 7 (paper: 1; DualSPHysics'
+      SPS form: 2/3, i.e. 4/3 nu_t S_ij).
     """
 
     rho0: jax.Array
@@ -83,11 +85,13 @@ class Params(NamedTuple):
     les_cs: jax.Array
     les_ci: jax.Array
     les_filter: jax.Array
+    les_shear: jax.Array
 
     @classmethod
     def create(cls, *, dim, dtype=jnp.float32, body_force=None, **values) -> Params:
         defaults = dict(gamma=7.0, nu=0.0, background_pressure=0.0, shift_beta=0.04, v_max=1.0,
-                        inlet_velocity=0.0, les_cs=0.12, les_ci=0.00066, les_filter=1.0)
+                        inlet_velocity=0.0, les_cs=0.12, les_ci=0.00066, les_filter=1.0,
+                        les_shear=1.0)
         defaults.update(values)
         bf = jnp.zeros(dim) if body_force is None else jnp.asarray(body_force)
         if bf.shape != (dim,):

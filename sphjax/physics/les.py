@@ -12,6 +12,10 @@ set equal to the local particle smoothing length h"; 1.0 is that reading). The g
 sums over fluid and wall neighbours; T is zero on non-fluid particles (walls, inflow,
 outflow), as the paper gives walls no stress of their own. C_s, C_I and the filter factor
 live in ``Params`` so they can be differentiated and calibrated.
+
+``Params.les_shear`` scales the shear term: 1 is eq. 7 as printed; the named option
+``les.model = "dualsphysics"`` sets 2/3 (DualSPHysics' SPS stress has 4/3 nu_t S_ij),
+C_I = 0.0066 and Delta = dx / sqrt(3).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ def stress(grad, density, params, h: float):
     eye = jnp.eye(d, dtype=grad.dtype)
     trace = jnp.trace(strain, axis1=-2, axis2=-1)
     rho = density[:, None, None]
-    deviatoric = 2.0 * strain - (2.0 / 3.0) * trace[:, None, None] * eye
+    deviatoric = 2.0 * params.les_shear * strain - (2.0 / 3.0) * trace[:, None, None] * eye
     isotropic = (2.0 / 3.0) * params.les_ci * delta**2 * s2[:, None, None] * eye
     return rho * (nu_t[:, None, None] * deviatoric - isotropic), nu_t, s_mag
 

@@ -10,6 +10,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sphjax import eos, kernels
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum
@@ -43,12 +44,25 @@ def fluid_mask(spec: Spec, particles: Particles):
     return jnp.ones(particles.n, bool)
 
 
+def lattice_kernel_sum(h_over_dx: float, dim: int) -> float:
+    """sum_b dx^d W(|x_b|) over a cubic lattice of spacing dx (1 for an exact kernel;
+    Wendland C2 gives 1.0338 at h = 2 dx and 1.0031 at h = 3 dx in 3D)."""
+    n = int(np.ceil(h_over_dx))
+    axes = np.meshgrid(*[np.arange(-n, n + 1)] * dim, indexing="ij")
+    r = np.sqrt(sum(a.astype(float) ** 2 for a in axes))
+    q = np.clip(r / h_over_dx, 0.0, 1.0)
+    return float(kernels.normalisation(h_over_dx, dim) * np.sum((1 - q) ** 4 * (1 + 4 * q)))
+
+
 def summed_density(spec: Spec, particles: Particles, pairs):
-    """Fluid density as the kernel sum rho_a = sum_b m_b W_ab (self included); other
-    kinds keep their own. Used instead of eq. 9 by the ``summation_density`` effect."""
+    """Fluid density as the kernel sum rho_a = sum_b m_b W_ab / sigma (self included);
+    other kinds keep their own. Used instead of eq. 9 by the ``summation_density``
+    effect. sigma = ``lattice_kernel_sum``: the sum's bias on the initial lattice, so a
+    lattice at rest has rho0 exactly, like the inflow zone and the walls it meets."""
     w = jnp.where(pairs.mask & (pairs.r < spec.h), kernels.w(pairs.r, spec.h, spec.dim), 0.0)
     w0 = kernels.w(jnp.zeros((), particles.position.dtype), spec.h, spec.dim)
     rho = pair_sum(w * particles.mass[pairs.b], pairs, particles.n) + w0 * particles.mass
+    rho = rho / lattice_kernel_sum(spec.h / spec.dx, spec.dim)
     return jnp.where(particles.kind == Kind.FLUID, rho, particles.density)
 
 

@@ -1,0 +1,227 @@
+"""Station diagnostics of the bend (section 3 of the seed paper), accumulated on device.
+
+At each measuring plane (``sphjax.bend.STATIONS``) the fluid is sampled on an M x M grid
+of nodes spanning the pipe section (node spacing D/M, M odd so one row and one column
+run along the horizontal and the vertical diameter). A node's value is the Shepard
+interpolant of the fluid particles within the kernel support,
+
+    f(x_n) = sum_j V_j f_j W(|x_n - x_j|) / sum_j V_j W(|x_n - x_j|),   V_j = m_j / rho_j,
+
+computed by *depositing* each particle onto the (2K + 1)^2 nodes around it (K = ceil(h
+M / D)), so the cost is linear in N and no neighbour search is needed. Sampled are the
+velocity in the station frame (streamwise t, outer n, vertical z) and, at the wall taps
+(radius D/2 - dx/2, azimuths ``bend.CP_AZIMUTHS``), the pressure.
+
+Time statistics (eqs. 27-30) are running sums over samples taken every
+``sample_every`` steps once t >= ``spinup``: sum v, sum v_t^2, sum p_wall and the sample
+count. No per-step storage; the sums are part of the scan carry and differentiable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax import bend as bend_mod
+from sphjax import eos, kernels
+from sphjax.state import Kind, Params, SimState
+
+
+@dataclasses.dataclass(frozen=True)
+class StationSpec:
+    """Static description of the measuring planes (hashable; baked into the scan).
+
+    names: station names.  points, tangents, outers: (S, 3) centreline point, tangent
+    and in-plane outer normal of each plane.  diameter: D (m).  grid: M (odd).
+    h: sampling kernel support (m).  tap_radius: radius of the wall taps (m).
+    spinup: samples start at t >= spinup (s).  sample_every: steps between samples.
+    """
+
+    names: tuple[str, ...]
+    points: tuple[tuple[float, ...], ...]
+    tangents: tuple[tuple[float, ...], ...]
+    outers: tuple[tuple[float, ...], ...]
+    diameter: float
+    grid: int
+    h: float
+    tap_radius: float
+    spinup: float = 0.0
+    sample_every: int = 10
+
+    @classmethod
+    def for_bend(cls, b: bend_mod.Bend, grid: int, h: float, dx: float, spinup: float,
+                 sample_every: int, names=tuple(bend_mod.STATIONS)) -> StationSpec:
+        if grid % 2 == 0:
+            raise ValueError(f"grid must be odd (a node row on each diameter), got {grid}")
+        frames = [b.frame(b.station_s(n)) for n in names]
+        as_t = lambda v: tuple(float(x) for x in v)  # noqa: E731
+        return cls(tuple(names), tuple(as_t(f[0]) for f in frames),
+                   tuple(as_t(f[1]) for f in frames), tuple(as_t(f[2]) for f in frames),
+                   float(b.diameter), int(grid), float(h), float(b.diameter / 2 - dx / 2),
+                   float(spinup), int(sample_every))
+
+    @property
+    def nodes(self) -> np.ndarray:
+        """(M,) node coordinates across the section in units of D, -0.5 .. 0.5."""
+        return -0.5 + (np.arange(self.grid) + 0.5) / self.grid
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+class Accumulators(NamedTuple):
+    """Running sums. count: samples taken.  velocity: (S, 3, M, M) sum of the sampled
+    velocity in the station frame (t, n, z).  streamwise_sq: (S, M, M) sum of v_t^2.
+    coverage: (S, M, M) sum of the Shepard denominator (0 where no fluid reached the
+    node).  wall_pressure: (S, A) sum of the tap pressures (Pa)."""
+
+    count: jax.Array
+    velocity: jax.Array
+    streamwise_sq: jax.Array
+    coverage: jax.Array
+    wall_pressure: jax.Array
+
+    @classmethod
+    def zeros(cls, st: StationSpec, dtype=jnp.float32) -> Accumulators:
+        S, M, A = len(st.names), st.grid, len(bend_mod.CP_AZIMUTHS)
+        return cls(jnp.zeros((), dtype), jnp.zeros((S, 3, M, M), dtype),
+                   jnp.zeros((S, M, M), dtype), jnp.zeros((S, M, M), dtype),
+                   jnp.zeros((S, A), dtype))
+
+
+def _safe_norm(r2):
+    pos = r2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+
+
+def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
+    """Shepard-interpolated frame velocity (3, M, M) and the denominator (M, M)."""
+    M, D, h = st.grid, st.diameter, st.h
+    g = D / M
+    K = math.ceil(h / g)
+    ez = jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
+    rel = pos - point
+    s, u, w = rel @ tangent, rel @ outer, rel @ ez
+    near = fluid & (jnp.abs(s) < h)
+    offs = jnp.arange(-K, K + 1)
+    iu = jnp.floor((u + D / 2) / g).astype(jnp.int32)[:, None] + offs  # (N, 2K+1)
+    iw = jnp.floor((w + D / 2) / g).astype(jnp.int32)[:, None] + offs
+    du = u[:, None] - ((iu + 0.5) * g - D / 2)
+    dw = w[:, None] - ((iw + 0.5) * g - D / 2)
+    r2 = s[:, None, None] ** 2 + du[:, :, None] ** 2 + dw[:, None, :] ** 2
+    inside = ((iu >= 0) & (iu < M))[:, :, None] & ((iw >= 0) & (iw < M))[:, None, :]
+    weight = jnp.where(near[:, None, None] & inside,
+                       vol[:, None, None] * kernels.w(_safe_norm(r2), h, 3), 0.0)
+    flat = (jnp.clip(iu, 0, M - 1)[:, :, None] * M + jnp.clip(iw, 0, M - 1)[:, None, :])
+    flat = flat.reshape(-1)
+    wflat = weight.reshape(-1)
+    frame_v = jnp.stack([vel @ tangent, vel @ outer, vel @ ez], axis=-1)  # (N, 3)
+    contrib = (weight[..., None] * frame_v[:, None, None, :]).reshape(-1, 3)
+    den = jnp.zeros(M * M, pos.dtype).at[flat].add(wflat)
+    num = jnp.zeros((M * M, 3), pos.dtype).at[flat].add(contrib)
+    vel_grid = num / jnp.where(den > 0, den, 1.0)[:, None]
+    return vel_grid.T.reshape(3, M, M), den.reshape(M, M)
+
+
+def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
+    """Shepard-interpolated pressure (A,) at the wall taps of one station."""
+    ez = jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
+    az = np.radians(np.asarray(bend_mod.CP_AZIMUTHS))
+    dirs = (-np.cos(az)[:, None] * outer[None, :] + np.sin(az)[:, None] * ez[None, :])
+    taps = point + st.tap_radius * dirs  # (A, 3)
+    r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
+    weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(_safe_norm(r2), st.h, 3), 0.0)
+    den = jnp.sum(weight, axis=1)
+    return (weight @ pressure) / jnp.where(den > 0, den, 1.0)
+
+
+def sample(st: StationSpec, params: Params, particles):
+    """One sample: (velocity (S, 3, M, M), coverage (S, M, M), wall pressure (S, A))."""
+    pos, vel = particles.position, particles.velocity
+    dtype = pos.dtype
+    fluid = particles.kind == Kind.FLUID
+    vol = particles.mass / particles.density
+    pressure = eos.pressure(particles.density, params)
+    pts = jnp.asarray(st.points, dtype)
+    tans = jnp.asarray(st.tangents, dtype)
+    outs = jnp.asarray(st.outers, dtype)
+
+    def one(frame):
+        point, tangent, outer = frame
+        v, den = _station_grid(st, point, tangent, outer, pos, vel, vol, fluid)
+        p = _taps(st, point, outer, pos, vol, pressure, fluid)
+        return v, den, p
+
+    return jax.lax.map(one, (pts, tans, outs))
+
+
+def make_observer(st: StationSpec):
+    """``observe(params, state, acc) -> acc``: add one sample if t >= spinup."""
+
+    def observe(params: Params, state: SimState, acc: Accumulators) -> Accumulators:
+        v, den, p = sample(st, params, state.particles)
+        on = (state.time >= st.spinup).astype(acc.count.dtype)
+        return Accumulators(
+            count=acc.count + on,
+            velocity=acc.velocity + on * v,
+            streamwise_sq=acc.streamwise_sq + on * v[:, 0] ** 2,
+            coverage=acc.coverage + on * den,
+            wall_pressure=acc.wall_pressure + on * p,
+        )
+
+    return observe
+
+
+@dataclasses.dataclass
+class Statistics:
+    """Time statistics of a run, normalised (numpy). Shapes: S stations, M nodes.
+
+    mean: (S, 3, M, M) mean velocity / v_B in the station frame (t, n, z); NaN outside
+    the pipe.  rms: (S, M, M) streamwise v'_rms / v_B (eqs. 28-30).
+    cp: (S, A) wall pressure coefficient (eq. 26), p_ref = mean of the taps at S1.
+    samples: number of samples.  nodes: (M,) node coordinates / D.
+    """
+
+    names: tuple[str, ...]
+    nodes: np.ndarray
+    mean: np.ndarray
+    rms: np.ndarray
+    cp: np.ndarray
+    samples: int
+
+    def profile(self, station: str, direction: str):
+        """(r/D, v/v_B, v_rms/v_B) along the horizontal (inner -> outer wall) or vertical
+        (bottom -> top) diameter."""
+        k = self.names.index(station)
+        c = len(self.nodes) // 2
+        if direction == "horizontal":
+            return self.nodes, self.mean[k, 0, :, c], self.rms[k, :, c]
+        if direction == "vertical":
+            return self.nodes, self.mean[k, 0, c, :], self.rms[k, c, :]
+        raise ValueError(f"direction must be 'horizontal' or 'vertical', got {direction!r}")
+
+
+def statistics(st: StationSpec, acc: Accumulators, v_bulk: float, rho0: float) -> Statistics:
+    """Means, rms and Cp from the running sums (host side)."""
+    a = jax.tree.map(np.asarray, acc)
+    n = float(a.count)
+    if n == 0:
+        raise ValueError("no samples were taken: the run ended before diagnostics.spinup")
+    mean = a.velocity / n / v_bulk
+    var = np.maximum(a.streamwise_sq / n - (a.velocity[:, 0] / n) ** 2, 0.0)
+    rms = np.sqrt(var) / v_bulk
+    x = st.nodes
+    outside = (x[:, None] ** 2 + x[None, :] ** 2 > 0.25) | (a.coverage <= 0)
+    mean = np.where(outside[:, None], np.nan, mean)
+    rms = np.where(outside, np.nan, rms)
+    p = a.wall_pressure / n
+    cp = np.full_like(p, np.nan)
+    if "S1" in st.names:
+        p_ref = p[st.index("S1")].mean()
+        cp = 2.0 * (p - p_ref) / (rho0 * v_bulk**2)
+    return Statistics(st.names, x, mean, rms, cp, int(n))
