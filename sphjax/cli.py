@@ -1,44 +1,103 @@
-"""Command line: ``sphjax run CONFIG.toml --out DIR [--set key=value ...]``."""
+"""Command line: ``sphjax run CONFIG.toml --out DIR [--set key=value ...]``,
+``sphjax run --resume DIR [--set time.end_time=...]`` and ``sphjax keys``."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+import tomllib
 
 from tqdm import tqdm
 
+from sphjax import checkpoint, io
 from sphjax import config as config_mod
-from sphjax import io
 from sphjax import scene as scene_mod
 from sphjax.rollout import Runner, SimulationError
 
+#: keys a resumed run may change; anything else would not continue the same run
+RESUME_MAY_CHANGE = {("time", "end_time"), ("output", "every_steps"),
+                     ("output", "checkpoint_every_steps")}
 
-def run_scene(path, out, overrides=(), progress=True, max_steps=None) -> int:
-    sc = scene_mod.load(path, list(overrides))
-    writer = io.RunWriter(out, sc)
+
+def _resume_scene(resume, path, overrides):
+    """(scene, checkpoint, overrides to store) for ``--resume DIR``."""
+    ck = checkpoint.load(resume)
+    if path is not None:
+        cfg, text = config_mod.load(path, list(overrides))
+        stored_overrides = list(overrides)
+    else:
+        stored_overrides = list(ck.overrides) + list(overrides)
+        try:
+            raw = tomllib.loads(ck.source)
+        except tomllib.TOMLDecodeError as exc:
+            raise checkpoint.CheckpointError(f"checkpoint scene text: {exc}") from None
+        cfg, text = config_mod.resolve(raw, stored_overrides), ck.source
+    changed = sorted(f"{sec}.{key}" for sec in cfg for key in cfg[sec]
+                     if (sec, key) not in RESUME_MAY_CHANGE
+                     and cfg[sec][key] != ck.config.get(sec, {}).get(key, cfg[sec][key]))
+    if changed:
+        raise config_mod.ConfigError(
+            f"--resume: {', '.join(changed)} differ from the checkpointed run; a resumed run "
+            f"may change only {', '.join(sorted('.'.join(k) for k in RESUME_MAY_CHANGE))}")
+    sc = scene_mod.build(cfg, text)
+    if ck.state.particles.position.shape != sc.particles.position.shape:
+        raise checkpoint.CheckpointError(
+            f"checkpoint has {ck.state.particles.n} particles, the scene "
+            f"{sc.particles.n}")
+    return sc, ck, stored_overrides
+
+
+def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None) -> int:
+    """Run a scene file (or continue the run checkpointed in ``resume``); exit status."""
+    if resume is None:
+        sc = scene_mod.load(path, list(overrides))
+        stored_overrides = list(overrides)
+        state = sc.initial_state()
+    else:
+        sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
+        state = ck.state
+    out = out if out is not None else resume
     runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"])
+    if resume is None:
+        writer = io.RunWriter(out, sc)
+        writer.write(state, sc.params)
+    else:
+        runner.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations)
+        writer = io.RunWriter(out, sc, resume_step=int(state.step))
+        writer.write(state, sc.params)
     every = sc.config["output"]["every_steps"]
-    state = sc.initial_state()
-    writer.write(state, sc.params)
+    ck_every = sc.config["output"]["checkpoint_every_steps"]
+    ck_every = every if ck_every is None else ck_every
+
+    def save_checkpoint(s):
+        if ck_every:
+            checkpoint.save(out, s, runner, sc.config, sc.source, stored_overrides)
+
     t_end = sc.end_time
     n_fluid = int((sc.particles.kind == 0).sum())
-    print(f"{sc.name}: {sc.particles.n} particles ({n_fluid} fluid), dim {sc.spec.dim}, "
-          f"dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
+    verb = f"resumed at step {int(state.step)}, t = {float(state.time):.6g} s" if resume \
+        else "starting"
+    print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
+          f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
           f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}")
-    bar = tqdm(total=t_end, unit="s", disable=not progress, bar_format=(
-        "{l_bar}{bar}| t={n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]"))
+    bar = tqdm(total=t_end, initial=float(state.time), unit="s", disable=not progress,
+               bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s "
+                          "[{elapsed}<{remaining}{postfix}]")
     start = time.perf_counter()
-    last = {"t": 0.0, "step": 0}
+    first_step = int(state.step)
+    last = {"t": float(state.time), "step": first_step}
 
     def on_chunk(s):
         t, step = float(s.time), int(s.step)
         bar.update(t - last["t"])
         last["t"] = t
-        rate = step / max(time.perf_counter() - start, 1e-9)
+        rate = (step - first_step) / max(time.perf_counter() - start, 1e-9)
         bar.set_postfix_str(f"{step} steps, {rate:.0f} steps/s, dt={float(s.dt):.3g}")
         if step // every > last["step"] // every or t >= t_end:
             writer.write(s, sc.params)
+        if ck_every and step // ck_every > last["step"] // ck_every:
+            save_checkpoint(s)
         last["step"] = step
 
     try:
@@ -49,9 +108,13 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None) -> int:
         writer.write_failure(err.report)
         print(err.report, file=sys.stderr)
         print(f"last good state saved as snapshot {name} in {writer.path}", file=sys.stderr)
+        if ck_every:
+            print(f"the last checkpoint ({checkpoint.path_in(out)}) is from before the "
+                  f"failure", file=sys.stderr)
         return 2
     bar.close()
     writer.write(state, sc.params)
+    save_checkpoint(state)
     wall = time.perf_counter() - start
     print(f"done: t = {float(state.time):.6g} s, {int(state.step)} steps in {wall:.1f} s "
           f"(compile included), neighbour re-allocations: {runner.reallocations}; "
@@ -63,8 +126,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="sphjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scene file and write DIR/run.h5")
-    run.add_argument("config", help="scene TOML file (see configs/)")
-    run.add_argument("--out", required=True, help="output directory")
+    run.add_argument("config", nargs="?", default=None,
+                     help="scene TOML file (see configs/); optional with --resume")
+    run.add_argument("--out", default=None, help="output directory (default: the --resume "
+                     "directory)")
+    run.add_argument("--resume", default=None, metavar="DIR",
+                     help="continue the run checkpointed in DIR/checkpoint.npz")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key, e.g. --set time.end_time=0.1")
     run.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
@@ -75,10 +142,18 @@ def main(argv=None) -> int:
     if args.command == "keys":
         print(config_mod.schema_markdown())
         return 0
+    if args.config is None and args.resume is None:
+        parser.error("run: give a scene file, --resume DIR, or both")
+    if args.out is None and args.resume is None:
+        parser.error("run: --out DIR is required (unless resuming with --resume DIR)")
     try:
-        return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps)
+        return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
+                         args.resume)
     except config_mod.ConfigError as err:
         print(f"sphjax: invalid scene: {err}", file=sys.stderr)
+        return 1
+    except checkpoint.CheckpointError as err:
+        print(f"sphjax: cannot resume: {err}", file=sys.stderr)
         return 1
 
 

@@ -131,6 +131,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "output": {
         "every_steps": Key(int, 500, "snapshot interval (steps), a multiple of chunk_steps",
                            lo=1),
+        "checkpoint_every_steps": Key(int, None, "restart checkpoint DIR/checkpoint.npz "
+                                      "every N steps (a multiple of chunk_steps, written "
+                                      "atomically; also at the end); default "
+                                      "output.every_steps, 0 = never", lo=0),
     },
 }
 
@@ -282,6 +286,12 @@ def _check_consistency(cfg: dict, raw: dict):
         raise ConfigError(
             f"output.every_steps: {cfg['output']['every_steps']} is not a multiple of "
             f"run.chunk_steps = {cfg['run']['chunk_steps']}"
+        )
+    ck = cfg["output"]["checkpoint_every_steps"]
+    if ck is not None and ck % cfg["run"]["chunk_steps"]:
+        raise ConfigError(
+            f"output.checkpoint_every_steps: {ck} is not a multiple of run.chunk_steps = "
+            f"{cfg['run']['chunk_steps']}"
         )
 
 

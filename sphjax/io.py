@@ -41,10 +41,15 @@ def versions() -> dict:
 class RunWriter:
     """Append snapshots of one run to ``out_dir/run.h5``."""
 
-    def __init__(self, out_dir: str | Path, scene):
+    def __init__(self, out_dir: str | Path, scene, resume_step: int | None = None):
+        """A new ``run.h5``; with ``resume_step`` an existing, readable one is continued
+        (snapshots after that step, written before a crash, are dropped: the resumed run
+        writes them again)."""
         self.path = Path(out_dir) / "run.h5"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.scene = scene
+        if resume_step is not None and self._continue(resume_step):
+            return
         with h5py.File(self.path, "w") as f:
             f.attrs["config"] = json.dumps(scene.config)
             f.attrs["source"] = scene.source
@@ -53,6 +58,22 @@ class RunWriter:
             f.attrs["h"] = scene.spec.h
             f.attrs["dim"] = scene.spec.dim
             f.create_group("snapshots")
+
+    def _continue(self, resume_step: int) -> bool:
+        try:
+            with h5py.File(self.path, "a") as f:
+                snaps = f["snapshots"]
+                for name in list(snaps):
+                    if int(snaps[name].attrs["step"]) > resume_step:
+                        del snaps[name]
+                if "failure" in f:
+                    del f["failure"]
+                f.flush()
+        except (OSError, KeyError):
+            if self.path.exists():  # keep what is there, start a fresh file
+                self.path.replace(self.path.with_name("run.h5.unreadable"))
+            return False
+        return True
 
     def write(self, state: SimState, params) -> str:
         p = state.particles

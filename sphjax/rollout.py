@@ -137,6 +137,23 @@ class Runner:
         )
         return self.neighbors
 
+    def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
+        """Rebuild the neighbour list a checkpoint saved (``sphjax.checkpoint``): same
+        capacity, same pairs and the same reference positions, so the resumed run
+        rebuilds the list at exactly the steps the uninterrupted run would have."""
+        self.extra_capacity = int(extra_capacity)
+        self.reallocations = int(reallocations)
+        ref = jnp.asarray(saved["reference_position"])
+        fresh = self.neighbor_fn.allocate(ref, extra_capacity=self.extra_capacity)
+        self.neighbors = fresh.set(
+            idx=jnp.asarray(saved["idx"]),
+            reference_position=ref,
+            error=type(fresh.error)(jnp.asarray(saved["error"])),
+            max_occupancy=int(saved["max_occupancy"]),
+            cell_list_capacity=saved["cell_list_capacity"],
+        )
+        return self.neighbors
+
     def advance(self, params: Params, state: SimState, t_end: float) -> SimState:
         """One chunk, re-run with a larger list until no overflow. Raises on guards."""
         if self.neighbors is None:

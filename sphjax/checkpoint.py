@@ -1,0 +1,139 @@
+"""Restartable checkpoints: the whole ``SimState``, the neighbour list and the scene.
+
+One file ``DIR/checkpoint.npz`` (numpy ``.npz``, no pickles) holds
+
+* every ``SimState`` leaf under its field name (``particles.position``, ``velocity_prev``,
+  ``density_prev``, ``time``, ``step``, ``dt``, ``status``, ``mass_in``, ...) with its
+  dtype, so a resumed run continues bit for bit;
+* the neighbour list as the running one has it: ``neighbors.idx``,
+  ``neighbors.reference_position`` (jax-md rebuilds the list when a particle has moved
+  half the skin from there), the error code, ``max_occupancy`` and the cell-list capacity,
+  and the ``Runner``'s extra capacity and re-allocation count;
+* ``meta`` (JSON): the resolved config, the scene file text and the ``--set`` overrides.
+
+Crash safety: the file is written to ``checkpoint.npz.tmp``, flushed and fsynced, then
+moved over the old one with ``os.replace`` (atomic on POSIX), so at every instant the
+checkpoint on disk is either the previous complete one or the new complete one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax.scene import enable_float64_if
+from sphjax.state import Particles, SimState
+
+FORMAT = 1
+FILE_NAME = "checkpoint.npz"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable or does not fit the scene."""
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    state: SimState
+    neighbors: dict  # idx, reference_position, error, max_occupancy, cell_list_capacity
+    extra_capacity: int
+    reallocations: int
+    config: dict
+    source: str
+    overrides: list
+
+
+def path_in(directory: str | Path) -> Path:
+    directory = Path(directory)
+    return directory if directory.suffix == ".npz" else directory / FILE_NAME
+
+
+def _state_arrays(state: SimState) -> dict:
+    out = {}
+    for name, value in state._asdict().items():
+        if name == "particles":
+            for pname, pvalue in value._asdict().items():
+                out[f"particles.{pname}"] = np.asarray(pvalue)
+        else:
+            out[name] = np.asarray(value)
+    return out
+
+
+def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
+         overrides=()) -> Path:
+    """Write ``state`` and ``runner``'s neighbour list atomically; returns the path."""
+    path = path_in(directory)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nbrs = runner.neighbors
+    arrays = _state_arrays(state)
+    arrays["neighbors.idx"] = np.asarray(nbrs.idx)
+    arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
+    arrays["neighbors.error"] = np.asarray(nbrs.error.code)
+    meta = {
+        "format": FORMAT,
+        "config": config,
+        "source": source,
+        "overrides": list(overrides),
+        "max_occupancy": int(nbrs.max_occupancy),
+        "cell_list_capacity": (None if nbrs.cell_list_capacity is None
+                               else int(nbrs.cell_list_capacity)),
+        "extra_capacity": int(runner.extra_capacity),
+        "reallocations": int(runner.reallocations),
+    }
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+    return path
+
+
+def load(directory: str | Path) -> Checkpoint:
+    """Read a checkpoint (a run directory or the ``.npz`` itself)."""
+    path = path_in(directory)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no checkpoint here (was the run started with "
+                              "output.checkpoint_every_steps > 0?)") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from None
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("format") != FORMAT:
+            raise CheckpointError(f"{path}: checkpoint format {meta.get('format')!r}, "
+                                  f"this sphjax reads {FORMAT}")
+        # float64 states need x64 before they become JAX arrays
+        enable_float64_if(meta["config"]["run"]["dtype"])
+        particles = Particles(**{f: jnp.asarray(arrays[f"particles.{f}"])
+                                 for f in Particles._fields})
+        fields = {f: jnp.asarray(arrays[f]) for f in SimState._fields if f != "particles"}
+        state = SimState(particles=particles, **fields)
+        neighbors = {
+            "idx": arrays["neighbors.idx"],
+            "reference_position": arrays["neighbors.reference_position"],
+            "error": arrays["neighbors.error"],
+            "max_occupancy": meta["max_occupancy"],
+            "cell_list_capacity": meta["cell_list_capacity"],
+        }
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: incomplete checkpoint (missing {exc})") from None
+    return Checkpoint(state, neighbors, meta["extra_capacity"], meta["reallocations"],
+                      meta["config"], meta["source"], meta["overrides"])

@@ -1,0 +1,130 @@
+"""Checkpoint / restart: a resumed run continues bit for bit; a killed run loses nothing."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import CONFIGS
+
+from sphjax import checkpoint, cli, io
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Taylor-Green on 16^2 with the paper's Verlet + Euler-every-40 scheme, adaptive dt,
+# shifting and viscosity: the state carries v^{n-1}, rho^{n-1}, the step counter and dt,
+# and the vortex moves particles far beyond the skin, so the neighbour list is rebuilt
+# many times. Checkpoint at step 100 (chunks of 50): 100 is not a multiple of the Euler
+# period 40, so the counter must come from the state.
+SCENE = str(CONFIGS / "taylor_green.toml")
+SETS = ["--set", "geometry.resolution=16", "--set", "run.chunk_steps=50",
+        "--set", "output.every_steps=100", "--set", 'time.scheme="verlet"',
+        "--set", "time.end_time=5.0", "--no-progress"]
+
+
+def arrays(path):
+    with np.load(checkpoint.path_in(path)) as data:
+        return {k: data[k] for k in data.files if k != "meta"}
+
+
+def test_resume_matches_uninterrupted_run_bit_for_bit(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert cli.main(["run", SCENE, "--out", str(straight), "--max-steps", "200", *SETS]) == 0
+    assert cli.main(["run", SCENE, "--out", str(split), "--max-steps", "100", *SETS]) == 0
+    at_100 = arrays(split)
+    assert int(at_100["step"]) == 100
+    # resume without the scene file: the checkpoint holds the config
+    assert cli.main(["run", "--resume", str(split), "--max-steps", "100", "--no-progress"]) == 0
+    a, b = arrays(straight), arrays(split)
+    assert int(a["step"]) == 200 and set(a) == set(b)
+    for key in a:  # every SimState field and the neighbour list, exactly (same CPU, float32)
+        assert a[key].dtype == b[key].dtype, key
+        assert np.array_equal(a[key], b[key]), key
+    # the resumed half really rebuilt the neighbour list (so equality is not trivial)
+    assert not np.array_equal(at_100["neighbors.reference_position"],
+                              b["neighbors.reference_position"])
+    # run.h5 was continued, not overwritten: the same snapshots, the same last one
+    ra, rb = io.read_run(straight), io.read_run(split)
+    assert [s["step"] for s in ra["snapshots"]] == [s["step"] for s in rb["snapshots"]] \
+        == [0, 100, 200]
+    for key in ("position", "velocity", "density", "pressure", "kind"):
+        assert np.array_equal(ra["snapshots"][-1][key], rb["snapshots"][-1][key])
+
+
+def test_resume_refuses_changed_physics_and_missing_checkpoint(tmp_path, capsys):
+    assert cli.main(["run", SCENE, "--out", str(tmp_path), "--max-steps", "50",
+                     "--set", "output.every_steps=50", *SETS]) == 0
+    code = cli.main(["run", "--resume", str(tmp_path), "--set", "fluid.nu=0.02",
+                     "--no-progress"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "fluid.nu differ from the checkpointed run" in err and "time.end_time" in err
+    assert cli.main(["run", "--resume", str(tmp_path / "nothing"), "--no-progress"]) == 1
+    assert "no checkpoint here" in capsys.readouterr().err
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "checkpoint.npz").write_bytes(b"not a zip file")
+    assert cli.main(["run", "--resume", str(tmp_path / "bad"), "--no-progress"]) == 1
+    assert "unreadable checkpoint" in capsys.readouterr().err
+
+
+def test_killed_run_leaves_readable_snapshots_and_a_resumable_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    # snapshots and checkpoints every chunk, and an end time far away: the run is still
+    # going (computing or writing) when it is killed
+    cmd = [sys.executable, "-m", "sphjax.cli", "run", SCENE, "--out", str(out), *SETS,
+           "--set", "time.end_time=1000.0", "--set", "output.every_steps=50",
+           "--set", "output.checkpoint_every_steps=50"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 90
+        ck = checkpoint.path_in(out)
+        while not ck.exists():
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "no checkpoint appeared within 90 s"
+            time.sleep(0.05)
+        time.sleep(0.3)  # let it get a chunk or two further: the kill lands mid-run
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    saved = checkpoint.load(out)  # the last complete checkpoint
+    step = int(saved.state.step)
+    assert step >= 50 and step % 50 == 0
+    run = io.read_run(out)  # every finished snapshot is readable
+    steps = [s["step"] for s in run["snapshots"]]
+    assert steps[0] == 0 and steps == sorted(set(steps)) and step in steps
+    snap = run["snapshots"][steps.index(step)]
+    assert np.array_equal(snap["position"], np.asarray(saved.state.particles.position))
+    kept = tmp_path / "kept.npz"
+    shutil.copy(checkpoint.path_in(out), kept)
+    assert cli.main(["run", "--resume", str(out), "--max-steps", "100", "--no-progress"]) == 0
+    resumed = arrays(out)
+    assert int(resumed["step"]) == step + 100
+    assert np.all(np.isfinite(resumed["particles.velocity"]))
+    steps_after = [s["step"] for s in io.read_run(out)["snapshots"]]
+    assert steps_after == sorted(set(steps_after)) and steps_after[-1] == step + 100
+
+
+@pytest.mark.parametrize("every", [30])
+def test_checkpoint_interval_must_fit_the_chunks(every, tmp_path, capsys):
+    code = cli.main(["run", SCENE, "--out", str(tmp_path), *SETS,
+                     "--set", f"output.checkpoint_every_steps={every}"])
+    assert code == 1
+    assert "output.checkpoint_every_steps: 30 is not a multiple of run.chunk_steps = 50" \
+        in capsys.readouterr().err
+
+
+def test_keys_lists_the_checkpoint_key(capsys):
+    assert cli.main(["keys"]) == 0
+    assert "`output.checkpoint_every_steps`" in capsys.readouterr().out
