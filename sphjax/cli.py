@@ -58,7 +58,8 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
         state = ck.state
     out = out if out is not None else resume
-    runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"])
+    runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
+                    max_reallocations=sc.config["neighbors"]["max_reallocations"])
     if resume is None:
         writer = io.RunWriter(out, sc)
         writer.write(state, sc.params)

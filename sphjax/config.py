@@ -123,6 +123,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "format": Key(str, "dense", "jax-md list format", choices=("dense", "sparse")),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
+        "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "
+                                 "per chunk before the run stops (NEIGHBOR_OVERFLOW)",
+                                 lo=0, hi=100),
     },
     "run": {
         "dtype": Key(str, "float32", "floating-point precision", choices=("float32", "float64")),

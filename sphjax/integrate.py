@@ -11,6 +11,19 @@ from sphjax.spec import Spec
 from sphjax.state import Params, SimState
 
 
+def particle_time_steps(spec: Spec, params: Params, state: SimState, rates: Rates):
+    """Per-particle min(dt_f, dt_cv) of eq. 20 (s), +inf for non-fluid; ``time_step`` is
+    its minimum (the particle that sets dt is its argmin)."""
+    h = spec.smoothing_length
+    fluid = fluid_mask(spec, state.particles)
+    a = jnp.sqrt(jnp.sum(rates.acceleration**2, axis=-1))
+    dt_f = spec.time.cfl_force * jnp.sqrt(h / jnp.maximum(a, 1e-30))
+    c = eos.sound_speed(state.particles.density, params)
+    speed = c + rates.signal_speed + 2.5 * params.nu / h
+    dt_cv = spec.time.cfl_acoustic * h / speed
+    return jnp.where(fluid, jnp.minimum(dt_f, dt_cv), jnp.inf)
+
+
 def time_step(spec: Spec, params: Params, state: SimState, rates: Rates):
     """dt = min(dt_f, dt_cv) (eqs. 20-21), with eq. 20 read as
 

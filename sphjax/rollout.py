@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sphjax.neighbors import capacity
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
@@ -125,6 +126,7 @@ class Runner:
     neighbors: object = None
     extra_capacity: int = 0
     reallocations: int = 0
+    max_reallocations: int = 8  # per chunk; beyond it the run stops (NEIGHBOR_OVERFLOW)
 
     def __post_init__(self):
         if self.neighbor_fn is None:
@@ -159,10 +161,14 @@ class Runner:
         if self.neighbors is None:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
+        tries = 0
         while True:
             new_state, new_neighbors = self._chunk(params, state, self.neighbors, t_end)
             if not bool(new_neighbors.did_buffer_overflow):
                 break
+            if tries >= self.max_reallocations:
+                raise self._overflow_error(state, new_neighbors, tries)
+            tries += 1
             old = capacity(self.neighbors)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
@@ -173,6 +179,27 @@ class Runner:
         if int(new_state.status) != 0:
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
         return new_state
+
+    def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
+        """The list still overflows after ``tries`` re-allocations in this chunk: report
+        the chunk's start state (the last good one) and the most crowded particle."""
+        idx = np.asarray(neighbors.idx)
+        n = state.particles.n
+        if self.spec.neighbors.format == "dense":
+            counts = np.sum(idx < n, axis=1)
+        else:
+            counts = np.bincount(idx[0][idx[0] < n], minlength=n)
+        failed = state._replace(
+            status=jnp.asarray(int(Status.NEIGHBOR_OVERFLOW), jnp.int32),
+            fail_step=state.step,
+            fail_particle=jnp.asarray(int(np.argmax(counts)), jnp.int32))
+        report = describe_failure(self.spec, failed) + (
+            f"\nthe neighbour list still overflows after {tries} re-allocation(s) in the "
+            f"chunk from step {int(state.step)} (capacity {capacity(neighbors)}, "
+            f"Runner.max_reallocations = {self.max_reallocations}): particles are "
+            "crowding together; a smaller dt or a larger neighbors.capacity_multiplier "
+            "may help")
+        return SimulationError(report, failed)
 
     def run(self, params: Params, state: SimState, t_end: float,
             max_steps: int | None = None,

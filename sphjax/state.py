@@ -37,6 +37,7 @@ class Status(enum.IntFlag):
     THROUGH_WALL = 16
     RESERVOIR_EMPTY = 32
     PARKING_FULL = 64
+    NEIGHBOR_OVERFLOW = 128  # set on the host: the list still overflows after re-allocation
 
 
 class Particles(NamedTuple):

@@ -78,6 +78,10 @@ def make_step(spec: Spec, neighbor_fn):
         if spec.has("open_boundaries"):
             new, open_status = open_boundary.recycle(spec, params, new)
         status, bad = guard_flags(spec, params, new, dt_stable)
+        if spec.time.fixed_dt is None:  # name the particle that sets a collapsing dt
+            limiting = jnp.argmin(integrate.particle_time_steps(spec, params, state, rates))
+            bad = bad | ((dt_stable < spec.time.dt_floor)
+                         & (jnp.arange(bad.shape[0]) == limiting))
         status = status | open_status
         failed = status != 0
         new = new._replace(
