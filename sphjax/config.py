@@ -133,6 +133,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "format": Key(str, "dense", "jax-md list format", choices=("dense", "sparse")),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
+        "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "
+                                 "per chunk before the run stops (NEIGHBOR_OVERFLOW)",
+                                 lo=0, hi=100),
     },
     "diagnostics": {
         "spinup": Key(float, 0.0, "pipe_bend: station sampling starts at this time (s)",
@@ -149,6 +152,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "output": {
         "every_steps": Key(int, 500, "snapshot interval (steps), a multiple of chunk_steps",
                            lo=1),
+        "checkpoint_every_steps": Key(int, None, "restart checkpoint DIR/checkpoint.npz "
+                                      "every N steps (a multiple of chunk_steps, written "
+                                      "atomically; also at the end); default "
+                                      "output.every_steps, 0 = never", lo=0),
     },
 }
 
@@ -311,6 +318,12 @@ def _check_consistency(cfg: dict, raw: dict):
         raise ConfigError(
             f"output.every_steps: {cfg['output']['every_steps']} is not a multiple of "
             f"run.chunk_steps = {cfg['run']['chunk_steps']}"
+        )
+    ck = cfg["output"]["checkpoint_every_steps"]
+    if ck is not None and ck % cfg["run"]["chunk_steps"]:
+        raise ConfigError(
+            f"output.checkpoint_every_steps: {ck} is not a multiple of run.chunk_steps = "
+            f"{cfg['run']['chunk_steps']}"
         )
 
 

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sphjax.neighbors import capacity
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
@@ -153,6 +154,7 @@ class Runner:
     observe: Callable | None = None  # running diagnostics, see make_chunk
     sample_every: int = 1
     acc: object = ()  # the diagnostics' running sums (carried between chunks)
+    max_reallocations: int = 8  # per chunk; beyond it the run stops (NEIGHBOR_OVERFLOW)
 
     def __post_init__(self):
         if self.neighbor_fn is None:
@@ -166,16 +168,37 @@ class Runner:
         )
         return self.neighbors
 
+    def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
+        """Rebuild the neighbour list a checkpoint saved (``sphjax.checkpoint``): same
+        capacity, same pairs and the same reference positions, so the resumed run
+        rebuilds the list at exactly the steps the uninterrupted run would have."""
+        self.extra_capacity = int(extra_capacity)
+        self.reallocations = int(reallocations)
+        ref = jnp.asarray(saved["reference_position"])
+        fresh = self.neighbor_fn.allocate(ref, extra_capacity=self.extra_capacity)
+        self.neighbors = fresh.set(
+            idx=jnp.asarray(saved["idx"]),
+            reference_position=ref,
+            error=type(fresh.error)(jnp.asarray(saved["error"])),
+            max_occupancy=int(saved["max_occupancy"]),
+            cell_list_capacity=saved["cell_list_capacity"],
+        )
+        return self.neighbors
+
     def advance(self, params: Params, state: SimState, t_end: float) -> SimState:
         """One chunk, re-run with a larger list until no overflow. Raises on guards."""
         if self.neighbors is None:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
+        tries = 0
         while True:
             new_state, new_neighbors, new_acc = self._chunk(params, state, self.neighbors,
                                                             self.acc, t_end)
             if not bool(new_neighbors.did_buffer_overflow):
                 break
+            if tries >= self.max_reallocations:
+                raise self._overflow_error(state, new_neighbors, tries)
+            tries += 1
             old = capacity(self.neighbors)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
@@ -187,6 +210,27 @@ class Runner:
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
         self.acc = new_acc
         return new_state
+
+    def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
+        """The list still overflows after ``tries`` re-allocations in this chunk: report
+        the chunk's start state (the last good one) and the most crowded particle."""
+        idx = np.asarray(neighbors.idx)
+        n = state.particles.n
+        if self.spec.neighbors.format == "dense":
+            counts = np.sum(idx < n, axis=1)
+        else:
+            counts = np.bincount(idx[0][idx[0] < n], minlength=n)
+        failed = state._replace(
+            status=jnp.asarray(int(Status.NEIGHBOR_OVERFLOW), jnp.int32),
+            fail_step=state.step,
+            fail_particle=jnp.asarray(int(np.argmax(counts)), jnp.int32))
+        report = describe_failure(self.spec, failed) + (
+            f"\nthe neighbour list still overflows after {tries} re-allocation(s) in the "
+            f"chunk from step {int(state.step)} (capacity {capacity(neighbors)}, "
+            f"Runner.max_reallocations = {self.max_reallocations}): particles are "
+            "crowding together; a smaller dt or a larger neighbors.capacity_multiplier "
+            "may help")
+        return SimulationError(report, failed)
 
     def run(self, params: Params, state: SimState, t_end: float,
             max_steps: int | None = None,
