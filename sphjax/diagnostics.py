@@ -131,8 +131,8 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
 def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
     """Shepard-interpolated pressure (A,) at the wall taps of one station."""
     ez = jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
-    az = np.radians(np.asarray(bend_mod.CP_AZIMUTHS))
-    dirs = (-np.cos(az)[:, None] * outer[None, :] + np.sin(az)[:, None] * ez[None, :])
+    az = jnp.asarray(np.radians(bend_mod.CP_AZIMUTHS), pos.dtype)
+    dirs = (-jnp.cos(az)[:, None] * outer[None, :] + jnp.sin(az)[:, None] * ez[None, :])
     taps = point + st.tap_radius * dirs  # (A, 3)
     r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
     weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(_safe_norm(r2), st.h, 3), 0.0)

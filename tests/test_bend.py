@@ -1,0 +1,194 @@
+"""The 90-degree pipe bend: geometry, station diagnostics against known fields, a smoke run.
+
+Geometry is checked with numpy only (fast); the diagnostics are fed particle fields whose
+profiles are known exactly; one short jitted run checks the scene end to end.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import load
+from scipy.spatial import cKDTree
+
+from sphjax import bend, diagnostics, kernels
+from sphjax.physics.rates import lattice_kernel_sum
+from sphjax.rollout import Runner
+from sphjax.state import Kind, Particles
+
+D = 0.048
+
+
+def _layout(res, upstream=1.0, downstream=6.0, **kw):
+    dx = D / res
+    return bend.layout(D, 2.8 * D, 90.0, upstream * D, downstream * D, res, 3, 2 * dx,
+                       3 * dx, 5, **kw)
+
+
+@pytest.fixture(scope="module")
+def res8():
+    return _layout(8)
+
+
+def test_particles_never_overlap_and_fluid_stays_inside(res8):
+    lay, b = res8
+    body = lay.position[lay.kind != Kind.PARKED]
+    dist, _ = cKDTree(body).query(body, k=2)
+    # swept lattice sections: the closest pairs sit on the inner arc, where consecutive
+    # sections are (1 - (D/2 + 3 dx) / Rc) dx apart = 0.76 dx at res 8; 0.5 dx is overlap
+    assert dist[:, 1].min() > 0.5 * lay.dx
+    fluid = lay.position[lay.kind == Kind.FLUID]
+    r = np.asarray(b.distance(jnp.asarray(fluid)))
+    assert r.max() < D / 2
+    wall = lay.position[lay.kind == Kind.WALL]
+    rw = np.asarray(b.distance(jnp.asarray(wall)))
+    assert rw.min() >= D / 2 - 1e-9 and rw.max() < D / 2 + 3 * lay.dx
+
+
+def test_kernel_sum_has_no_gaps_or_overlaps_at_the_bend(res8):
+    """sum_b V_b W(x_a - x_b) is 1 on a uniform lattice (after the lattice bias); a gap
+    or a doubled section anywhere (the arc included) moves it by >= 5 %."""
+    lay, b = res8
+    h = 3 * lay.dx
+    keep = lay.kind != Kind.PARKED
+    pos, vol = lay.position[keep], lay.volume[keep]
+    tree = cKDTree(pos / lay.dx)
+    fluid = np.flatnonzero(lay.kind[keep] == Kind.FLUID)
+    dist = tree.sparse_distance_matrix(cKDTree(pos[fluid] / lay.dx), h / lay.dx,
+                                       output_type="coo_matrix")
+    q = dist.data / (h / lay.dx)
+    w = kernels.normalisation(h / lay.dx, 3) * (1 - q) ** 4 * (1 + 4 * q)
+    # (the self pair is in the distance matrix, at distance 0)
+    sums = (np.bincount(dist.col, w * vol[dist.row] / lay.dx**3, minlength=len(fluid))
+            / lattice_kernel_sum(3.0, 3))
+    # stated bound: the measured spread is +-0.8 % (staircase wall, arc stretch)
+    assert np.all(np.abs(sums - 1) < 0.02), (sums.min(), sums.max())
+
+
+def test_particle_count_grows_as_resolution_cubed():
+    n = {res: int((_layout(res)[0].kind == Kind.FLUID).sum()) for res in (12, 24)}
+    assert n[24] / n[12] == pytest.approx(8.0, rel=0.10)
+
+
+def test_mass_in_the_section_matches_the_pipe_volume(res8):
+    """Fluid volume against pi D^2/4 x centreline length: the staircase section at res 8
+    has 52 dx^2 against pi 16 = 50.27 (+3.4 %), shrinking as resolution grows."""
+    lay, b = res8
+    length = b.upstream + b.arc_length + b.downstream
+    ratio = lay.volume[lay.kind == Kind.FLUID].sum() / (math.pi * D**2 / 4 * length)
+    assert ratio == pytest.approx(52 / (16 * math.pi), rel=2e-3)
+
+
+def test_paper_particle_count_resolution():
+    """36 particles across D reproduces the paper's smallest run (1,080,924 particles)
+    within 15 % (measured 998,568 with walls, zones and reservoir: -7.6 %)."""
+    lay, _ = bend.layout(D, 2.8 * D, 90.0, 5 * D, 10 * D, 36, 3, 2 * D / 36, 3 * D / 36, 5)
+    assert lay.n == pytest.approx(1_080_924, rel=0.15)
+
+
+def _station_sample(lay, b, velocity_fn, res, grid=9):
+    keep = lay.kind != Kind.PARKED
+    pos = jnp.asarray(lay.position)
+    vel = jnp.asarray(velocity_fn(lay.position))
+    st = diagnostics.StationSpec.for_bend(b, grid, 3 * lay.dx, lay.dx, 0.0, 1)
+    particles = Particles(pos, vel, jnp.full(lay.n, 1000.0), jnp.asarray(lay.volume * 1e3),
+                          jnp.asarray(np.where(keep, lay.kind, Kind.PARKED)))
+    params = load("bend_re500_cpu").params
+    v, den, p = diagnostics.sample(st, params, particles)
+    return st, np.asarray(v), np.asarray(den)
+
+
+def test_station_profiles_reproduce_known_fields(res8):
+    """Upstream (S1, S2) the pipe runs along +x with the outer normal -y. A field
+    v = U (1 + a u / D) e_x, u the offset towards the outer wall, is linear: the Shepard
+    sample reproduces it to interpolation accuracy in the interior, and the vertical
+    profile is flat. A constant field is reproduced to float precision everywhere."""
+    lay, b = res8
+    U, a = 0.3, 0.5
+    const = lambda x: np.tile([U, 0, 0], (len(x), 1))  # noqa: E731
+    st, v, den = _station_sample(lay, b, const, 8)
+    k = st.index("S2")
+    inside = den[k] > 0
+    np.testing.assert_allclose(v[k, 0][inside], U, rtol=1e-5)
+    np.testing.assert_allclose(v[k, 1:][:, inside], 0.0, atol=1e-6)
+
+    def linear(x):
+        u = -(x[:, 1] - b.start[1])  # outer normal upstream is -y
+        return np.stack([U * (1 + a * u / D), 0 * u, 0 * u], 1)
+
+    st, v, den = _station_sample(lay, b, linear, 8)
+    nodes, c = st.nodes, st.grid // 2
+    interior = np.abs(nodes) <= 0.3  # support fully inside the fluid
+    horiz = v[k, 0, :, c]
+    np.testing.assert_allclose(horiz[interior], U * (1 + a * nodes[interior]), rtol=5e-3)
+    vert = v[k, 0, c, :]
+    np.testing.assert_allclose(vert[interior], U, rtol=5e-3)
+
+
+def test_station_frame_turns_with_the_bend(res8):
+    """A rigid swirl-free field along the local pipe axis, v = U t(x), sampled at every
+    station, is streamwise U with no in-plane components, in the bend and after it."""
+    lay, b = res8
+    U = 0.2
+    tangent = lay.flow_direction
+    st, v, den = _station_sample(lay, b, lambda x: U * tangent, 8)
+    for k, name in enumerate(st.names):
+        inside = den[k] > 0.5 * den[k].max()
+        np.testing.assert_allclose(v[k, 0][inside], U, rtol=2e-2, err_msg=name)
+        assert np.abs(v[k, 1:][:, inside]).max() < 0.03 * U, name
+
+
+def test_statistics_rms_and_cp_from_running_sums():
+    """Two samples U(1 + e) and U(1 - e): mean U, rms e U (eqs. 27-30); the taps at S1 set
+    p_ref so Cp there averages 0."""
+    st = diagnostics.StationSpec(("S1", "S2"), ((0, 0, 0),) * 2, ((1, 0, 0),) * 2,
+                                 ((0, -1, 0),) * 2, D, 5, 0.01, D / 2, 0.0, 1)
+    U, e = 0.5, 0.1
+    acc = diagnostics.Accumulators.zeros(st)
+    for sgn in (1, -1):
+        v = jnp.zeros((2, 3, 5, 5)).at[:, 0].set(U * (1 + sgn * e))
+        acc = diagnostics.Accumulators(acc.count + 1, acc.velocity + v,
+                                       acc.streamwise_sq + v[:, 0] ** 2,
+                                       acc.coverage + 1.0,
+                                       acc.wall_pressure + jnp.array([[1.0, 2, 3, 4, 5],
+                                                                      [6.0, 6, 6, 6, 6]]))
+    s = diagnostics.statistics(st, acc, U, 1000.0)
+    _, vm, vr = s.profile("S2", "horizontal")
+    inside = ~np.isnan(vm)
+    np.testing.assert_allclose(vm[inside], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(vr[inside], e, rtol=1e-3)
+    assert s.cp[0].mean() == pytest.approx(0.0, abs=1e-9)
+    assert s.cp[1, 0] == pytest.approx(2 * (6 - 3) / (1000 * U**2), rel=1e-5)
+
+
+def test_bend_smoke_run_keeps_particles_and_samples():
+    """Res 6 bend, all the Re-500 effects, 50 steps: finite, every particle accounted
+    for, no fluid outside the pipe, station sums accumulated on device."""
+    sc = load("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
+              "geometry.downstream=0.288", "diagnostics.spinup=0.0",
+              "diagnostics.sample_every=10", "run.chunk_steps=50")
+    st = sc.stations
+    runner = Runner(sc.spec, chunk_steps=50, observe=diagnostics.make_observer(st),
+                    sample_every=st.sample_every,
+                    acc=diagnostics.Accumulators.zeros(st))
+    state = sc.initial_state()
+    counts0 = np.bincount(np.asarray(state.particles.kind), minlength=5)
+    state = runner.run(sc.params, state, 1e9, max_steps=50)
+    p = state.particles
+    assert int(state.step) == 50
+    for leaf in jax.tree.leaves(state):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.bincount(np.asarray(p.kind), minlength=5).sum() == counts0.sum()
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    b = sc.spec.open.containment.bend
+    r = np.asarray(b.distance(p.position))[fluid]
+    assert r.max() < D / 2 + 0.5 * sc.spec.dx
+    assert float(runner.acc.count) == 5
+    s = diagnostics.statistics(st, runner.acc, float(sc.params.inlet_velocity),
+                               float(sc.params.rho0))
+    _, vm, _ = s.profile("S2", "horizontal")
+    # 50 steps (about 0.9 s, 0.2 D of travel) after a uniform start: the core still
+    # moves at about v_B
+    assert np.nanmax(vm) == pytest.approx(1.0, abs=0.25)
