@@ -1,5 +1,6 @@
 """Command line: ``sphjax run CONFIG.toml --out DIR [--set key=value ...]``,
-``sphjax run --resume DIR [--set time.end_time=...]`` and ``sphjax keys``."""
+``sphjax run --resume DIR [--set time.end_time=...]``, ``sphjax plot RUN_DIR [--data CSV]``
+and ``sphjax keys``."""
 
 from __future__ import annotations
 
@@ -157,9 +158,25 @@ def main(argv=None) -> int:
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     keys = sub.add_parser("keys", help="print the documented config keys (markdown)")
     del keys
+    plot = sub.add_parser("plot", help="figures, profiles.csv and summary.md of a bend run")
+    plot.add_argument("run_dir", help="run directory (or its run.h5)")
+    plot.add_argument("--data", default=None, metavar="CSV",
+                      help="measured profiles to overlay (station,direction,r_over_D,"
+                           "v_over_vB[,vrms_over_vB])")
+    plot.add_argument("--out", default=None, help="report directory (default RUN_DIR/report)")
     args = parser.parse_args(argv)
     if args.command == "keys":
         print(config_mod.schema_markdown())
+        return 0
+    if args.command == "plot":
+        from sphjax import report
+
+        try:
+            out = report.write_report(args.run_dir, args.data, args.out)
+        except (ValueError, OSError) as err:
+            print(f"sphjax plot: {err}", file=sys.stderr)
+            return 1
+        print(f"report written to {out}")
         return 0
     if args.config is None and args.resume is None:
         parser.error("run: give a scene file, --resume DIR, or both")

@@ -40,6 +40,7 @@ class StationSpec:
     and in-plane outer normal of each plane.  diameter: D (m).  grid: M (odd).
     h: sampling kernel support (m).  tap_radius: radius of the wall taps (m).
     spinup: samples start at t >= spinup (s).  sample_every: steps between samples.
+    arc: centreline distance of each plane from the bend inlet (m; upstream < 0).
     """
 
     names: tuple[str, ...]
@@ -52,6 +53,7 @@ class StationSpec:
     tap_radius: float
     spinup: float = 0.0
     sample_every: int = 10
+    arc: tuple[float, ...] = ()
 
     @classmethod
     def for_bend(cls, b: bend_mod.Bend, grid: int, h: float, dx: float, spinup: float,
@@ -63,7 +65,8 @@ class StationSpec:
         return cls(tuple(names), tuple(as_t(f[0]) for f in frames),
                    tuple(as_t(f[1]) for f in frames), tuple(as_t(f[2]) for f in frames),
                    float(b.diameter), int(grid), float(h), float(b.diameter / 2 - dx / 2),
-                   float(spinup), int(sample_every))
+                   float(spinup), int(sample_every),
+                   tuple(float(b.station_s(n)) for n in names))
 
     @property
     def nodes(self) -> np.ndarray:

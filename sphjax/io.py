@@ -150,7 +150,7 @@ def _read_diagnostics(f):
 
     g = f["diagnostics"]
     st = json.loads(g.attrs["stations"])
-    for k in ("names", "points", "tangents", "outers"):
-        st[k] = tuple(tuple(v) if isinstance(v, list) else v for v in st[k])
+    for k in ("names", "points", "tangents", "outers", "arc"):
+        st[k] = tuple(tuple(v) if isinstance(v, list) else v for v in st.get(k, ()))
     acc = Accumulators(**{k: g[k][()] for k in Accumulators._fields})
     return {"stations": StationSpec(**st), "acc": acc, "info": json.loads(g.attrs["info"])}

@@ -1,0 +1,257 @@
+"""Figures, tables and a summary of a bend run's station statistics (``sphjax plot``).
+
+Reads ``DIR/run.h5`` (its ``/diagnostics`` group, see ``sphjax.io``) and writes into
+``DIR/report/``:
+
+* ``profiles.csv``: station, direction, r_over_D, v_over_vB, vrms_over_vB (one row per
+  grid node on each diameter inside the pipe). The same columns are the input format of
+  measured data (``--data``), vrms_over_vB optional there;
+* ``profiles_S2.png`` (streamwise velocity at S2, horizontal and vertical, data overlaid),
+  ``rms_S2.png``, ``profiles_all.png`` (every station), ``cp.png`` (wall Cp along the
+  inner and outer arcs), ``maps.png`` (v/v_B over the cross-sections of
+  ``bend.MAP_STATIONS``);
+* ``summary.md``: run information, boundary-layer thickness at S2, Cp table, RMSE against
+  the data if given.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from sphjax import bend as bend_mod
+from sphjax import diagnostics, io
+
+COLUMNS = ("station", "direction", "r_over_D", "v_over_vB", "vrms_over_vB")
+DIRECTIONS = ("horizontal", "vertical")
+
+
+def load(run_dir: str | Path):
+    """(Statistics, StationSpec, info) of a bend run directory or run.h5 file."""
+    run = io.read_run(run_dir)
+    d = run.get("diagnostics")
+    if d is None:
+        raise ValueError(f"{run_dir}: no /diagnostics group (only pipe_bend runs have one)")
+    info = d["info"]
+    stats = diagnostics.statistics(d["stations"], d["acc"], info["v_bulk"], info["rho0"])
+    return stats, d["stations"], info
+
+
+def profile_rows(stats: diagnostics.Statistics) -> list[dict]:
+    """Rows of ``profiles.csv`` (nodes outside the pipe left out)."""
+    rows = []
+    for name in stats.names:
+        for direction in DIRECTIONS:
+            r, v, vr = stats.profile(name, direction)
+            for ri, vi, vri in zip(r, v, vr, strict=True):
+                if np.isfinite(vi):
+                    rows.append(dict(station=name, direction=direction, r_over_D=float(ri),
+                                     v_over_vB=float(vi), vrms_over_vB=float(vri)))
+    return rows
+
+
+def write_profiles(stats: diagnostics.Statistics, path: str | Path) -> Path:
+    path = Path(path)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for row in profile_rows(stats):
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return path
+
+
+def read_profiles(path: str | Path) -> list[dict]:
+    """Read a profile CSV (measured data or ``profiles.csv``); clear errors on bad rows."""
+    path = Path(path)
+    try:
+        f = open(path, newline="")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
+    with f:
+        reader = csv.DictReader(f)
+        missing = [c for c in COLUMNS[:4] if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: missing column(s) {missing}; expected "
+                             f"{list(COLUMNS[:4])} and optionally vrms_over_vB")
+        rows = []
+        for line, raw in enumerate(reader, start=2):
+            if raw["station"] not in bend_mod.STATIONS:
+                raise ValueError(f"{path}:{line}: unknown station {raw['station']!r}; "
+                                 f"known: {list(bend_mod.STATIONS)}")
+            if raw["direction"] not in DIRECTIONS:
+                raise ValueError(f"{path}:{line}: direction {raw['direction']!r} is not "
+                                 f"one of {list(DIRECTIONS)}")
+            row = dict(station=raw["station"], direction=raw["direction"])
+            for col in COLUMNS[2:]:
+                text = (raw.get(col) or "").strip()
+                if col == "vrms_over_vB" and not text:
+                    continue
+                try:
+                    value = float(text)
+                except ValueError:
+                    raise ValueError(f"{path}:{line}: {col} = {text!r} is not a number") \
+                        from None
+                if not math.isfinite(value):
+                    raise ValueError(f"{path}:{line}: {col} is {value}")
+                row[col] = value
+            if abs(row["r_over_D"]) > 0.5:
+                raise ValueError(f"{path}:{line}: r_over_D = {row['r_over_D']} is outside "
+                                 "the pipe (-0.5 .. 0.5)")
+            rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: no data rows")
+    return rows
+
+
+def rmse(stats: diagnostics.Statistics, data: list[dict]) -> dict:
+    """RMSE of v/v_B (model interpolated linearly to the data r/D) per (station,
+    direction) present in the data, in units of v_B."""
+    out = {}
+    keys = sorted({(r["station"], r["direction"]) for r in data})
+    for station, direction in keys:
+        if station not in stats.names:
+            continue
+        x, v, _ = stats.profile(station, direction)
+        ok = np.isfinite(v)
+        pts = [r for r in data if (r["station"], r["direction"]) == (station, direction)]
+        xd = np.array([r["r_over_D"] for r in pts])
+        vd = np.array([r["v_over_vB"] for r in pts])
+        vm = np.interp(xd, x[ok], v[ok])
+        out[(station, direction)] = float(np.sqrt(np.mean((vm - vd) ** 2)))
+    return out
+
+
+def boundary_layer_thickness(r: np.ndarray, v: np.ndarray, fraction: float = 0.99):
+    """delta / D on each side of a diameter profile: the wall distance at which v first
+    reaches ``fraction`` of the core (maximum) velocity, linear between nodes. The wall
+    is at r/D = -0.5 and +0.5."""
+    ok = np.isfinite(v)
+    r, v = r[ok], v[ok]
+    target = fraction * v.max()
+    result = []
+    for rr, vv in ((r, v), (-r[::-1], v[::-1])):  # from the -0.5 wall, then the +0.5 wall
+        i = int(np.argmax(vv >= target))
+        if i == 0:
+            result.append(float(rr[0] + 0.5))
+            continue
+        x = np.interp(target, [vv[i - 1], vv[i]], [rr[i - 1], rr[i]])
+        result.append(float(x + 0.5))
+    return tuple(result)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_profiles(stats, names, path, data=None, rms=False, title=""):
+    plt = _plt()
+    fig, axes = plt.subplots(len(names), 2, figsize=(8, 2.6 * len(names)), squeeze=False,
+                             sharex=True)
+    for i, name in enumerate(names):
+        for j, direction in enumerate(DIRECTIONS):
+            ax = axes[i, j]
+            x, v, vr = stats.profile(name, direction)
+            ax.plot(x, vr if rms else v, "o-", ms=3, label="sphjax")
+            if data:
+                pts = [r for r in data if (r["station"], r["direction"]) == (name, direction)]
+                key = "vrms_over_vB" if rms else "v_over_vB"
+                pts = [r for r in pts if key in r]
+                if pts:
+                    ax.plot([r["r_over_D"] for r in pts], [r[key] for r in pts], "ks",
+                            mfc="none", ms=4, label="data")
+            ax.set_title(f"{name}, {direction}", fontsize=9)
+            ax.set_ylabel("v'_rms / v_B" if rms else "v / v_B")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("r / D  (inner -> outer, bottom -> top)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_cp(stats, stations, path, title=""):
+    plt = _plt()
+    s = (np.asarray(stations.arc) / stations.diameter if stations.arc
+         else np.arange(len(stats.names), dtype=float))  # files written before 'arc'
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for a, label in ((0, "inner arc (0 deg)"), (4, "outer arc (180 deg)"), (2, "top (90 deg)")):
+        ax.plot(s, stats.cp[:, a], "o-", label=label)
+    for n, x in zip(stats.names, s, strict=True):
+        ax.annotate(n, (x, ax.get_ylim()[0]), fontsize=6, rotation=90, va="bottom")
+    ax.set_xlabel("centreline distance from the bend inlet / D")
+    ax.set_ylabel("Cp (p_ref at S1)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_maps(stats, path, title=""):
+    plt = _plt()
+    names = [n for n in bend_mod.MAP_STATIONS if n in stats.names]
+    fig, axes = plt.subplots(1, len(names), figsize=(2.6 * len(names), 2.9), squeeze=False)
+    lim = np.nanmax([np.nanmax(stats.mean[stats.names.index(n), 0]) for n in names])
+    for ax, name in zip(axes[0], names, strict=True):
+        m = stats.mean[stats.names.index(name), 0]
+        im = ax.imshow(m.T, origin="lower", extent=(-0.5, 0.5, -0.5, 0.5), vmin=0, vmax=lim,
+                       cmap="viridis")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("inner  <- r/D ->  outer", fontsize=7)
+        ax.set_xticks([-0.5, 0, 0.5])
+        ax.set_yticks([-0.5, 0, 0.5])
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="v / v_B")
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(run_dir: str | Path, data_path: str | Path | None = None,
+                 out: str | Path | None = None) -> Path:
+    """Write profiles.csv, the figures and summary.md; returns the report directory."""
+    stats, stations, info = load(run_dir)
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else (run_dir if run_dir.is_dir() else
+                                            run_dir.parent) / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    data = read_profiles(data_path) if data_path else None
+    write_profiles(stats, out / "profiles.csv")
+    re = info["v_bulk"] * stations.diameter / info["nu"]
+    title = (f"Re = {re:.0f}, {info['particles']:,} particles (res {info['resolution']}), "
+             f"{stats.samples} samples, t = {info['time']:.3g} s")
+    plot_profiles(stats, ["S2"], out / "profiles_S2.png", data, title=title)
+    plot_profiles(stats, ["S2"], out / "rms_S2.png", data, rms=True, title=title)
+    plot_profiles(stats, list(stats.names), out / "profiles_all.png", data, title=title)
+    plot_cp(stats, stations, out / "cp.png", title=title)
+    plot_maps(stats, out / "maps.png", title=title)
+    lines = [f"# Bend run report: {run_dir}", "", title, "",
+             f"- fluid particles {info['fluid']:,}; steps {info['steps']:,}; wall time "
+             f"{info['wall_s']:.0f} s", ""]
+    if "S2" in stats.names:
+        for direction in DIRECTIONS:
+            r, v, _ = stats.profile("S2", direction)
+            d_lo, d_hi = boundary_layer_thickness(r, v)
+            lines.append(f"- boundary-layer thickness at S2 ({direction}, 99 % of the core "
+                         f"velocity): {d_lo:.3f} D and {d_hi:.3f} D (grid node spacing "
+                         f"{1 / stations.grid:.3f} D)")
+    lines += ["", "| station | " + " | ".join(f"Cp {a:g} deg" for a in bend_mod.CP_AZIMUTHS)
+              + " |", "|---" * (1 + len(bend_mod.CP_AZIMUTHS)) + "|"]
+    for k, name in enumerate(stats.names):
+        lines.append(f"| {name} | " + " | ".join(f"{c:.3f}" for c in stats.cp[k]) + " |")
+    if data:
+        lines += ["", "| station | direction | RMSE (v/v_B) |", "|---|---|---|"]
+        for (name, direction), e in rmse(stats, data).items():
+            lines.append(f"| {name} | {direction} | {e:.4f} |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    return out
