@@ -109,8 +109,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        choices=("convective", "characteristic")),
     },
     "initial": {
-        "velocity": Key(str, "rest", "initial velocity field",
-                        choices=("rest", "taylor_green", "uniform")),
+        "velocity": Key(str, "rest", "initial velocity field (shear_wave: u_x = U sin(2 pi y "
+                        "/ L_y), periodic_box)",
+                        choices=("rest", "taylor_green", "uniform", "shear_wave")),
         "amplitude": Key(float, 0.0, "velocity amplitude U (m/s)"),
         "jitter": Key(float, 0.0, "random position noise, fraction of dx", lo=0, hi=0.45),
         "hydrostatic": Key(bool, False, "Tait-consistent hydrostatic density (tank)"),

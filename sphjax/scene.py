@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax import config as config_mod
 from sphjax import bend, diagnostics, eos, geometry, open_boundary
+from sphjax import config as config_mod
 from sphjax.neighbors import NeighborSpec
 from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
 from sphjax.state import Kind, Params, Particles, SimState
@@ -213,6 +213,11 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         kx, ky = 2 * np.pi * pos[:, 0] / L, 2 * np.pi * pos[:, 1] / L
         vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
         vel[:, 1] = U * np.sin(kx) * np.cos(ky)
+    elif init["velocity"] == "shear_wave":
+        if cfg["scene"]["geometry"] != "periodic_box":
+            raise config_mod.ConfigError("initial.velocity: shear_wave needs geometry "
+                                         "'periodic_box'")
+        vel[:, 0] = U * np.sin(2 * np.pi * pos[:, 1] / layout.domain.box[1])
     elif init["velocity"] == "uniform":
         moving = fluid | (layout.kind == Kind.OUTFLOW)
         if layout.flow_direction is None:

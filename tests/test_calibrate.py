@@ -1,0 +1,168 @@
+"""Calibration of the LES constants: profile files, gradients, twin experiment, resume.
+
+Scene of the differentiated tests: ``configs/shear_les.toml`` (decaying periodic shear
+wave with LES, 512 particles, float64), horizon N_STEPS steps, station "mid". The bend
+(``configs/pipe_bend_coarse.toml``) is too slow for the default suite on 2 CPU cores;
+``experiments/twin.py`` and ``experiments/gradient_horizon.py`` run it. One compiled
+value-and-grad is shared by every test here (``Problem.value_and_grad`` caches it).
+"""
+
+import numpy as np
+import pytest
+from helpers import CONFIGS
+
+import sphjax
+from sphjax import calibrate as cal
+from sphjax.diagnostics import Statistics
+
+N_STEPS = 6
+NAMES = ("les_cs", "les_ci")
+TRUTH = dict(les_cs=0.12, les_ci=0.00066)
+START = dict(les_cs=0.20, les_ci=0.002)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    scene = sphjax.load(CONFIGS / "shear_les.toml", ['run.dtype="float64"'])
+    prob = cal.Problem(scene, cal.scene_stations(scene), None, N_STEPS)
+    cal.synthetic_data(prob, scene.params._replace(**{k: np.float64(v)
+                                                      for k, v in TRUTH.items()}))
+    return prob
+
+
+@pytest.fixture(scope="module")
+def twin(problem, tmp_path_factory):
+    out = tmp_path_factory.mktemp("twin")
+    return out, cal.calibrate(problem, NAMES, start=START, iterations=8, out=out,
+                              progress=False)
+
+
+# ------------------------------------------------------------------------- data files
+
+def write(tmp_path, text, name="p.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_profile_file_round_trip(tmp_path):
+    nodes = np.linspace(-0.4, 0.4, 5)
+    mean = np.full((2, 3, 5, 5), np.nan)
+    rms = np.full((2, 5, 5), np.nan)
+    mean[:, 0] = np.arange(25.0).reshape(5, 5)
+    rms[:] = 0.1 * np.arange(25.0).reshape(5, 5)
+    mean[1, 0, 0, 2] = np.nan  # outside the fluid: left out
+    stats = Statistics(("S1", "S3"), nodes, mean, rms, np.zeros((2, 5)), 10)
+    path = cal.write_profiles(tmp_path / "p.csv", stats)
+    data = cal.read_profiles(path, ("S1", "S3"))
+    assert len(data) == 2 * 2 * 5 - 1
+    r, v, vr = stats.profile("S3", "vertical")
+    sel = (data.station == 1) & (data.direction == 1)
+    np.testing.assert_allclose(data.v[sel], v)
+    np.testing.assert_allclose(data.vrms[sel], vr)
+    np.testing.assert_allclose(data.r[sel], r, atol=1e-6)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("station,direction,r_over_D\nS1,horizontal,0.1\n", "line 1: missing column(s) v_over_vB"),
+    ("station,direction,r_over_D,v_over_vB\nS1,horizontal,0.1,1.0\nS9,vertical,0.0,1.0\n",
+     "line 3: unknown station 'S9'"),
+    ("station,direction,r_over_D,v_over_vB\nS1,diagonal,0.1,1.0\n",
+     "line 2: direction 'diagonal'"),
+    ("station,direction,r_over_D,v_over_vB\nS1,vertical,0.1,nan\n",
+     "line 2: column v_over_vB: 'nan' is not finite"),
+    ("station,direction,r_over_D,v_over_vB\nS1,vertical,0.7,1.0\n",
+     "line 2: r_over_D = 0.7 lies outside"),
+    ("station,direction,r_over_D,v_over_vB\nS1,vertical,abc,1.0\n",
+     "line 2: column r_over_D: 'abc' is not a number"),
+    ("station,direction,r_over_D,v_over_vB\n", "no data rows"),
+])
+def test_bad_profile_files_name_file_and_line(tmp_path, text, message):
+    path = write(tmp_path, text)
+    with pytest.raises(cal.DataError) as err:
+        cal.read_profiles(path, ("S1", "S2"))
+    assert str(path) in str(err.value) and message in str(err.value)
+
+
+def test_interpolation_to_data_points_is_linear():
+    import jax.numpy as jnp
+    st = sphjax.diagnostics.StationSpec(("a",), ((0, 0, 0),), ((1, 0, 0),), ((0, 1, 0),),
+                                         1.0, 5, 0.1, 0.45)
+    prof = jnp.asarray(np.stack([st.nodes * 2, st.nodes * 3])[None])  # (1, 2, 5)
+    data = cal.ProfileData(np.zeros(3, np.int32), np.array([0, 1, 1], np.int32),
+                           np.array([0.05, -0.15, 0.3]), np.zeros(3), None, ("a",))
+    np.testing.assert_allclose(cal.at_data(st, prof, data), [0.1, -0.45, 0.9])
+
+
+# ------------------------------------------------------------------ gradients (float64)
+
+@pytest.fixture(scope="module")
+def at_point(problem):
+    """(theta, loss, gradient) at C_s = 0.16, C_I = 0.001 (away from the data's)."""
+    import jax.numpy as jnp
+    theta = jnp.log(jnp.asarray([0.16, 0.001]))
+    (value, aux), grad = problem.value_and_grad(NAMES)(theta, problem.scene.params,
+                                                       jnp.asarray(problem.data.v))
+    assert not bool(aux["overflow"]) and float(value) > 0
+    return theta, value, grad
+
+
+@pytest.mark.parametrize("index", [0, 1], ids=NAMES)
+def test_gradient_matches_central_differences(problem, at_point, index):
+    """d loss / d log C_s and d loss / d log C_I (i.e. C dL/dC) through N_STEPS steps
+    against central differences, relative error <= 1e-3 (measured: see
+    experiments/results/gradient_horizon.md)."""
+    import jax.numpy as jnp
+    base = problem.scene.params
+    theta, _, grad = at_point
+    vg = problem.value_and_grad(NAMES)
+    target = jnp.asarray(problem.data.v)
+    eps = 1e-4
+    step = jnp.zeros(2).at[index].set(eps)
+    up = vg(theta + step, base, target)[0][0]
+    down = vg(theta - step, base, target)[0][0]
+    fd = (float(up) - float(down)) / (2 * eps)
+    print(f"{NAMES[index]}: grad {float(grad[index]):.10g}, fd {fd:.10g}, rel "
+          f"{abs(float(grad[index]) / fd - 1):.2g}")
+    assert abs(float(grad[index]) / fd - 1) <= 1e-3
+
+
+# ---------------------------------------------------------------- twin experiment, resume
+
+def test_twin_experiment_recovers_cs_within_5_percent(twin):
+    out, res = twin
+    cs = float(res.params.les_cs)
+    first, last = res.history[0]["loss"], res.history[-1]["loss"]
+    print(f"twin (smoke): C_s {cs:.5f}, C_I {float(res.params.les_ci):.3g}, loss "
+          f"{first:.3g} -> {last:.3g}")
+    assert abs(cs / TRUTH["les_cs"] - 1) < 0.05
+    assert last < first
+    assert (out / cal.HISTORY).exists() and (out / cal.PLOT).stat().st_size > 1000
+
+
+def test_resumed_calibration_matches_uninterrupted(problem, twin, tmp_path):
+    _, full = twin
+    k, total = 2, 3
+    cal.calibrate(problem, NAMES, start=START, iterations=total, out=tmp_path,
+                  progress=False, stop_after=k)
+    assert len(cal.load_state(tmp_path / cal.CHECKPOINT, NAMES, _like())[2]) == k
+    res = cal.calibrate(problem, NAMES, start=START, iterations=total, out=tmp_path,
+                        progress=False)
+    assert [r["iteration"] for r in res.history] == list(range(total))
+    expected = [full.history[total][n] for n in NAMES]
+    np.testing.assert_allclose(res.theta, expected, rtol=1e-12)
+
+
+def _like():
+    import jax.numpy as jnp
+    return cal.default_optimizer().init(jnp.zeros(2))
+
+
+def test_log_space_bounds_clip():
+    import jax.numpy as jnp
+    lo, hi = cal.log_bounds(NAMES, {"les_cs": (0.05, 0.3)})
+    np.testing.assert_allclose(np.exp([lo[0], hi[0]]), [0.05, 0.3])
+    p = sphjax.Params.create(dim=3, rho0=1.0, c0=1.0)
+    theta = jnp.asarray([0.5, -2.0])
+    back = cal.from_theta(theta, p, NAMES)
+    np.testing.assert_allclose(cal.to_theta(back, NAMES), theta, rtol=1e-6)
