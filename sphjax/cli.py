@@ -1,5 +1,6 @@
 """Command line: ``sphjax run CONFIG.toml --out DIR [--set key=value ...]``,
-``sphjax run --resume DIR [--set time.end_time=...]`` and ``sphjax keys``."""
+``sphjax run --resume DIR [--set time.end_time=...]``,
+``sphjax calibrate CONFIG.toml --data PROFILES.csv --out DIR`` and ``sphjax keys``."""
 
 from __future__ import annotations
 
@@ -155,12 +156,43 @@ def main(argv=None) -> int:
                      help="override a config key, e.g. --set time.end_time=0.1")
     run.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    cal = sub.add_parser("calibrate", help="fit LES constants (or other Params) to "
+                         "measured station profiles by gradient descent")
+    cal.add_argument("config", help="scene TOML file (pipe_bend or 3D periodic_box)")
+    cal.add_argument("--data", required=True, help="profile CSV: station,direction,"
+                     "r_over_D,v_over_vB[,vrms_over_vB]")
+    cal.add_argument("--out", required=True, help="output directory (calibration.npz, "
+                     "history.csv, history.png); an existing checkpoint there is resumed")
+    cal.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config key")
+    cal.add_argument("--params", default="les_cs,les_ci", help="Params fields to fit")
+    cal.add_argument("--start", default=None, metavar="FIELD=VALUE,...",
+                     help="initial values, e.g. les_cs=0.2,les_ci=0.002")
+    cal.add_argument("--steps", type=int, default=20, help="differentiated horizon (steps)")
+    cal.add_argument("--spinup-steps", type=int, default=0,
+                     help="undifferentiated steps before the horizon")
+    cal.add_argument("--checkpoint-every", type=int, default=None,
+                     help="steps per checkpointed chunk (memory ~ sqrt of the horizon)")
+    cal.add_argument("--iterations", type=int, default=30, help="optimiser iterations")
+    cal.add_argument("--lr", type=float, default=0.15, help="initial Adam rate (log space)")
+    cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     keys = sub.add_parser("keys", help="print the documented config keys (markdown)")
     del keys
     args = parser.parse_args(argv)
     if args.command == "keys":
         print(config_mod.schema_markdown())
         return 0
+    if args.command == "calibrate":
+        from sphjax import calibrate
+        try:
+            return calibrate.main(args)
+        except config_mod.ConfigError as err:
+            print(f"sphjax: invalid scene: {err}", file=sys.stderr)
+        except calibrate.DataError as err:
+            print(f"sphjax: bad profile data: {err}", file=sys.stderr)
+        except (ValueError, RuntimeError) as err:
+            print(f"sphjax: calibrate: {err}", file=sys.stderr)
+        return 1
     if args.config is None and args.resume is None:
         parser.error("run: give a scene file, --resume DIR, or both")
     if args.out is None and args.resume is None:

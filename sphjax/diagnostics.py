@@ -132,7 +132,8 @@ def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
     """Shepard-interpolated pressure (A,) at the wall taps of one station."""
     ez = jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
     az = np.radians(np.asarray(bend_mod.CP_AZIMUTHS))
-    dirs = (-np.cos(az)[:, None] * outer[None, :] + np.sin(az)[:, None] * ez[None, :])
+    cos_az, sin_az = (jnp.asarray(f(az), pos.dtype) for f in (np.cos, np.sin))
+    dirs = -cos_az[:, None] * outer[None, :] + sin_az[:, None] * ez[None, :]  # pos.dtype
     taps = point + st.tap_radius * dirs  # (A, 3)
     r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
     weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(_safe_norm(r2), st.h, 3), 0.0)

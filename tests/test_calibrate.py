@@ -166,3 +166,31 @@ def test_log_space_bounds_clip():
     theta = jnp.asarray([0.5, -2.0])
     back = cal.from_theta(theta, p, NAMES)
     np.testing.assert_allclose(cal.to_theta(back, NAMES), theta, rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def test_cli_calibrate_reports_bad_data(tmp_path, capsys):
+    from sphjax import cli
+    data = write(tmp_path, "station,direction,r_over_D,v_over_vB\nS1,horizontal,0.1,1\n")
+    code = cli.main(["calibrate", str(CONFIGS / "shear_les.toml"), "--data", str(data),
+                     "--out", str(tmp_path / "cal"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 1 and "unknown station 'S1'" in err and "line 2" in err
+
+
+@pytest.mark.slow
+def test_cli_calibrate_runs_and_resumes(tmp_path):
+    """Full command on the shear scene (its own compilation: ~1 min here)."""
+    from sphjax import cli
+    data = write(tmp_path, "".join(
+        ["station,direction,r_over_D,v_over_vB\n"]
+        + [f"mid,horizontal,{x:.3f},{np.sin(2 * np.pi * (x + 0.5)):.4f}\n"
+           for x in np.linspace(-0.45, 0.45, 10)]))
+    args = ["calibrate", str(CONFIGS / "shear_les.toml"), "--data", str(data), "--out",
+            str(tmp_path / "cal"), "--steps", "4", "--no-progress", "--start", "les_cs=0.2"]
+    assert cli.main([*args, "--iterations", "1"]) == 0
+    assert cli.main([*args, "--iterations", "2"]) == 0
+    hist = (tmp_path / "cal" / cal.HISTORY).read_text().splitlines()
+    assert hist[0].startswith("iteration,loss,les_cs,les_ci") and len(hist) == 3
+    assert (tmp_path / "cal" / cal.PLOT).exists()
