@@ -303,12 +303,15 @@ def spin_up(scene, steps: int, state=None):
     return runner.run(scene.params, state, float("inf"), max_steps=int(steps))
 
 
-def run_statistics(problem: Problem, params: Params):
-    """(end state, end neighbour list, accumulators) of one horizon (differentiable)."""
+def run_statistics(problem: Problem, params: Params, state=None, nbrs=None):
+    """(end state, end neighbour list, accumulators) of one horizon (differentiable),
+    from ``state`` / ``nbrs`` (default: the problem's)."""
     st = problem.stations
-    acc0 = diagnostics.Accumulators.zeros(st, problem.state.particles.position.dtype)
-    return rollout.simulate(problem.scene.spec, problem.neighbor_fn, params, problem.state,
-                            problem.neighbors, problem.n_steps,
+    state = problem.state if state is None else state
+    nbrs = problem.neighbors if nbrs is None else nbrs
+    acc0 = diagnostics.Accumulators.zeros(st, state.particles.position.dtype)
+    return rollout.simulate(problem.scene.spec, problem.neighbor_fn, params, state,
+                            nbrs, problem.n_steps,
                             checkpoint_every=problem.checkpoint_every,
                             observe=diagnostics.make_observer(st), acc=acc0,
                             sample_every=st.sample_every)
@@ -318,8 +321,8 @@ def make_loss(problem: Problem) -> Callable:
     """``loss(params, target=None) -> (rmse, aux)``; aux = dict(overflow, samples, status,
     profiles (S, 2, M) of v/v_B). ``target`` (K,) overrides ``problem.data.v``."""
 
-    def loss(params: Params, target=None):
-        end, nbrs, acc = run_statistics(problem, params)
+    def loss(params: Params, target=None, state=None, nbrs=None):
+        end, nbrs, acc = run_statistics(problem, params, state, nbrs)
         v_b = params.inlet_velocity if problem.open else problem.v_ref
         value = profile_rmse(problem.stations, acc, v_b, problem.data, problem.rms_weight,
                              target)
@@ -328,6 +331,18 @@ def make_loss(problem: Problem) -> Callable:
                            profiles=mean_profiles(problem.stations, acc, v_b))
 
     return loss
+
+
+def window_value_and_grad(problem: Problem, names: Sequence[str]):
+    """Jitted ``(theta, base, target, state, nbrs) -> ((loss, aux), grad)``: the horizon
+    starts from a traced ``state`` (e.g. a spin-up snapshot), so one compilation serves
+    every window. ``nbrs`` must have the problem's capacity (``problem.neighbors.update``).
+    """
+    loss = make_loss(problem)
+    names = tuple(names)
+    return jax.jit(jax.value_and_grad(
+        lambda th, base, target, state, nbrs: loss(from_theta(th, base, names), target,
+                                                    state, nbrs), has_aux=True))
 
 
 def synthetic_data(problem: Problem, params: Params, names=("les_cs", "les_ci")):
@@ -592,3 +607,21 @@ def _check_aux(aux, iteration: int):
     if float(aux["samples"]) == 0:
         raise RuntimeError("no station samples in the horizon: n_steps is shorter than "
                            "diagnostics.sample_every or spinup")
+
+
+def compiled_memory(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
+                    grad: bool = True) -> dict:
+    """XLA's memory accounting (bytes) of the compiled loss (``grad=False``) or its
+    value-and-grad: temp (scratch: the reverse pass's residuals), args, out, peak = sum.
+    Compiles, does not run."""
+    loss = make_loss(problem)
+    base = problem.scene.params
+
+    def f(th, tg):
+        return loss(from_theta(th, base, names), tg)[0]
+
+    fn = jax.jit(jax.value_and_grad(f) if grad else f)
+    m = fn.lower(to_theta(base, names), jnp.asarray(problem.data.v)).compile() \
+        .memory_analysis()
+    t, a, o = m.temp_size_in_bytes, m.argument_size_in_bytes, m.output_size_in_bytes
+    return dict(temp=t, args=a, out=o, peak=t + a + o)

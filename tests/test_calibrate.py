@@ -194,3 +194,32 @@ def test_cli_calibrate_runs_and_resumes(tmp_path):
     hist = (tmp_path / "cal" / cal.HISTORY).read_text().splitlines()
     assert hist[0].startswith("iteration,loss,les_cs,les_ci") and len(hist) == 3
     assert (tmp_path / "cal" / cal.PLOT).exists()
+
+
+@pytest.mark.slow
+def test_value_and_grad_memory_grows_about_as_sqrt_of_the_horizon():
+    """16 and 64 steps with checkpointed chunks of 4 and 8 steps (~sqrt T): the longer
+    horizon's peak (XLA memory_analysis of the compiled value-and-grad) stays below 2.5x
+    the shorter's. Measured numbers: experiments/results/memory.md."""
+    scene = sphjax.load(CONFIGS / "shear_les.toml")
+    st = cal.scene_stations(scene)
+    data = cal.data_from_profiles(st, np.zeros((1, 2, st.grid)))
+    peak = {n: cal.compiled_memory(cal.Problem(scene, st, data, n, k))["peak"]
+            for n, k in ((16, 4), (64, 8))}
+    print(f"peak value-and-grad: {peak[16] / 2**20:.1f} MiB (16 steps), "
+          f"{peak[64] / 2**20:.1f} MiB (64 steps), ratio {peak[64] / peak[16]:.2f}")
+    assert peak[64] < 2.5 * peak[16]
+
+
+@pytest.mark.slow
+def test_notebook_executes():
+    """notebooks/calibration.ipynb end to end with nbclient (own compilation, ~1 min)."""
+    import nbclient
+    import nbformat
+    path = CONFIGS.parent / "notebooks" / "calibration.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    nbclient.NotebookClient(nb, timeout=300, resources={"metadata": {"path": str(
+        path.parent)}}).execute()
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.get("outputs", []))
+    assert "final C_s" in text
