@@ -4,8 +4,9 @@ Reads ``DIR/run.h5`` (its ``/diagnostics`` group, see ``sphjax.io``) and writes 
 ``DIR/report/``:
 
 * ``profiles.csv``: station, direction, r_over_D, v_over_vB, vrms_over_vB (one row per
-  grid node on each diameter inside the pipe). The same columns are the input format of
-  measured data (``--data``), vrms_over_vB optional there;
+  grid node on each diameter inside the pipe; ``calibrate.write_profiles``). The same
+  columns are the input format of measured data (``--data``, ``calibrate.read_profiles``),
+  vrms_over_vB optional there;
 * ``profiles_S2.png`` (streamwise velocity at S2, horizontal and vertical, data overlaid),
   ``rms_S2.png``, ``profiles_all.png`` (every station), ``cp.png`` (wall Cp along the
   inner and outer arcs), ``maps.png`` (v/v_B over the cross-sections of
@@ -16,17 +17,13 @@ Reads ``DIR/run.h5`` (its ``/diagnostics`` group, see ``sphjax.io``) and writes 
 
 from __future__ import annotations
 
-import csv
-import math
 from pathlib import Path
 
 import numpy as np
 
 from sphjax import bend as bend_mod
-from sphjax import diagnostics, io
-
-COLUMNS = ("station", "direction", "r_over_D", "v_over_vB", "vrms_over_vB")
-DIRECTIONS = ("horizontal", "vertical")
+from sphjax import calibrate, diagnostics, io
+from sphjax.calibrate import DIRECTIONS
 
 
 def load(run_dir: str | Path):
@@ -40,88 +37,31 @@ def load(run_dir: str | Path):
     return stats, d["stations"], info
 
 
-def profile_rows(stats: diagnostics.Statistics) -> list[dict]:
-    """Rows of ``profiles.csv`` (nodes outside the pipe left out)."""
-    rows = []
-    for name in stats.names:
-        for direction in DIRECTIONS:
-            r, v, vr = stats.profile(name, direction)
-            for ri, vi, vri in zip(r, v, vr, strict=True):
-                if np.isfinite(vi):
-                    rows.append(dict(station=name, direction=direction, r_over_D=float(ri),
-                                     v_over_vB=float(vi), vrms_over_vB=float(vri)))
-    return rows
-
-
-def write_profiles(stats: diagnostics.Statistics, path: str | Path) -> Path:
-    path = Path(path)
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
-        w.writeheader()
-        for row in profile_rows(stats):
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-    return path
-
-
-def read_profiles(path: str | Path) -> list[dict]:
-    """Read a profile CSV (measured data or ``profiles.csv``); clear errors on bad rows."""
-    path = Path(path)
-    try:
-        f = open(path, newline="")
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
-    with f:
-        reader = csv.DictReader(f)
-        missing = [c for c in COLUMNS[:4] if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: missing column(s) {missing}; expected "
-                             f"{list(COLUMNS[:4])} and optionally vrms_over_vB")
-        rows = []
-        for line, raw in enumerate(reader, start=2):
-            if raw["station"] not in bend_mod.STATIONS:
-                raise ValueError(f"{path}:{line}: unknown station {raw['station']!r}; "
-                                 f"known: {list(bend_mod.STATIONS)}")
-            if raw["direction"] not in DIRECTIONS:
-                raise ValueError(f"{path}:{line}: direction {raw['direction']!r} is not "
-                                 f"one of {list(DIRECTIONS)}")
-            row = dict(station=raw["station"], direction=raw["direction"])
-            for col in COLUMNS[2:]:
-                text = (raw.get(col) or "").strip()
-                if col == "vrms_over_vB" and not text:
-                    continue
-                try:
-                    value = float(text)
-                except ValueError:
-                    raise ValueError(f"{path}:{line}: {col} = {text!r} is not a number") \
-                        from None
-                if not math.isfinite(value):
-                    raise ValueError(f"{path}:{line}: {col} is {value}")
-                row[col] = value
-            if abs(row["r_over_D"]) > 0.5:
-                raise ValueError(f"{path}:{line}: r_over_D = {row['r_over_D']} is outside "
-                                 "the pipe (-0.5 .. 0.5)")
-            rows.append(row)
-    if not rows:
-        raise ValueError(f"{path}: no data rows")
-    return rows
-
-
-def rmse(stats: diagnostics.Statistics, data: list[dict]) -> dict:
+def rmse(stats: diagnostics.Statistics, data: calibrate.ProfileData) -> dict:
     """RMSE of v/v_B (model interpolated linearly to the data r/D) per (station,
-    direction) present in the data, in units of v_B."""
+    direction) present in the data, in units of v_B (host side; the differentiable loss
+    is ``calibrate.loss``)."""
     out = {}
-    keys = sorted({(r["station"], r["direction"]) for r in data})
-    for station, direction in keys:
-        if station not in stats.names:
-            continue
+    for k, d in sorted({(int(k), int(d)) for k, d in zip(data.station, data.direction,
+                                                          strict=True)}):
+        station, direction = data.names[k], DIRECTIONS[d]
         x, v, _ = stats.profile(station, direction)
         ok = np.isfinite(v)
-        pts = [r for r in data if (r["station"], r["direction"]) == (station, direction)]
-        xd = np.array([r["r_over_D"] for r in pts])
-        vd = np.array([r["v_over_vB"] for r in pts])
-        vm = np.interp(xd, x[ok], v[ok])
-        out[(station, direction)] = float(np.sqrt(np.mean((vm - vd) ** 2)))
+        sel = (data.station == k) & (data.direction == d)
+        vm = np.interp(data.r[sel], x[ok], v[ok])
+        out[(station, direction)] = float(np.sqrt(np.mean((vm - data.v[sel]) ** 2)))
     return out
+
+
+def _data_points(data, name, direction, rms):
+    """(r/D, value) of the data at one station and diameter, or None."""
+    if data is None or name not in data.names or (rms and data.vrms is None):
+        return None
+    sel = (data.station == data.names.index(name)) & (
+        data.direction == DIRECTIONS.index(direction))
+    if not sel.any():
+        return None
+    return data.r[sel], (data.vrms if rms else data.v)[sel]
 
 
 def boundary_layer_thickness(r: np.ndarray, v: np.ndarray, fraction: float = 0.99):
@@ -160,13 +100,9 @@ def plot_profiles(stats, names, path, data=None, rms=False, title=""):
             ax = axes[i, j]
             x, v, vr = stats.profile(name, direction)
             ax.plot(x, vr if rms else v, "o-", ms=3, label="sphjax")
-            if data:
-                pts = [r for r in data if (r["station"], r["direction"]) == (name, direction)]
-                key = "vrms_over_vB" if rms else "v_over_vB"
-                pts = [r for r in pts if key in r]
-                if pts:
-                    ax.plot([r["r_over_D"] for r in pts], [r[key] for r in pts], "ks",
-                            mfc="none", ms=4, label="data")
+            pts = _data_points(data, name, direction, rms)
+            if pts is not None:
+                ax.plot(*pts, "ks", mfc="none", ms=4, label="data")
             ax.set_title(f"{name}, {direction}", fontsize=9)
             ax.set_ylabel("v'_rms / v_B" if rms else "v / v_B")
             ax.grid(alpha=0.3)
@@ -225,8 +161,8 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
     out = Path(out) if out is not None else (run_dir if run_dir.is_dir() else
                                             run_dir.parent) / "report"
     out.mkdir(parents=True, exist_ok=True)
-    data = read_profiles(data_path) if data_path else None
-    write_profiles(stats, out / "profiles.csv")
+    data = calibrate.read_profiles(data_path, stats.names) if data_path else None
+    calibrate.write_profiles(out / "profiles.csv", stats)
     re = info["v_bulk"] * stations.diameter / info["nu"]
     title = (f"Re = {re:.0f}, {info['particles']:,} particles (res {info['resolution']}), "
              f"{stats.samples} samples, t = {info['time']:.3g} s")

@@ -213,6 +213,11 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         kx, ky = 2 * np.pi * pos[:, 0] / L, 2 * np.pi * pos[:, 1] / L
         vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
         vel[:, 1] = U * np.sin(kx) * np.cos(ky)
+    elif init["velocity"] == "shear_wave":
+        if cfg["scene"]["geometry"] != "periodic_box":
+            raise config_mod.ConfigError("initial.velocity: shear_wave needs geometry "
+                                         "'periodic_box'")
+        vel[:, 0] = U * np.sin(2 * np.pi * pos[:, 1] / layout.domain.box[1])
     elif init["velocity"] == "uniform":
         moving = fluid | (layout.kind == Kind.OUTFLOW)
         if layout.flow_direction is None:
