@@ -192,3 +192,35 @@ def test_bend_smoke_run_keeps_particles_and_samples():
     # 50 steps (about 0.9 s, 0.2 D of travel) after a uniform start: the core still
     # moves at about v_B
     assert np.nanmax(vm) == pytest.approx(1.0, abs=0.25)
+
+
+def test_plot_writes_figures_profiles_and_rmse(tmp_path):
+    """``sphjax plot`` on a run whose station sums hold the uniform initial field v = v_B
+    t: profiles.csv has v/v_B = 1, and the RMSE against a data point 1.1 is 0.1."""
+    from sphjax import calibrate, cli, io
+
+    sc = load("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
+              "geometry.downstream=0.288", "diagnostics.spinup=0.0")
+    st = sc.stations
+    acc = diagnostics.make_observer(st)(sc.params, sc.initial_state(),
+                                        diagnostics.Accumulators.zeros(st))
+    writer = io.RunWriter(tmp_path / "run", sc)
+    writer.write_diagnostics(st, acc, dict(v_bulk=float(sc.params.inlet_velocity),
+                                           rho0=float(sc.params.rho0), nu=1.005e-6,
+                                           particles=sc.particles.n, fluid=1, steps=0,
+                                           time=0.0, wall_s=0.0, resolution=6))
+    data = tmp_path / "data.csv"
+    data.write_text("station,direction,r_over_D,v_over_vB\nS2,horizontal,0.0,1.1\n")
+    assert cli.main(["plot", str(tmp_path / "run"), "--data", str(data)]) == 0
+    out = tmp_path / "run" / "report"
+    for name in ("profiles_S2.png", "rms_S2.png", "profiles_all.png", "cp.png", "maps.png"):
+        assert (out / name).stat().st_size > 1000
+    prof = calibrate.read_profiles(out / "profiles.csv", st.names)
+    straight = np.isin(prof.station, [st.index("S1"), st.index("S2")])
+    np.testing.assert_allclose(prof.v[straight], 1.0, rtol=1e-4)
+    # in and after the bend the particles' tangents turn by up to h / Rc within the
+    # sampling support, so the streamwise component there is cos(angle) <= 1
+    np.testing.assert_allclose(prof.v, 1.0, rtol=2e-2)
+    assert "| S2 | horizontal | 0.1000 |" in (out / "summary.md").read_text()
+    data.write_text("station,direction,r_over_D\nS2,horizontal,0.0\n")
+    assert cli.main(["plot", str(tmp_path / "run"), "--data", str(data)]) == 1
