@@ -82,6 +82,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                           "depth or pipe diameter (pipe: even)", lo=4, hi=100000),
         "wall_layers": Key(int, 3, "wall layer + outer layers (dynamic boundary)", lo=1, hi=8),
         "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
+        "column_width": Key(float, None, "tank: width of a fluid column against the left "
+                            "wall (dam break, m); default the whole tank", gt=0),
+        "lid": Key(bool, False, "tank: close the top with wall layers just above the fluid "
+                   "(a closed box; geometry.height must equal geometry.depth)"),
     },
     "les": {
         "model": Key(str, "paper", "eq. 7 as printed (C_I 0.00066, Delta = h, 2 nu_t S) or "
@@ -92,6 +96,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                   lo=0),
         "filter": Key(float, None, "filter width Delta / kernel support radius; default "
                       "from les.model (paper: 1)", gt=0),
+    },
+    "diffusion": {
+        "delta": Key(float, 0.1, "delta of the density_diffusion effect (Molteni & "
+                     "Colagrossi 2009; Params.diffusion_delta)", lo=0, hi=1),
     },
     "open": {
         "inlet_velocity": Key(float, 0.0, "bulk inflow speed v_B (m/s), a Params field",
@@ -162,12 +170,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
 GEOMETRY_KEYS = {
     "periodic_box": {"size", "resolution"},
     "channel": {"width", "length", "resolution", "wall_layers", "top_wall_velocity"},
-    "tank": {"width", "depth", "height", "resolution", "wall_layers"},
+    "tank": {"width", "depth", "height", "resolution", "wall_layers", "column_width", "lid"},
     "channel_open": {"width", "length", "resolution", "wall_layers"},
     "pipe": {"diameter", "length", "resolution", "wall_layers"},
     "pipe_bend": {"diameter", "bend_radius", "bend_angle", "upstream", "downstream",
                   "resolution", "wall_layers"},
 }
+#: geometry keys that may stay None (their default is documented in SCHEMA)
+OPTIONAL_GEOMETRY_KEYS = {"column_width"}
 #: pipe_bend defaults in units of D (the seed paper's geometry)
 BEND_DEFAULTS = {"bend_radius": 2.8, "upstream": 5.0, "downstream": 10.0}
 
@@ -193,6 +203,8 @@ def _check_range(name: str, value, key: Key):
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             if v != v:
                 raise ConfigError(f"{name}: NaN is not accepted")
+            if v in (float("inf"), float("-inf")):
+                raise ConfigError(f"{name}: must be finite, got {v!r}")
             if key.gt is not None and not v > key.gt:
                 raise ConfigError(f"{name}: must be > {key.gt}, got {v!r}")
             if key.lo is not None and v < key.lo:
@@ -272,7 +284,7 @@ def _check_consistency(cfg: dict, raw: dict):
         for name, factor in BEND_DEFAULTS.items():
             if g[name] is None:
                 g[name] = factor * g["diameter"]
-    for name in sorted(gkeys):
+    for name in sorted(gkeys - OPTIONAL_GEOMETRY_KEYS):
         if cfg["geometry"][name] is None:
             raise ConfigError(f"geometry.{name}: required for geometry '{geom}'")
     for section, name in (("fluid", "body_force"), ("geometry", "size")):
@@ -312,8 +324,8 @@ def _check_consistency(cfg: dict, raw: dict):
                 f"kernel.h_over_dx: {cfg['kernel']['h_over_dx']:g} exceeds geometry.wall_layers "
                 f"= {layers}; wall layers must cover the kernel support"
             )
-    if geom == "tank" and cfg["geometry"]["height"] < cfg["geometry"]["depth"]:
-        raise ConfigError("geometry.height: must be at least geometry.depth")
+    if geom == "tank":
+        _check_tank(cfg["geometry"])
     if cfg["output"]["every_steps"] % cfg["run"]["chunk_steps"]:
         raise ConfigError(
             f"output.every_steps: {cfg['output']['every_steps']} is not a multiple of "
@@ -325,6 +337,18 @@ def _check_consistency(cfg: dict, raw: dict):
             f"output.checkpoint_every_steps: {ck} is not a multiple of run.chunk_steps = "
             f"{cfg['run']['chunk_steps']}"
         )
+
+
+def _check_tank(g: dict):
+    if g["height"] < g["depth"]:
+        raise ConfigError("geometry.height: must be at least geometry.depth")
+    if g["lid"] and g["height"] != g["depth"]:
+        raise ConfigError(f"geometry.height: a tank with geometry.lid = true is closed at the "
+                          f"fluid depth; set it equal to geometry.depth = {g['depth']:g}, got "
+                          f"{g['height']:g}")
+    if g["column_width"] is not None and g["column_width"] > g["width"]:
+        raise ConfigError(f"geometry.column_width: {g['column_width']:g} m exceeds "
+                          f"geometry.width = {g['width']:g} m")
 
 
 def _check_open(cfg: dict, geom: str, effects: list):
@@ -413,6 +437,9 @@ def load(path: str | Path, overrides: list[str] = ()) -> tuple[dict, str]:
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read scene file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: cannot read scene file (not UTF-8 text: {exc.reason} "
+                          f"at byte {exc.start})") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

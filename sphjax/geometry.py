@@ -134,40 +134,55 @@ def channel(width, length, resolution: int, wall_layers: int, margin: float,
     return Layout(pos, kind, vel, domain, dx, {"bottom": offset, "top": offset + width})
 
 
-def tank(width, depth, height, resolution: int, wall_layers: int, margin: float) -> Layout:
-    """2D open-top tank with dx = depth/resolution. Wall layers sit on the walls (x = 0,
+def tank(width, depth, height, resolution: int, wall_layers: int, margin: float,
+         column_width: float | None = None, lid: bool = False) -> Layout:
+    """2D tank with dx = depth/resolution. Wall layers sit on the walls (x = 0,
     x = width, y = 0) and continue outwards; side walls reach ``height``. Fluid rows are
     at y = dx ... resolution dx and columns at x = dx ... width - dx, so the free surface
-    (half a spacing above the top row) is at y = (resolution + 1/2) dx."""
+    (half a spacing above the top row) is at y = (resolution + 1/2) dx.
+
+    column_width: fluid only in the columns x = dx ... column_width against the left wall
+      (a dam-break column); None fills the tank.
+    lid: close the top with wall layers at y = (resolution + 1) dx and up (a closed box;
+      the side walls then end at the fluid depth and ``height`` is not used).
+    """
     dx = depth / resolution
     nx = int(round(width / dx))
-    ny_wall = int(round(height / dx))
+    ny_wall = resolution if lid else int(round(height / dx))
     off = margin + (wall_layers - 1) * dx
-    xs_fluid = off + dx * np.arange(1, nx)
+    n_cols = nx - 1 if column_width is None else min(int(round(column_width / dx)), nx - 1)
+    xs_fluid = off + dx * np.arange(1, n_cols + 1)
     ys_fluid = off + dx * np.arange(1, resolution + 1)
-    fluid = np.stack([a.ravel() for a in np.meshgrid(xs_fluid, ys_fluid, indexing="ij")], 1)
+    fluid = _grid(xs_fluid, ys_fluid)
     xs_all = off + dx * np.arange(-(wall_layers - 1), nx + wall_layers)
-    ys_bottom = off - dx * np.arange(wall_layers)
-    bottom = np.stack([a.ravel() for a in np.meshgrid(xs_all, ys_bottom, indexing="ij")], 1)
+    bottom = _grid(xs_all, off - dx * np.arange(wall_layers))
     ys_side = off + dx * np.arange(1, ny_wall + 1)
-    xs_left = off - dx * np.arange(wall_layers)
-    xs_right = off + nx * dx + dx * np.arange(wall_layers)
-    left = np.stack([a.ravel() for a in np.meshgrid(xs_left, ys_side, indexing="ij")], 1)
-    right = np.stack([a.ravel() for a in np.meshgrid(xs_right, ys_side, indexing="ij")], 1)
-    walls = np.concatenate([bottom, left, right])
+    left = _grid(off - dx * np.arange(wall_layers), ys_side)
+    right = _grid(off + nx * dx + dx * np.arange(wall_layers), ys_side)
+    walls = [bottom, left, right]
+    if lid:
+        walls.append(_grid(xs_all, off + dx * (resolution + 1 + np.arange(wall_layers))))
+    walls = np.concatenate(walls)
     pos = np.concatenate([fluid, walls])
     kind = np.concatenate([np.full(len(fluid), Kind.FLUID), np.full(len(walls), Kind.WALL)])
     reach = (wall_layers - 0.5) * dx
-    box = (nx * dx + 2 * off, ny_wall * dx + 2 * off)
+    top = off + (resolution + 1) * dx + reach if lid else off + ny_wall * dx + 0.5 * margin
     domain = Domain(
-        box=box,
+        box=(nx * dx + 2 * off, ny_wall * dx + 2 * off + dx * lid),
         periodic=(False, False),
         lower=(off - reach, off - reach),
-        upper=(off + nx * dx + reach, off + ny_wall * dx + 0.5 * margin),
+        upper=(off + nx * dx + reach, top),
     )
-    return Layout(pos, kind.astype(np.int32), np.zeros_like(pos), domain, dx,
-                  {"bottom": off, "left": off, "right": off + nx * dx,
-                   "surface": off + (resolution + 0.5) * dx})
+    planes = {"bottom": off, "left": off, "right": off + nx * dx,
+              "surface": off + (resolution + 0.5) * dx}
+    if lid:
+        planes["top"] = off + (resolution + 1) * dx
+    return Layout(pos, kind.astype(np.int32), np.zeros_like(pos), domain, dx, planes)
+
+
+def _grid(xs, ys):
+    """All points (x, y) of the product xs x ys, as an (n, 2) array."""
+    return np.stack([a.ravel() for a in np.meshgrid(xs, ys, indexing="ij")], 1)
 
 
 def _open_duct(section_fluid, mass_fluid, section_wall, mass_wall, dx, length, zone_layers,

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax import config as config_mod
 from sphjax import bend, diagnostics, eos, geometry, open_boundary
+from sphjax import config as config_mod
 from sphjax.neighbors import NeighborSpec
 from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
 from sphjax.state import Kind, Params, Particles, SimState
@@ -82,7 +82,8 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
     if kind == "tank":
         dx = g["depth"] / g["resolution"]
         return geometry.tank(g["width"], g["depth"], g["height"], g["resolution"],
-                             g["wall_layers"], margin_over_dx * dx)
+                             g["wall_layers"], margin_over_dx * dx, g["column_width"],
+                             g["lid"])
     raise config_mod.ConfigError(f"scene.geometry: unknown '{kind}'")
 
 
@@ -144,6 +145,7 @@ def build(cfg: dict, source: str = "") -> Scene:
         shift_beta=cfg["shifting"]["beta"],
         body_force=fl["body_force"],
         inlet_velocity=cfg["open"]["inlet_velocity"],
+        diffusion_delta=cfg["diffusion"]["delta"],
         **les_params(cfg),
     )
     particles = _initial_particles(cfg, layout, dtype)

@@ -21,6 +21,8 @@ EFFECTS = {
     "open_boundaries": "inflow zone, non-reflecting outflow zone and particle reservoir",
     "summation_density": "fluid density from the kernel sum instead of eq. 9 (remedy)",
     "les": "sub-particle stresses: Smagorinsky + Yoshizawa (eqs. 7-8, eq. 10 third term)",
+    "density_diffusion": "delta-SPH density diffusion in eq. 9 (Molteni & Colagrossi 2009; "
+                         "remedy)",
 }
 
 

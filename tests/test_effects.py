@@ -41,3 +41,15 @@ def test_les_and_open_boundaries_are_traced_only_when_named():
     text_open, _ = lowered_text(load("channel_open", "geometry.length=1.0",
                                      "geometry.resolution=8"))
     assert "/open_boundaries/" in text_open and "/open_boundaries/" not in text_les
+
+
+def test_density_diffusion_is_traced_only_when_named():
+    with_it = load("taylor_green", 'scene.effects=["periodic", "viscosity", '
+                   '"density_diffusion"]', 'time.scheme="symplectic"')
+    without = load("taylor_green", 'scene.effects=["periodic", "viscosity"]',
+                   'time.scheme="symplectic"')
+    text_with, n_with = lowered_text(with_it)
+    text_without, n_without = lowered_text(without)
+    assert "/density_diffusion/" in text_with
+    assert "/density_diffusion/" not in text_without
+    assert n_without < n_with

@@ -14,7 +14,7 @@ import numpy as np
 
 from sphjax import eos, kernels
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum
-from sphjax.physics import continuity, les, outflow, pressure, shifting, viscosity, walls
+from sphjax.physics import continuity, diffusion, les, outflow, pressure, shifting, viscosity, walls
 from sphjax.physics.context import PairContext
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, Particles
@@ -108,6 +108,10 @@ def make_rates(spec: Spec):
             eps_factor=spec.eps_factor,
         )
         drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
+        if spec.has("density_diffusion"):
+            with jax.named_scope("density_diffusion"):
+                drho = drho + pair_sum(diffusion.density_rate(
+                    ctx, params, particles.kind[pairs.a], particles.kind[pairs.b]), pairs, n)
         if spec.has("summation_density"):
             drho = jnp.where(particles.kind == Kind.FLUID, 0.0, drho)
 
