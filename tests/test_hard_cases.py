@@ -1,0 +1,446 @@
+"""Hard cases stay numerically stable (issue 7): one scene per case in ``configs/``.
+
+Criteria, checked after every chunk of each run unless a test says otherwise: no NaN/inf;
+|rho - rho0| / rho0 < 1 % for at least 99.9 % of the fluid particles; zero particles
+through a wall; the particle count conserved; the run length in steps is asserted.
+The default suite runs small versions; ``-m slow`` runs the long ones. Measured numbers
+are in the README ("Hard cases") and in the comments next to each assertion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import load
+
+import sphjax
+from sphjax import open_boundary
+from sphjax.state import Kind, Status
+
+DENSITY_TOL = 0.01  # |rho - rho0| / rho0
+DENSITY_FRACTION = 0.999  # of the fluid particles
+
+
+@dataclasses.dataclass
+class Record:
+    """Per-chunk measurements of a run (one entry per chunk end, the start included)."""
+
+    step: list = dataclasses.field(default_factory=list)
+    time: list = dataclasses.field(default_factory=list)
+    finite: list = dataclasses.field(default_factory=list)
+    density_ok: list = dataclasses.field(default_factory=list)  # fraction within 1 %
+    density_dev: list = dataclasses.field(default_factory=list)  # max |rho/rho0 - 1|
+    kinetic: list = dataclasses.field(default_factory=list)  # fluid kinetic energy (J)
+    counts: list = dataclasses.field(default_factory=list)  # particles of each Kind
+    through_wall: list = dataclasses.field(default_factory=list)  # fluid beyond a wall
+    fluid_mass: list = dataclasses.field(default_factory=list)  # kg, FLUID kind only
+    booked: list = dataclasses.field(default_factory=list)  # M0 + mass_in - mass_out
+    extra: list = dataclasses.field(default_factory=list)  # the test's own probe
+
+    def arrays(self, name):
+        return np.asarray(getattr(self, name))
+
+
+def outside_walls(scene, state) -> int:
+    """Fluid particles beyond a wall plane: the tank's walls (left, right, bottom, lid) or
+    the region the open boundaries allow; 0 for periodic boxes, which have no walls."""
+    p = state.particles
+    kind = np.asarray(p.kind)
+    flowing = (kind == Kind.FLUID) | (kind == Kind.INFLOW) | (kind == Kind.OUTFLOW)
+    if scene.spec.open is not None:
+        inside = np.asarray(open_boundary.contained(scene.spec, p.position))
+        return int(np.sum(flowing & ~inside))
+    planes = scene.layout.wall_plane
+    x = np.asarray(p.position)
+    if "left" in planes:
+        beyond = (x[:, 0] <= planes["left"]) | (x[:, 0] >= planes["right"])
+        beyond |= x[:, 1] <= planes["bottom"]
+        if "top" in planes:
+            beyond |= x[:, 1] >= planes["top"]
+        return int(np.sum(flowing & beyond))
+    if "bottom" in planes:  # periodic channel
+        return int(np.sum(flowing & ((x[:, 1] <= planes["bottom"])
+                                     | (x[:, 1] >= planes["top"]))))
+    return 0
+
+
+def measure(scene, state, rec: Record, m0: float, probe=None):
+    """Append the criteria of ``state`` to ``rec``."""
+    p = state.particles
+    kind = np.asarray(p.kind)
+    fluid = kind == Kind.FLUID
+    rho0 = float(scene.params.rho0)
+    dev = np.abs(np.asarray(p.density)[fluid] / rho0 - 1.0)
+    v = np.asarray(p.velocity)[fluid]
+    m = np.asarray(p.mass)
+    rec.step.append(int(state.step))
+    rec.time.append(float(state.time))
+    rec.finite.append(all(bool(np.isfinite(np.asarray(a)).all()) for a in p))
+    rec.density_ok.append(float(np.mean(dev < DENSITY_TOL)))
+    rec.density_dev.append(float(dev.max()))
+    rec.kinetic.append(float(0.5 * np.sum(m[fluid] * np.sum(v**2, axis=-1))))
+    rec.counts.append(np.bincount(kind, minlength=len(Kind)))
+    rec.through_wall.append(outside_walls(scene, state))
+    rec.fluid_mass.append(float(np.sum(m[fluid])))
+    rec.booked.append(m0 + float(state.mass_in) - float(state.mass_out))
+    if probe is not None:
+        rec.extra.append(probe(scene, state))
+
+
+def run_case(scene, steps: int, chunk: int = 50, probe=None, phases=None):
+    """Run ``scene`` for ``steps`` steps (whole chunks) or to its ``time.end_time``,
+    whichever comes first, measuring after every chunk.
+
+    phases: [(steps, params), ...] to change ``Params`` during the run (one compiled
+    runner for all of them); default one phase of ``steps`` with the scene's params.
+    Returns (state, record, error): ``error`` is the ``SimulationError`` if a guard
+    stopped the run (its last good state is then measured too), else None."""
+    phases = [(steps, scene.params)] if phases is None else phases
+    state = scene.initial_state()
+    p0 = scene.particles
+    m0 = float(np.sum(np.asarray(p0.mass)[np.asarray(p0.kind) == Kind.FLUID]))
+    rec = Record()
+    measure(scene, state, rec, m0, probe)
+    runner = sphjax.Runner(scene.spec, chunk_steps=chunk)
+    for n, params in phases:
+        try:
+            state = runner.run(params, state, scene.end_time, max_steps=n,
+                               on_chunk=lambda s: measure(scene, s, rec, m0, probe))
+        except sphjax.SimulationError as err:
+            measure(scene, err.state, rec, m0, probe)
+            return err.state, rec, err
+    return state, rec, None
+
+
+def assert_stable(rec: Record, steps: int, closed: bool = True):
+    """No NaN/inf, nobody through a wall, particle count conserved, ``steps`` steps run.
+
+    closed: the number of FLUID particles itself is constant (no open boundaries);
+    otherwise every slot keeps a valid kind, walls and the inflow zone keep their counts
+    and the fluid mass equals the start plus the inlet minus the outlet bookings."""
+    assert all(rec.finite), "NaN/inf"
+    assert max(rec.through_wall) == 0, f"through a wall: {max(rec.through_wall)}"
+    counts = rec.arrays("counts")
+    assert np.all(counts.sum(axis=1) == counts[0].sum())
+    if closed:
+        assert np.all(counts[:, Kind.FLUID] == counts[0, Kind.FLUID])
+    else:
+        for k in (Kind.WALL, Kind.INFLOW):
+            assert np.all(counts[:, k] == counts[0, k]), Kind(k).name
+        moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
+        assert np.all(moving == moving[0])
+        np.testing.assert_allclose(rec.fluid_mass, rec.booked, rtol=1e-5)
+    assert rec.step[-1] >= steps, f"ran {rec.step[-1]} of {steps} steps"
+
+
+def density_summary(rec: Record) -> str:
+    i = int(np.argmin(rec.density_ok))
+    return (f"worst fraction within 1 %: {rec.density_ok[i]:.4f} at step {rec.step[i]}; "
+            f"max |rho/rho0 - 1| {max(rec.density_dev):.4f}")
+
+
+def assert_density(rec: Record):
+    assert min(rec.density_ok) >= DENSITY_FRACTION, density_summary(rec)
+
+
+# --- 1. impulsive start ------------------------------------------------------------------
+
+IMPULSIVE = ("impulsive_start", "geometry.resolution=8")
+IMPULSIVE_STEPS = 300  # t = 0.58 s: the start-up wave has crossed the channel ~6 times
+
+
+@pytest.fixture(scope="module")
+def impulsive():
+    scene = load(*IMPULSIVE)
+    return scene, *run_case(scene, IMPULSIVE_STEPS)
+
+
+def test_impulsive_start_is_stable(impulsive):
+    """Plug inflow at full speed into fluid at rest: finite, contained, counts kept."""
+    _, _, rec, err = impulsive
+    assert err is None, err.report
+    assert_stable(rec, IMPULSIVE_STEPS, closed=False)
+
+
+@pytest.mark.xfail(strict=True, reason="weak compressibility: the piston-like start sends a "
+                   "compression wave of ~U/c0 = 3.3 % (measured at d/8: 0 % of the fluid "
+                   "within 1 % at step 100, max |rho/rho0 - 1| 9.3 %; 100 % within only "
+                   "after ~800 steps, t = 1.6 s)")
+def test_impulsive_start_density_within_one_percent(impulsive):
+    _, _, rec, _ = impulsive
+    assert_density(rec)
+
+
+@pytest.mark.slow
+def test_impulsive_start_long():
+    """The shipped scene (d/16) to t = 6 s, about 5,000 steps."""
+    scene = load("impulsive_start")
+    state, rec, err = run_case(scene, 100000, chunk=100)
+    assert err is None, err.report
+    assert_stable(rec, 5000, closed=False)
+    late = rec.arrays("time") >= 3.0  # the start-up wave has long left
+    assert min(np.asarray(rec.density_ok)[late]) >= DENSITY_FRACTION, density_summary(rec)
+
+
+# --- 2. dam break ------------------------------------------------------------------------
+
+DAM = ("dam_break", "geometry.resolution=8", "time.end_time=0.4")
+
+
+def surge_front(scene, state) -> float:
+    """Leading edge of the surge (m from the left wall): the largest x of the fluid in
+    the lower half of the initial depth H. (Not "on the floor": dynamic boundary
+    particles hold the moving fluid about a kernel radius above the wall.)"""
+    p = state.particles
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    x = np.asarray(p.position)[fluid]
+    planes = scene.layout.wall_plane
+    floor = x[:, 1] < planes["bottom"] + 0.5 * scene.config["geometry"]["depth"]
+    return float(x[floor, 0].max() - planes["left"]) if floor.any() else 0.0
+
+
+def front_speed(scene, rec: Record) -> float:
+    """Surge-front speed in units of sqrt(g H), fitted while the front runs from 2 H to
+    3.5 H (the column is H wide; the far wall is at 4 H)."""
+    g = scene.config["geometry"]
+    H = g["depth"]
+    gravity = -scene.config["fluid"]["body_force"][1]
+    x, t = rec.arrays("extra"), rec.arrays("time")
+    window = (x >= 2.0 * H) & (x <= 3.5 * H)
+    assert window.sum() >= 3, "the front never crossed 2 H .. 3.5 H"
+    return float(np.polyfit(t[window], x[window], 1)[0] / np.sqrt(gravity * H))
+
+
+@pytest.fixture(scope="module")
+def dam_break():
+    scene = load(*DAM)
+    return scene, *run_case(scene, 100000, chunk=50, probe=surge_front)
+
+
+def test_dam_break_is_stable_and_the_surge_advances(dam_break):
+    """Collapse and surge along the floor to t sqrt(g/H) = 4 at H/8: finite, nobody
+    through a wall, count kept, and the surge front advances past 2 H (measured at H/8:
+    3.7 H at t sqrt(g/H) = 4, front speed 0.77 sqrt(g H) between 2 H and 3.5 H)."""
+    scene, state, rec, err = dam_break
+    assert err is None, err.report
+    assert_stable(rec, 1800)
+    assert float(state.time) == pytest.approx(0.4)
+    assert front_speed(scene, rec) > 0.0
+    assert max(rec.extra) > 2.0 * scene.config["geometry"]["depth"]
+
+
+@pytest.mark.xfail(strict=True, reason="measured at H/8: surge front 0.77 sqrt(g H) between "
+                   "2 H and 3.5 H (ideal dam break 2 sqrt(g H), experiments ~1.5-2); it "
+                   "reaches 3.7 H, not the far wall, by t sqrt(g/H) = 4. Dynamic boundary "
+                   "particles hold the fluid off the floor and H/8 is coarse")
+def test_dam_break_surge_speed_near_the_ideal_and_hits_the_far_wall(dam_break):
+    scene, _, rec, _ = dam_break
+    speed = front_speed(scene, rec)
+    assert 1.2 <= speed <= 2.2, speed
+    assert max(rec.extra) >= 4.0 * scene.config["geometry"]["depth"] - 2 * scene.spec.dx
+
+
+def test_dam_break_density_within_one_percent(dam_break):
+    _, _, rec, _ = dam_break
+    assert_density(rec)
+
+
+# --- 3. Taylor-Green at Re = 10,000 --------------------------------------------------------
+
+TG = ("taylor_green_re10k", "geometry.resolution=24")
+TG_STEPS = 300
+
+
+@pytest.fixture(scope="module")
+def taylor_green():
+    scene = load(*TG)
+    return scene, *run_case(scene, TG_STEPS)
+
+
+def test_taylor_green_re10k_kinetic_energy_never_grows(taylor_green):
+    """Perturbed lattice (dx/8), Re = 10,000: KE(t) <= 1.01 KE(0) after every chunk."""
+    _, _, rec, err = taylor_green
+    assert err is None, err.report
+    assert_stable(rec, TG_STEPS)
+    ke = rec.arrays("kinetic")
+    assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
+
+
+@pytest.mark.xfail(strict=True, reason="the lattice starts at rho0 everywhere, out of "
+                   "balance with the vortex's pressure field, and shifting moves particles "
+                   "without carrying their density: measured at 24^2: 2 % of the fluid "
+                   "within 1 % at the worst chunk of 400 steps; with density_diffusion 26 %, with "
+                   "summation_density 76 % (200 steps)")
+def test_taylor_green_re10k_density_within_one_percent(taylor_green):
+    _, _, rec, _ = taylor_green
+    assert_density(rec)
+
+
+@pytest.mark.slow
+def test_taylor_green_re10k_long():
+    """The shipped scene (40^2) to t = 2, about 2,000 steps."""
+    scene = load("taylor_green_re10k")
+    _, rec, err = run_case(scene, 100000, chunk=100)
+    assert err is None, err.report
+    assert_stable(rec, 2000)
+    ke = rec.arrays("kinetic")
+    assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
+
+
+# --- 4. disordered start in a closed box ---------------------------------------------------
+
+
+def min_pair_distance(scene, state) -> float:
+    """Smallest distance from a fluid particle to any other particle, in units of dx."""
+    p = state.particles
+    x = np.asarray(p.position)
+    fluid = x[np.asarray(p.kind) == Kind.FLUID]
+    d2 = np.sum((fluid[:, None, :] - x[None, :, :]) ** 2, axis=-1)
+    d2[d2 == 0.0] = np.inf  # the particle itself
+    return float(np.sqrt(d2.min()) / scene.spec.dx)
+
+
+BOX = ("disordered_box", "geometry.resolution=16", "time.end_time=2.0")
+BOX_STEPS = 500
+
+
+@pytest.fixture(scope="module")
+def disordered_box():
+    scene = load(*BOX)
+    return scene, *run_case(scene, BOX_STEPS, probe=min_pair_distance)
+
+
+def test_disordered_start_settles_without_clumping(disordered_box):
+    """Jitter dx/4 at rest in a closed box: kinetic energy at the end below 2 % of its
+    peak, minimum pair distance above 0.3 dx after every chunk (measured at 16^2 over 500
+    steps: 0.28 % of the peak; minimum pair distance 0.546 dx, the initial one)."""
+    _, _, rec, err = disordered_box
+    assert err is None, err.report
+    assert_stable(rec, BOX_STEPS)
+    ke = rec.arrays("kinetic")
+    assert ke.max() > 0  # the disorder did set the fluid in motion
+    assert ke[-1] < 0.02 * ke.max(), ke[-1] / ke.max()
+    assert min(rec.extra) > 0.3, min(rec.extra)
+
+
+@pytest.mark.xfail(strict=True, reason="the kernel sum over a dx/4-jittered lattice is off "
+                   "by several % (measured at 16^2 with the background pressure: 27.5 % of "
+                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %)")
+def test_disordered_start_density_within_one_percent(disordered_box):
+    _, _, rec, _ = disordered_box
+    assert_density(rec)
+
+
+@pytest.mark.slow
+def test_disordered_start_clumps_without_background_pressure():
+    """The remedy is needed: without fluid.background_pressure the minimum pair distance
+    falls below 0.3 dx (measured 0.21 dx within 300 steps at 16^2)."""
+    scene = load(*BOX, "fluid.background_pressure=0.0")
+    _, rec, err = run_case(scene, 300, probe=min_pair_distance)
+    assert err is None, err.report
+    assert min(rec.extra) < 0.3, min(rec.extra)
+
+
+# --- 5. backflow at the outlet -----------------------------------------------------------
+
+BACKFLOW_PHASES = (100, 200, 200)  # normal, reversed (0.5 s), restored
+BACKFLOW_FORCE = -5.0  # m/s^2 along x while the inlet is stopped
+
+
+@pytest.fixture(scope="module")
+def backflow():
+    scene = load("outlet_backflow")
+    normal = scene.params
+    reversed_ = normal._replace(inlet_velocity=jnp.zeros_like(normal.inlet_velocity),
+                                body_force=normal.body_force.at[0].set(BACKFLOW_FORCE))
+    phases = list(zip(BACKFLOW_PHASES, (normal, reversed_, normal), strict=True))
+    return scene, *run_case(scene, sum(BACKFLOW_PHASES), phases=phases)
+
+
+def test_outlet_backflow_copes_or_fails_clearly(backflow):
+    """Inlet stopped and a reversed body force for 200 steps: fluid flows back in through
+    the outlet plane (the net outflow booking falls), then the inflow is restored. The run
+    either completes with the criteria of a stable run or stops with a SimulationError
+    that names its guard; it never produces NaN."""
+    scene, state, rec, err = backflow
+    assert all(rec.finite), "NaN/inf"
+    mass_out = rec.arrays("booked")  # M0 + in - out: rises when fluid comes back in
+    steps = rec.arrays("step")
+    reversed_phase = (steps > BACKFLOW_PHASES[0]) & (steps <= sum(BACKFLOW_PHASES[:2]))
+    if err is not None:
+        flags = Status(int(err.state.status))
+        assert not flags & Status.NONFINITE
+        assert err.report.startswith("simulation stopped: ") and "particle" in err.report
+        pytest.fail(f"stopped cleanly, but stopped: {err.report}")
+    assert_stable(rec, sum(BACKFLOW_PHASES), closed=False)
+    # backflow did happen: fluid came back in through the outlet plane (the booking
+    # M0 + in - out rose; measured +0.031 kg, 2 particles: with the inlet stopped the
+    # channel can only take back what its compressibility allows, and nothing feeds the
+    # outflow zone from outside)
+    assert np.max(np.diff(mass_out[reversed_phase])) > 0
+
+
+@pytest.mark.xfail(strict=True, reason="restoring the inflow at full speed is an impulsive "
+                   "start again (measured: 6 % of the fluid within 1 % at step 400, max "
+                   "|rho/rho0 - 1| 11 %)")
+def test_outlet_backflow_density_within_one_percent(backflow):
+    _, _, rec, _ = backflow
+    assert_density(rec)
+
+
+# --- 6. long laminar run -----------------------------------------------------------------
+
+
+def mass_drift(rec: Record, skip: float = 0.1) -> float:
+    """Relative drift of the fluid mass between the inlet and outlet planes over the run:
+    the least-squares trend of M(t) over the run after the first ``skip`` of it, times its
+    duration, over the mean. (M itself jumps by whole columns of particles as they cross
+    the planes; the trend is what accumulates.)"""
+    t, m = rec.arrays("time"), rec.arrays("fluid_mass")
+    keep = t >= t[0] + skip * (t[-1] - t[0])
+    slope = np.polyfit(t[keep], m[keep], 1)[0]
+    return float(abs(slope) * (t[keep][-1] - t[keep][0]) / m[keep].mean())
+
+
+LONG_SHORT_STEPS = 1000
+LONG_STEPS = 20000
+
+
+@pytest.mark.xfail(strict=True, reason="measured: fluid-mass trend 0.16 % over 1,000 steps "
+                   "at d/8 (bound 0.005 %), 4.8 % over 2,000 steps; the mass between the "
+                   "planes jumps by whole particles (+-2 %), and drifts")
+def test_long_channel_short_version_mass_drift():
+    """1,000 steps (t = 2.2 s) at d/8: fluid mass drift below 0.1 % x 1,000 / 20,000 =
+    0.005 % (the long run's bound in proportion to its length)."""
+    scene = load("long_channel")
+    _, rec, err = run_case(scene, LONG_SHORT_STEPS, chunk=20)
+    assert err is None, err.report
+    assert_stable(rec, LONG_SHORT_STEPS, closed=False)
+    drift = mass_drift(rec)
+    assert drift < 1e-3 * LONG_SHORT_STEPS / LONG_STEPS, drift
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="not run to the end in this session (about 10 min "
+                   "on 2 CPU cores); 2,000 steps drift 4.8 %")
+def test_long_channel_20000_steps_mass_drift():
+    scene = load("long_channel")
+    _, rec, err = run_case(scene, LONG_STEPS, chunk=20)
+    assert err is None, err.report
+    assert_stable(rec, LONG_STEPS, closed=False)
+    assert mass_drift(rec) < 1e-3, mass_drift(rec)
+
+
+def test_dam_break_density_needs_the_diffusion_remedy():
+    """The same dam break without ``density_diffusion``: the continuity density gets noisy
+    and the 1 % criterion fails (measured at H/10 over t sqrt(g/H) = 4: 14 % of the fluid
+    within 1 %; with the remedy 100 %, max |rho/rho0 - 1| 0.26 % at H/12)."""
+    scene = load(*DAM, 'scene.effects=["viscosity", "body_force", "walls"]',
+                 "time.end_time=0.15")
+    _, rec, err = run_case(scene, 100000)
+    assert err is None, err.report
+    assert all(rec.finite)
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
