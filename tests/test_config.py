@@ -78,3 +78,125 @@ def test_open_boundaries_need_an_open_geometry():
 def test_shipped_configs_are_valid(name):
     scene = load(name)
     assert scene.particles.n > 0
+
+
+@pytest.mark.parametrize(("name", "override", "message"), [
+    ("dam_break", "geometry.column_width=0.5", "geometry.column_width: 0.5 m exceeds "
+     "geometry.width"),
+    ("dam_break", "geometry.lid=true", "geometry.height: a tank with geometry.lid = true"),
+    ("dam_break", "geometry.lid=1", "geometry.lid: expected true or false"),
+    ("dam_break", "diffusion.delta=2.0", "diffusion.delta: must be <= 1"),
+    ("dam_break", "diffusion.strength=0.1", "[diffusion]: unknown key(s) ['strength']"),
+    ("taylor_green", "geometry.column_width=0.5", "do not apply to geometry 'periodic_box'"),
+    ("taylor_green", 'scene.effects="viscosity"', "scene.effects: expected list"),
+    ("taylor_green", "scene.effects=[1, 2]", "scene.effects: entries must be strings"),
+    ("taylor_green", "geometry.size=[1.0, \"a\"]", "geometry.size: entries must be numbers"),
+    ("taylor_green", "time.end_time=0.0", "time.end_time: must be > 0"),
+    ("taylor_green", "time.end_time=inf", "time.end_time: must be finite"),
+    ("taylor_green", "initial.jitter=0.9", "initial.jitter: must be <= 0.45"),
+    ("taylor_green", "scene.dimension=4", "scene.dimension: 4 is not accepted"),
+    ("taylor_green", "fluid={}", "key must look like section.key"),
+    ("taylor_green", "time.dt_floor=-1.0", "time.dt_floor: must be >= 0"),
+    ("hydrostatic", "geometry.height=0.05", "geometry.height: must be at least geometry.depth"),
+    ("hydrostatic", 'scene.effects=["viscosity", "body_force"]', "add \"walls\""),
+])
+def test_more_bad_values_name_the_key(name, override, message):
+    with pytest.raises(ConfigError) as info:
+        load(name, override)
+    assert message in str(info.value)
+
+
+def test_unreadable_scene_files_name_the_file(tmp_path):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe[scene]\x00")
+    with pytest.raises(ConfigError, match="binary.toml: cannot read scene file"):
+        sphjax.load(binary)
+    with pytest.raises(ConfigError, match="cannot read scene file"):
+        sphjax.load(tmp_path)  # a directory
+    with pytest.raises(ConfigError, match="scene.geometry: required"):
+        (tmp_path / "empty.toml").write_text("")
+        sphjax.load(tmp_path / "empty.toml")
+
+
+FUZZ_SCENES = ("taylor_green", "poiseuille", "hydrostatic", "dam_break", "channel_open",
+               "disordered_box")
+FUZZ_VALUES = (None, -1, 0, 0.5, 3, 1e30, -1e-3, float("nan"), "text", True, [], [1.0],
+               {"a": 1}, [[0.1, 1.0]])
+
+
+def corrupt(raw: dict, rng) -> tuple[dict, str]:
+    """One random corruption of a parsed scene: a key removed, an unknown key or section
+    added, or a value replaced by one of ``FUZZ_VALUES``. Returns (scene, what changed)."""
+    import copy
+
+    raw = copy.deepcopy(raw)
+    section = str(rng.choice(sorted(raw)))
+    keys = sorted(raw[section])
+    action = rng.integers(4) if keys else 1
+    if action == 0:
+        key = str(rng.choice(keys))
+        del raw[section][key]
+        return raw, f"{section}.{key} removed"
+    if action == 1:
+        raw[section]["bogus_key"] = 1.0
+        return raw, f"{section}.bogus_key added"
+    if action == 2:
+        raw["bogus_section"] = {"x": 1}
+        return raw, "bogus_section added"
+    key = str(rng.choice(keys))
+    value = FUZZ_VALUES[rng.integers(len(FUZZ_VALUES))]
+    raw[section][key] = value
+    return raw, f"{section}.{key} = {value!r}"
+
+
+def corrupt_text(text: str, rng) -> str:
+    """Random bytes of a scene file replaced by TOML punctuation."""
+    chars = list(text)
+    for i in rng.integers(0, len(chars), size=3):
+        chars[i] = str(rng.choice(list("[]=\"'{},.#\n")))
+    return "".join(chars)
+
+
+def test_fuzzed_configs_give_a_set_up_or_a_config_error(tmp_path):
+    """300 randomly corrupted scenes (parsed values and raw text): each either builds a
+    scene whose initial state is finite or raises ConfigError, never anything else."""
+    import tomllib
+
+    import numpy as np
+
+    from sphjax import config as config_mod
+
+    rng = np.random.default_rng(2026)
+    outcomes = {"valid": 0, "error": 0}
+    for i in range(300):
+        name = FUZZ_SCENES[i % len(FUZZ_SCENES)]
+        text = (CONFIGS / f"{name}.toml").read_text()
+        if i % 3 == 2:
+            path = tmp_path / f"fuzz{i}.toml"
+            path.write_text(corrupt_text(text, rng))
+            what = "text corrupted"
+            make = lambda path=path: config_mod.load(path)[0]
+        else:
+            raw, what = corrupt(tomllib.loads(text), rng)
+            make = lambda raw=raw: config_mod.resolve(raw)
+        try:
+            cfg = make()
+        except ConfigError as exc:
+            assert str(exc), what
+            outcomes["error"] += 1
+            continue
+        except Exception as exc:  # noqa: BLE001 - the test is that nothing else escapes
+            pytest.fail(f"{name}, {what}: {type(exc).__name__}: {exc}")
+        if cfg["geometry"]["resolution"] > 64:
+            outcomes["valid"] += 1
+            continue  # a valid but large scene: building it is not a config question
+        try:
+            scene = sphjax.scene.build(cfg)
+        except ConfigError:
+            outcomes["error"] += 1
+            continue
+        except Exception as exc:  # noqa: BLE001
+            pytest.fail(f"{name}, {what}: building raised {type(exc).__name__}: {exc}")
+        assert np.all(np.isfinite(np.asarray(scene.particles.position))), what
+        outcomes["valid"] += 1
+    assert outcomes["valid"] > 20 and outcomes["error"] > 100, outcomes
