@@ -224,3 +224,25 @@ def test_plot_writes_figures_profiles_and_rmse(tmp_path):
     assert "| S2 | horizontal | 0.1000 |" in (out / "summary.md").read_text()
     data.write_text("station,direction,r_over_D\nS2,horizontal,0.0\n")
     assert cli.main(["plot", str(tmp_path / "run"), "--data", str(data)]) == 1
+
+
+@pytest.mark.slow
+def test_re43000_bend_coarse_stays_stable_for_5000_steps():
+    """Hard case 1 of issue 7: the turbulent bend (v_B = 0.92 m/s, LES on) at 6 particles
+    across D for 5,000 steps (about 1.5 flow-through times of the shortened pipe): finite,
+    density within 1 % for 99.9 % of the fluid, no fluid outside the pipe, count kept."""
+    sc = load("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
+              "geometry.downstream=0.288", "diagnostics.spinup=0.0")
+    runner = Runner(sc.spec, chunk_steps=50)
+    state = sc.initial_state()
+    n0 = state.particles.n
+    state = runner.run(sc.params, state, 1e9, max_steps=5000)
+    p = state.particles
+    assert int(state.step) == 5000 and p.n == n0
+    for leaf in jax.tree.leaves(state):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    err = np.abs(np.asarray(p.density)[fluid] / float(sc.params.rho0) - 1)
+    assert np.mean(err < 0.01) >= 0.999
+    r = np.asarray(sc.spec.open.containment.bend.distance(p.position))[fluid]
+    assert r.max() < D / 2 + 0.5 * sc.spec.dx
