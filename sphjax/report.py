@@ -172,8 +172,13 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
     plot_cp(stats, stations, out / "cp.png", title=title)
     plot_maps(stats, out / "maps.png", title=title)
     lines = [f"# Bend run report: {run_dir}", "", title, "",
-             f"- fluid particles {info['fluid']:,}; steps {info['steps']:,}; wall time "
-             f"{info['wall_s']:.0f} s", ""]
+             f"- Re = v_B D / nu = {re:.0f} (v_B = {info['v_bulk']:.4g} m/s, D = "
+             f"{stations.diameter:g} m, nu = {info['nu']:.4g} m^2/s)",
+             f"- particles {info['particles']:,} ({info['fluid']:,} fluid), resolution "
+             f"{info['resolution']} across D; steps {info['steps']:,}; simulated "
+             f"{info['time']:.4g} s; wall time {info['wall_s']:.0f} s",
+             f"- samples {stats.samples} (every {stations.sample_every} steps from t = "
+             f"{stations.spinup:g} s)", ""]
     if "S2" in stats.names:
         for direction in DIRECTIONS:
             r, v, _ = stats.profile("S2", direction)
@@ -181,6 +186,15 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
             lines.append(f"- boundary-layer thickness at S2 ({direction}, 99 % of the core "
                          f"velocity): {d_lo:.3f} D and {d_hi:.3f} D (grid node spacing "
                          f"{1 / stations.grid:.3f} D)")
+    lines += ["", "| station | peak v/v_B (horizontal) | at r/D (+ = outer wall) | peak "
+              "v/v_B (vertical) | at r/D (+ = top) |", "|---|---|---|---|---|"]
+    for name in stats.names:
+        cells = []
+        for direction in DIRECTIONS:
+            r, v, _ = stats.profile(name, direction)
+            i = int(np.nanargmax(v))
+            cells += [f"{v[i]:.3f}", f"{r[i]:+.3f}"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "| station | " + " | ".join(f"Cp {a:g} deg" for a in bend_mod.CP_AZIMUTHS)
               + " |", "|---" * (1 + len(bend_mod.CP_AZIMUTHS)) + "|"]
     for k, name in enumerate(stats.names):

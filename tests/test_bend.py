@@ -47,6 +47,28 @@ def test_particles_never_overlap_and_fluid_stays_inside(res8):
     assert rw.min() >= D / 2 - 1e-9 and rw.max() < D / 2 + 3 * lay.dx
 
 
+def test_wall_layers_are_continuous(res8):
+    """Points on cylindrical surfaces through the wall shell (r = D/2 + 0.5 .. 2.5 dx, every
+    dx/2 in r and along the centreline, every 5 degrees around) all lie within 1.0 dx of a
+    wall particle. The swept lattice's covering radius is sqrt(3)/2 dx = 0.87 dx on the
+    straight legs, 0.94 dx measured with the outer-arc stretch; a hole of two adjacent
+    missing particles leaves points more than 1.1 dx from any wall particle."""
+    lay, b = res8
+    dx = lay.dx
+    tree = cKDTree(lay.position[lay.kind == Kind.WALL])
+    s_all = np.arange(-b.upstream, b.arc_length + b.downstream, dx / 2)
+    az = np.radians(np.arange(0, 360, 5))
+    for depth in (0.5, 1.0, 1.5, 2.0, 2.5):
+        r = D / 2 + depth * dx
+        pts = []
+        for s in s_all:
+            c, _, out = b.frame(float(s))
+            pts.append(c + r * (np.cos(az)[:, None] * out + np.sin(az)[:, None]
+                                * np.array([0, 0, 1.0])))
+        dist, _ = tree.query(np.concatenate(pts))
+        assert dist.max() < 1.0 * dx, (depth, dist.max() / dx)
+
+
 def test_kernel_sum_has_no_gaps_or_overlaps_at_the_bend(res8):
     """sum_b V_b W(x_a - x_b) is 1 on a uniform lattice (after the lattice bias); a gap
     or a doubled section anywhere (the arc included) moves it by >= 5 %."""
@@ -246,3 +268,24 @@ def test_re43000_bend_coarse_stays_stable_for_5000_steps():
     assert np.mean(err < 0.01) >= 0.999
     r = np.asarray(sc.spec.open.containment.bend.distance(p.position))[fluid]
     assert r.max() < D / 2 + 0.5 * sc.spec.dx
+
+
+@pytest.mark.slow
+def test_re500_bend_shows_the_dean_signature():
+    """Slow (about 7,000 steps at res 8): a coarse Re = 500 run past one flow-through. At
+    theta = 75 deg and S3 the streamwise peak on the horizontal diameter sits on the
+    outer-wall side, and the in-plane velocity at the centre points to the outer wall
+    (the Dean vortex pair's outward flow on the plane of symmetry)."""
+    sc = load("bend_re500_cpu", "geometry.upstream=0.048", "geometry.downstream=0.288",
+              "time.end_time=60.0", "diagnostics.spinup=40.0")
+    st = sc.stations
+    runner = Runner(sc.spec, chunk_steps=50, observe=diagnostics.make_observer(st),
+                    sample_every=st.sample_every, acc=diagnostics.Accumulators.zeros(st))
+    runner.run(sc.params, sc.initial_state(), sc.end_time)
+    s = diagnostics.statistics(st, runner.acc, float(sc.params.inlet_velocity),
+                               float(sc.params.rho0))
+    c = st.grid // 2
+    for name in ("theta75", "S3"):
+        r, v, _ = s.profile(name, "horizontal")
+        assert r[int(np.nanargmax(v))] > 0, name
+        assert s.mean[st.index(name), 1, c, c] > 0, name
