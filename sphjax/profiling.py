@@ -1,0 +1,108 @@
+"""Measuring what a run costs: compile time apart from run time, memory, neighbour counts.
+
+* ``CompiledChunk`` wraps a runner's jitted chunk: it compiles ahead of time (``lower`` /
+  ``compile``) once per argument shape, so compile time is measured on its own instead of
+  being subtracted from a first call, and it keeps XLA's ``memory_analysis`` of the
+  compiled chunk (bytes of arguments, outputs and temporaries: the device memory the
+  step needs, whatever the backend).
+* ``timed_runner(spec, chunk_steps)`` is a ``Runner`` using it.
+* ``neighbour_stats`` counts pairs within the kernel support (each pair once).
+* ``max_rss_bytes`` is the process's peak resident set (Linux ``ru_maxrss``), which on the
+  CPU backend includes the compiler's own memory.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax.neighbors import gather_pairs, make_space
+from sphjax.rollout import Runner
+from sphjax.spec import Spec
+from sphjax.state import Kind
+
+
+def _shape_key(args):
+    leaves, treedef = jax.tree.flatten(args)
+    return treedef, tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves)
+
+
+class CompiledChunk:
+    """Drop-in for a jitted chunk: compiles per argument shape, timing each compile.
+
+    compile_s: total seconds spent compiling.  compiles: how many executables were built
+    (more than one after a neighbour-list re-allocation).  memory: ``memory_analysis`` of
+    the last executable as a dict of bytes (None where the backend does not report it).
+    """
+
+    def __init__(self, jitted):
+        self.jitted = jitted
+        self.executables = {}
+        self.compile_s = 0.0
+        self.compiles = 0
+        self.memory = None
+
+    def __call__(self, *args):
+        key = _shape_key(args)
+        exe = self.executables.get(key)
+        if exe is None:
+            t0 = time.perf_counter()
+            exe = self.jitted.lower(*args).compile()
+            self.compile_s += time.perf_counter() - t0
+            self.compiles += 1
+            self.executables[key] = exe
+            self.memory = memory_of(exe)
+        return exe(*args)
+
+
+def memory_of(executable) -> dict | None:
+    """Bytes of arguments, outputs, temporaries and their total (aliased buffers once)."""
+    try:
+        m = executable.memory_analysis()
+    except Exception:  # noqa: BLE001 - a backend without the analysis
+        return None
+    if m is None:
+        return None
+    out = {
+        "argument": int(m.argument_size_in_bytes),
+        "output": int(m.output_size_in_bytes),
+        "temp": int(m.temp_size_in_bytes),
+        "alias": int(getattr(m, "alias_size_in_bytes", 0)),
+    }
+    out["total"] = out["argument"] + out["output"] + out["temp"] - out["alias"]
+    return out
+
+
+def timed_runner(spec: Spec, chunk_steps: int, neighbor_fn=None) -> Runner:
+    runner = Runner(spec, chunk_steps=chunk_steps, neighbor_fn=neighbor_fn)
+    runner._chunk = CompiledChunk(runner._chunk)
+    return runner
+
+
+def neighbour_stats(spec: Spec, particles, idx) -> dict:
+    """Neighbours within the support h per particle (mean over all and over non-parked
+    particles) and the number of distinct pairs (each pair once)."""
+    displacement, _ = make_space(spec.domain)
+    dense = spec.neighbors.format == "dense"
+    pairs = gather_pairs(idx, particles.position, displacement, dense)
+    within = pairs.mask & (pairs.r < spec.h)
+    per_particle = within.sum(axis=1) if dense else jax.ops.segment_sum(
+        within.astype(jnp.int32), pairs.a, num_segments=particles.n)
+    per_particle = np.asarray(per_particle)
+    active = np.asarray(particles.kind) != Kind.PARKED
+    return {
+        "mean_neighbours": float(per_particle.mean()),
+        "mean_neighbours_active": float(per_particle[active].mean()),
+        "pairs": 0.5 * float(per_particle.sum()),
+    }
+
+
+def max_rss_bytes() -> int:
+    """Peak resident set size of this process so far (bytes)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(rss if sys.platform == "darwin" else rss * 1024)
