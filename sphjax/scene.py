@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax import config as config_mod
 from sphjax import bend, diagnostics, eos, geometry, open_boundary
+from sphjax import config as config_mod
 from sphjax.neighbors import NeighborSpec
 from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
 from sphjax.state import Kind, Params, Particles, SimState
