@@ -1,6 +1,6 @@
 """What accuracy costs in time: error against analytic solutions vs wall time per run.
 
-    python experiments/accuracy_cost.py                  # the full study (~10 min, 2 cores)
+    python experiments/accuracy_cost.py                  # the full study (19 min on 2 shared cores)
     python experiments/accuracy_cost.py --quick --out /tmp/ac    # smoke size (~2 min)
     python experiments/accuracy_cost.py --subprocess     # one process per run (clean RSS)
 
