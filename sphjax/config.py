@@ -115,6 +115,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "outflow": Key(str, "convective", "outflow-zone equations: the paper's "
                        "eqs. 14-16 or also carry outgoing pressure waves",
                        choices=("convective", "characteristic")),
+        "outflow_axial": Key(bool, False, "outflow particles keep only the velocity "
+                             "component along the outlet normal (stops a swirling outflow, "
+                             "e.g. the Dean flow after a bend, from carrying them into the "
+                             "wall)"),
     },
     "initial": {
         "velocity": Key(str, "rest", "initial velocity field (shear_wave: u_x = U sin(2 pi y "

@@ -145,6 +145,12 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
     inflow = new_kind == Kind.INFLOW
     velocity = jnp.where(inflow[:, None], inflow_velocity(o, params, position), p.velocity)
     velocity = jnp.where(leaving[:, None], 0.0, velocity)
+    velocity_prev = state.velocity_prev
+    if o.outflow_axial:  # static: traced only for scenes that ask for it
+        n_out = jnp.asarray(o.outlet_normal, dtype)
+        out = (new_kind == Kind.OUTFLOW)[:, None]
+        velocity = jnp.where(out, (velocity @ n_out)[:, None] * n_out, velocity)
+        velocity_prev = jnp.where(out, (velocity_prev @ n_out)[:, None] * n_out, velocity_prev)
     density = jnp.where(inflow | leaving, params.rho0, p.density)
 
     changed = (fed | leaving)[:, None]
@@ -152,7 +158,7 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
                            kind=new_kind)
     state = state._replace(
         particles=particles,
-        velocity_prev=jnp.where(changed | inflow[:, None], velocity, state.velocity_prev),
+        velocity_prev=jnp.where(changed | inflow[:, None], velocity, velocity_prev),
         density_prev=jnp.where(changed[:, 0] | inflow, density, state.density_prev),
         mass_in=state.mass_in + jnp.sum(jnp.where(crossed, p.mass, 0.0)),
         mass_out=state.mass_out + jnp.sum(jnp.where(to_outflow, p.mass, 0.0))

@@ -190,6 +190,7 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
         containment=Containment(**o.containment),
         profile=tuple(tuple(pair) for pair in cfg["open"]["profile"]),
         outflow=cfg["open"]["outflow"],
+        outflow_axial=cfg["open"]["outflow_axial"],
     )
 
 

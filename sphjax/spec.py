@@ -92,6 +92,9 @@ class OpenSpec:
       streamwise speed, density by eq. 9) or 'characteristic' (also advects the normal
       velocity and the density with the outgoing acoustic speed v_n + c, so pressure
       waves leave; see ``sphjax.physics.outflow``).
+    outflow_axial: if True, outflow particles keep only v . n n after every step (their
+      transverse velocity is removed; outflow particles feel no pressure or wall force, so
+      a transverse velocity would carry them through the wall).
     parking_origin, parking_spacing, parking_counts: the lattice of reservoir spots
       (far from every other particle, one particle per spot, ``parking_spacing`` above the
       neighbour-list cut-off so parked particles have no neighbours at all).
@@ -110,6 +113,7 @@ class OpenSpec:
     containment: Containment
     profile: tuple[tuple[float, float], ...] = ()
     outflow: str = "convective"
+    outflow_axial: bool = False
 
     def __post_init__(self):
         if self.outflow not in ("convective", "characteristic"):

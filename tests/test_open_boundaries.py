@@ -247,3 +247,23 @@ def test_outlet_velocity_gradient_through_recycling_matches_finite_differences()
     fd = (outlet_velocity(u0 + eps)[0] - outlet_velocity(u0 - eps)[0]) / (2 * eps)
     assert abs(float(grad) - float(fd)) <= 1e-3 * abs(float(fd))
     assert abs(float(grad)) > 1e-3  # the inlet speed does reach the outlet
+
+
+def test_outflow_axial_keeps_only_the_normal_velocity_of_outflow_particles():
+    """open.outflow_axial: after recycling, outflow particles move along the outlet normal
+    only (their transverse velocity would carry them through the wall, since they feel no
+    pressure or wall force); every other particle keeps its velocity exactly."""
+
+    sc = load("pipe_straight", "open.outflow_axial=true")
+    state = sc.initial_state()
+    p = state.particles
+    v = jnp.tile(jnp.asarray([1.0, 0.3, -0.2], p.velocity.dtype), (p.n, 1))
+    state = state._replace(particles=p._replace(velocity=v))
+    out, _ = open_boundary.recycle(sc.spec, sc.params, state)
+    kind = np.asarray(out.particles.kind)
+    vel = np.asarray(out.particles.velocity)
+    outflow = kind == Kind.OUTFLOW
+    assert outflow.sum() > 0
+    np.testing.assert_allclose(vel[outflow], [[1.0, 0.0, 0.0]] * int(outflow.sum()), atol=1e-6)
+    keep = (kind == Kind.FLUID) | (kind == Kind.WALL)
+    np.testing.assert_array_equal(vel[keep], np.asarray(v)[keep])

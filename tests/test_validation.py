@@ -81,6 +81,7 @@ def test_taylor_green_decay_perturbed_lattice():
     assert abs(err) < 0.02, err
 
 
+@pytest.mark.slow  # an xfail measurement (52 s): kept out of the default run
 @pytest.mark.xfail(reason="measured +8.4 % at 50^2 from a regular lattice: a perfect lattice "
                    "is a degenerate SPH state and WCSPH without density diffusion "
                    "accumulates noise there; the 2 % target is not reached", strict=False)
