@@ -21,6 +21,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import sphjax  # noqa: E402
+from sphjax.profiling import time_chunks  # noqa: E402
 
 
 def box_scene(n_target: int, dtype: str, effects=("viscosity", "shifting", "periodic")):
@@ -45,12 +46,7 @@ def measure(scene, steps: int, repeats: int):
     state = runner.advance(scene.params, state, 1e9)
     jax.block_until_ready(state)
     first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state = runner.advance(scene.params, state, 1e9)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
+    state, times = time_chunks(runner, scene.params, state, repeats)
     run = statistics.median(times)
     p = state.particles.position
     nbr = runner.neighbors.idx

@@ -99,7 +99,7 @@ def measure(resolution: int, h_over_dx: float, fmt: str, sort: bool, steps: int,
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from sphjax.profiling import max_rss_bytes, neighbour_stats, timed_runner
+    from sphjax.profiling import max_rss_bytes, neighbour_stats, time_chunks, timed_runner
     from sphjax.state import Kind
 
     rss0 = max_rss_bytes()
@@ -111,12 +111,7 @@ def measure(resolution: int, h_over_dx: float, fmt: str, sort: bool, steps: int,
     runner.allocate(state)
     state = runner.advance(scene.params, state, 1e9)  # compiles (timed apart) + warm-up
     jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state = runner.advance(scene.params, state, 1e9)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
+    state, times = time_chunks(runner, scene.params, state, repeats)
     run = statistics.median(times)
     n = scene.particles.n
     nb = neighbour_stats(scene.spec, state.particles, runner.neighbors.idx)

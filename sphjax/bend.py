@@ -30,7 +30,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax.geometry import Layout, OpenLayout, lattice_section
+from sphjax.geometry import Layout, OpenLayout, lattice_section, reservoir_sizes
 from sphjax.neighbors import Domain
 from sphjax.state import Kind
 
@@ -162,12 +162,7 @@ def layout(diameter, bend_radius, angle, upstream, downstream, resolution: int,
              sweep(s_out, f_pts, f_area), sweep(s_all, w_pts, w_area)]
     kinds = [Kind.FLUID, Kind.INFLOW, Kind.OUTFLOW, Kind.WALL]
     zone_count = len(s_in) * len(f_pts)
-    if reservoir is None:
-        reservoir = 2 * zone_count
-    if parking_spots is None:
-        parking_spots = 2 * reservoir + zone_count
-    if parking_spots < reservoir:
-        raise ValueError(f"parking_spots = {parking_spots} is below reservoir = {reservoir}")
+    reservoir, parking_spots = reservoir_sizes(zone_count, reservoir, parking_spots)
 
     body = np.concatenate([p for p, _, _ in parts])
     lo, hi = body.min(axis=0) - 0.5 * dx, body.max(axis=0) + 0.5 * dx

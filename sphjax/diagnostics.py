@@ -166,16 +166,20 @@ def sample(st: StationSpec, params: Params, particles):
 def make_observer(st: StationSpec):
     """``observe(params, state, acc) -> acc``: add one sample if t >= spinup."""
 
-    def observe(params: Params, state: SimState, acc: Accumulators) -> Accumulators:
+    def add(params: Params, state: SimState, acc: Accumulators) -> Accumulators:
         v, den, p = sample(st, params, state.particles)
-        on = (state.time >= st.spinup).astype(acc.count.dtype)
         return Accumulators(
-            count=acc.count + on,
-            velocity=acc.velocity + on * v,
-            streamwise_sq=acc.streamwise_sq + on * v[:, 0] ** 2,
-            coverage=acc.coverage + on * den,
-            wall_pressure=acc.wall_pressure + on * p,
+            count=acc.count + 1,
+            velocity=acc.velocity + v,
+            streamwise_sq=acc.streamwise_sq + v[:, 0] ** 2,
+            coverage=acc.coverage + den,
+            wall_pressure=acc.wall_pressure + p,
         )
+
+    def observe(params: Params, state: SimState, acc: Accumulators) -> Accumulators:
+        # before the spin-up nothing is sampled (a cond, not a multiply by 0)
+        return jax.lax.cond(state.time >= st.spinup, add, lambda _p, _s, a: a,
+                            params, state, acc)
 
     return observe
 

@@ -218,12 +218,7 @@ def _open_duct(section_fluid, mass_fluid, section_wall, mass_wall, dx, length, z
              extrude(cols_all, section_wall, mass_wall)]
     kinds = [Kind.FLUID, Kind.INFLOW, Kind.OUTFLOW, Kind.WALL]
     zone_count = len(cols_in) * len(section_fluid)
-    if reservoir is None:
-        reservoir = 2 * zone_count
-    if parking_spots is None:
-        parking_spots = 2 * reservoir + zone_count
-    if parking_spots < reservoir:
-        raise ValueError(f"parking_spots = {parking_spots} is below reservoir = {reservoir}")
+    reservoir, parking_spots = reservoir_sizes(zone_count, reservoir, parking_spots)
 
     # parking lot: a transverse grid of spacing `spacing`, columns stacked along +x
     spacing = 1.05 * reach
@@ -305,6 +300,19 @@ def pipe_section(radius_cells: int, first_ring: int = 0, rings: int | None = Non
         pts.append(np.column_stack([r * np.cos(ang), r * np.sin(ang)]))
         area.append(np.full(n, np.pi * (2 * j + 1) / n))
     return np.concatenate(pts), np.concatenate(area)
+
+
+def reservoir_sizes(zone_count: int, reservoir=None, parking_spots=None) -> tuple[int, int]:
+    """(parked particles at the start, parking spots) of an open duct: defaults 2 x the
+    inflow-zone count and 2 x reservoir + the zone count (``open.reservoir``,
+    ``open.parking_spots``)."""
+    if reservoir is None:
+        reservoir = 2 * zone_count
+    if parking_spots is None:
+        parking_spots = 2 * reservoir + zone_count
+    if parking_spots < reservoir:
+        raise ValueError(f"parking_spots = {parking_spots} is below reservoir = {reservoir}")
+    return reservoir, parking_spots
 
 
 def lattice_section(r_min: float, r_max: float):

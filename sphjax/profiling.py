@@ -7,6 +7,7 @@
   step needs, whatever the backend).
 * ``timed_runner(spec, chunk_steps)`` is a ``Runner`` using it.
 * ``neighbour_stats`` counts pairs within the kernel support (each pair once).
+* ``time_chunks`` times repeated chunks (wall seconds each, device work included).
 * ``max_rss_bytes`` is the process's peak resident set (Linux ``ru_maxrss``), which on the
   CPU backend includes the compiler's own memory.
 """
@@ -106,3 +107,15 @@ def max_rss_bytes() -> int:
     """Peak resident set size of this process so far (bytes)."""
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(rss if sys.platform == "darwin" else rss * 1024)
+
+
+def time_chunks(runner: Runner, params, state, repeats: int):
+    """(state after ``repeats`` more chunks, wall seconds of each); every chunk waits for
+    the device (``block_until_ready``)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = runner.advance(params, state, 1e9)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    return state, times
