@@ -115,6 +115,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "outflow": Key(str, "convective", "outflow-zone equations: the paper's "
                        "eqs. 14-16 or also carry outgoing pressure waves",
                        choices=("convective", "characteristic")),
+        "outflow_capacity": Key(int, None, "most outflow particles at once (rows the "
+                                "outflow equations are evaluated on); default 2 x the "
+                                "inflow-zone count + 16; exceeding it stops the run",
+                                lo=1),
         "outflow_axial": Key(bool, False, "outflow particles keep only the velocity "
                              "component along the outlet normal (stops a swirling outflow, "
                              "e.g. the Dean flow after a bend, from carrying them into the "

@@ -97,8 +97,10 @@ def capacity(neighbors) -> int:
 class Pairs(NamedTuple):
     """Gathered neighbour pairs (a = receiving particle, b = neighbour).
 
-    a, b: index arrays, shape (N, K) for dense or (E,) for sparse.
+    a, b: index arrays, shape (R, K) for dense or (E,) for sparse.
     mask: True for real pairs.  x_ab: (..., d) displacement x_a - x_b.  r: |x_ab|.
+    rows: dense only, the particle of each row, shape (R,) (None for sparse).
+    Read per-particle values at a pair's ends with ``take_a`` and ``take_b``.
     """
 
     a: jax.Array
@@ -106,32 +108,70 @@ class Pairs(NamedTuple):
     mask: jax.Array
     x_ab: jax.Array
     r: jax.Array
+    rows: jax.Array | None = None
 
 
-def gather_pairs(idx, position, displacement, dense: bool = True) -> Pairs:
-    """Pairs from a neighbour index array: dense (N, K) or sparse (2, E), padding = N.
+def gather_pairs(idx, position, displacement, dense: bool = True, rows=None) -> Pairs:
+    """Pairs from a neighbour index array: dense (R, K) or sparse (2, E), padding = N.
+
+    rows (dense only): the particle of each row of ``idx``, shape (R,); default
+    0 .. R-1, i.e. ``idx`` is the whole list. Rows of a subset (a slice of the list, or
+    rows gathered by index) give per-row sums of shape (R, ...). A row index >= N is a
+    padding row: all its pairs are masked.
 
     Padded slots get b = a (so r = 0) and mask False; every per-pair value computed
     from them must be multiplied by (or selected with) the mask.
     """
     n = position.shape[0]
     if dense:
-        a = jnp.broadcast_to(jnp.arange(n)[:, None], idx.shape)
-        b = idx
+        rows = jnp.arange(idx.shape[0]) if rows is None else rows
+        mask = (idx < n) & (rows < n)[:, None]
+        rows = jnp.minimum(rows, n - 1)
+        a = jnp.broadcast_to(rows[:, None], idx.shape)
+        b = jnp.where(mask, idx, a)
+        # the receiving side of a dense row is a broadcast, not a gather
+        x_ab = displacement(position[rows][:, None, :], position[b])
     else:
         a, b = idx[0], idx[1]
-    mask = b < n
-    a_safe = jnp.where(mask, a, 0)
-    b_safe = jnp.where(mask, b, a_safe)
-    x_ab = displacement(position[a_safe], position[b_safe])
+        mask = (a < n) & (b < n)
+        a = jnp.where(mask, a, 0)
+        b = jnp.where(mask, b, a)
+        x_ab = displacement(position[a], position[b])
+        rows = None
     r2 = jnp.sum(x_ab**2, axis=-1)
     # double-where: sqrt has an infinite derivative at 0 (self / padded slots)
     r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
-    return Pairs(a_safe, b_safe, mask, x_ab, r)
+    return Pairs(a, b, mask, x_ab, r, rows)
 
 
 def is_dense(pairs: Pairs) -> bool:
-    return pairs.a.ndim == 2
+    return pairs.rows is not None
+
+
+def take_a(pairs: Pairs, values):
+    """Per-particle ``values`` (N, ...) at the receiving end of each pair: shape
+    (R, 1, ...) for a dense list (a broadcast along the row), (E, ...) for sparse."""
+    if is_dense(pairs):
+        return values[pairs.rows][:, None]
+    return values[pairs.a]
+
+
+def take_b(pairs: Pairs, *values):
+    """Per-particle arrays (N, ...) at the neighbour end of each pair, shape
+    pairs.shape + trailing. All are gathered in one pass over stacked columns (one
+    gather of F columns is several times cheaper than F gathers on a CPU); integer
+    arrays travel as floats of the first array's dtype, exact for small integers such
+    as ``Particles.kind``."""
+    dtype = next(v.dtype for v in values if jnp.issubdtype(v.dtype, jnp.floating))
+    n = values[0].shape[0]
+    cols = [v.reshape(n, -1).astype(dtype) for v in values]
+    got = jnp.concatenate(cols, axis=1)[pairs.b]
+    out, start = [], 0
+    for v, c in zip(values, cols, strict=True):
+        part = got[..., start:start + c.shape[1]].reshape(pairs.b.shape + v.shape[1:])
+        out.append(part.astype(v.dtype) if v.dtype != dtype else part)
+        start += c.shape[1]
+    return out
 
 
 def pair_sum(values, pairs: Pairs, n: int):

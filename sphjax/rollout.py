@@ -68,6 +68,9 @@ def describe_failure(spec: Spec, state: SimState) -> str:
     if Status.PARKING_FULL in flags:
         lines.append("no free parking spot for a particle leaving the outflow zone; raise "
                      "open.parking_spots")
+    if Status.OUTFLOW_FULL in flags:
+        lines.append(f"more outflow particles than the {spec.open.outflow_capacity} rows "
+                     "kept for the outflow equations; raise open.outflow_capacity")
     return "\n".join(lines)
 
 

@@ -132,6 +132,8 @@ def build(cfg: dict, source: str = "") -> Scene:
         dtype=dtype_name,
         eps_factor=cfg["kernel"]["viscous_eps"],
         open=_open_spec(cfg, layout),
+        wall_rows=(int(np.sum(layout.kind == Kind.WALL))
+                   if "walls" in cfg["scene"]["effects"] else 0),
     )
     params = Params.create(
         dim=dim,
@@ -149,6 +151,10 @@ def build(cfg: dict, source: str = "") -> Scene:
         **les_params(cfg),
     )
     particles = _initial_particles(cfg, layout, dtype)
+    # walls last, so that the rates give their rows only what walls need (Spec.wall_rows)
+    order = np.argsort(layout.kind == Kind.WALL, kind="stable")
+    layout = _reordered(layout, order)
+    particles = jax.tree.map(lambda a: a[order], particles)
     if spec.open is not None:
         particles = open_boundary.impose_inflow(spec, params, particles)
     stations = None
@@ -157,6 +163,15 @@ def build(cfg: dict, source: str = "") -> Scene:
         stations = diagnostics.StationSpec.for_bend(
             layout.open.containment["bend"], d["grid"], h, dx, d["spinup"], d["sample_every"])
     return Scene(cfg, spec, params, particles, layout, source, stations)
+
+
+def _reordered(layout: geometry.Layout, order) -> geometry.Layout:
+    """The layout with its particle slots permuted (``order`` a permutation of 0..N-1)."""
+    def take(a):
+        return None if a is None else a[order]
+    return dataclasses.replace(layout, position=take(layout.position), kind=take(layout.kind),
+                               velocity=take(layout.velocity), volume=take(layout.volume),
+                               flow_direction=take(layout.flow_direction))
 
 
 def les_params(cfg: dict) -> dict:
@@ -191,6 +206,8 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
         profile=tuple(tuple(pair) for pair in cfg["open"]["profile"]),
         outflow=cfg["open"]["outflow"],
         outflow_axial=cfg["open"]["outflow_axial"],
+        outflow_capacity=(cfg["open"]["outflow_capacity"]
+                          or 2 * o.zone_count + 16),
     )
 
 

@@ -99,6 +99,9 @@ class OpenSpec:
       (far from every other particle, one particle per spot, ``parking_spacing`` above the
       neighbour-list cut-off so parked particles have no neighbours at all).
     containment: where fluid may be (see ``Containment``).
+    outflow_capacity: the most outflow particles at once. With a dense neighbour list the
+      outflow equations are evaluated on that many gathered rows instead of on every
+      particle (``Status.OUTFLOW_FULL`` stops a run that exceeds it); 0 = every row.
     """
 
     inlet_point: tuple[float, ...]
@@ -114,6 +117,7 @@ class OpenSpec:
     profile: tuple[tuple[float, float], ...] = ()
     outflow: str = "convective"
     outflow_axial: bool = False
+    outflow_capacity: int = 0
 
     def __post_init__(self):
         if self.outflow not in ("convective", "characteristic"):
@@ -133,7 +137,11 @@ class Spec:
     """dim: 2 or 3.  dx: initial spacing (m).  h: kernel support radius (m).
     effects: names from ``EFFECTS``.  domain, neighbors, time: see their classes.
     dtype: 'float32' or 'float64'.  eps_factor: epsilon / h of eq. 10 (0.1 = paper).
-    open: inlet, outlet and reservoir of the ``open_boundaries`` effect, else None."""
+    open: inlet, outlet and reservoir of the ``open_boundaries`` effect, else None.
+    wall_rows: the last ``wall_rows`` slots are wall particles for the whole run (the
+      scene puts them there). With a dense neighbour list their rows get only what walls
+      need, continuity (eq. 9) and the no-slip extrapolation, not the momentum, LES,
+      shifting or outflow sums; 0 = every row gets every term."""
 
     dim: int
     dx: float
@@ -145,6 +153,7 @@ class Spec:
     dtype: str = "float32"
     eps_factor: float = 0.1
     open: OpenSpec | None = None
+    wall_rows: int = 0
 
     def __post_init__(self):
         unknown = set(self.effects) - set(EFFECTS)

@@ -38,6 +38,7 @@ class Status(enum.IntFlag):
     RESERVOIR_EMPTY = 32
     PARKING_FULL = 64
     NEIGHBOR_OVERFLOW = 128  # set on the host: the list still overflows after re-allocation
+    OUTFLOW_FULL = 256  # more outflow particles than OpenSpec.outflow_capacity
 
 
 class Particles(NamedTuple):

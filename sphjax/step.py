@@ -39,12 +39,16 @@ def guard_flags(spec: Spec, params: Params, new: SimState, dt):
         escaped = escaped & (p.kind != Kind.PARKED)
         flowing = (p.kind == Kind.FLUID) | (p.kind == Kind.INFLOW) | (p.kind == Kind.OUTFLOW)
         through_wall = flowing & ~open_boundary.contained(spec, p.position)
+    outflow_full = False
+    if spec.has("open_boundaries") and spec.open.outflow_capacity:
+        outflow_full = jnp.sum(p.kind == Kind.OUTFLOW) > spec.open.outflow_capacity
     status = (
         jnp.where(jnp.all(finite), 0, Status.NONFINITE)
         | jnp.where(dt < spec.time.dt_floor, Status.DT_FLOOR, 0)
         | jnp.where(jnp.any(bad_density), Status.DENSITY_RANGE, 0)
         | jnp.where(jnp.any(escaped), Status.ESCAPED, 0)
         | jnp.where(jnp.any(through_wall), Status.THROUGH_WALL, 0)
+        | jnp.where(outflow_full, Status.OUTFLOW_FULL, 0)
     ).astype(jnp.int32)
     bad = ~finite | bad_density | escaped | through_wall
     return status, bad

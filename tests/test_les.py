@@ -10,7 +10,7 @@ import pytest
 
 from sphjax import kernels
 from sphjax.geometry import lattice
-from sphjax.neighbors import all_pairs_idx, gather_pairs, make_space
+from sphjax.neighbors import all_pairs_idx, gather_pairs, make_space, take_a, take_b
 from sphjax.physics import les
 from sphjax.state import Params
 
@@ -26,7 +26,8 @@ def fields(velocity_fn):
     grad_f = kernels.grad_factor(pairs.r, H, 2)
     vol = jnp.full(pairs.b.shape, DX**2)
     vel = jnp.asarray(velocity_fn(pos))
-    grad = les.velocity_gradient(pairs, within, grad_f, vel, vol, n)
+    v_ab = take_a(pairs, vel) - take_b(pairs, vel)[0]
+    grad = les.velocity_gradient(pairs, within, grad_f, v_ab, vol, n)
     params = Params.create(dim=2, dtype=jnp.float64, rho0=RHO0, c0=10.0, les_cs=0.12,
                            les_ci=0.0066)
     tau, nu_t, s_mag = les.stress(grad, jnp.full(n, RHO0), params, H)

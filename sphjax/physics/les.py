@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from sphjax.neighbors import Pairs, pair_sum
+from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 
 
-def velocity_gradient(pairs: Pairs, within, grad_f, velocity, volume_b, n: int):
-    """(N, d, d) with [a, i, j] = d v_i / d x_j at particle a."""
-    dv = velocity[pairs.b] - velocity[pairs.a]
+def velocity_gradient(pairs: Pairs, within, grad_f, v_ab, volume_b, n: int):
+    """(R, d, d) with [a, i, j] = d v_i / d x_j at the particle of each row;
+    ``v_ab`` = v_a - v_b per pair."""
+    dv = -v_ab
     grad_w = grad_f[..., None] * pairs.x_ab
     term = volume_b[..., None, None] * dv[..., :, None] * grad_w[..., None, :]
     return pair_sum(jnp.where(within[..., None, None], term, 0.0), pairs, n)
@@ -52,7 +53,8 @@ def stress(grad, density, params, h: float):
 def acceleration(pairs: Pairs, within, grad_f, tau, density, mass_b):
     """Per-pair sum_b m_b (T_a / rho_a^2 + T_b / rho_b^2) . grad_a W_ab (pairs, d)."""
     t_over = tau / density[:, None, None] ** 2
-    pair_t = t_over[pairs.a] + t_over[pairs.b]
+    (t_over_b,) = take_b(pairs, t_over)
+    pair_t = take_a(pairs, t_over) + t_over_b
     grad_w = grad_f[..., None] * pairs.x_ab
     acc = mass_b[..., None] * jnp.einsum("...ij,...j->...i", pair_t, grad_w)
     return jnp.where(within[..., None], acc, 0.0)

@@ -36,15 +36,17 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from sphjax import eos, kernels
-from sphjax.neighbors import Pairs, pair_sum
+from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 from sphjax.physics.context import PairContext
 from sphjax.spec import OpenSpec
 from sphjax.state import Kind, Params, Particles
 
 
 def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: Params,
-                  open_spec: OpenSpec, h: float, dim: int, with_viscosity: bool):
-    """(acceleration (N, d), density rate (N,) or None) for outflow particles.
+                  open_spec: OpenSpec, h: float, dim: int, with_viscosity: bool,
+                  rows=slice(None)):
+    """(acceleration (R, d), density rate (R,) or None) on the rows of ``pairs``, the
+    particles ``rows`` (a slice or an index array; default all, R = N).
 
     Rows of other kinds hold values that the caller must discard. The density rate is
     None in the convective mode (eq. 9 applies unchanged).
@@ -52,7 +54,7 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     n = particles.n
     dtype = ctx.r.dtype
     normal = jnp.asarray(open_spec.outlet_normal, dtype)
-    kind_b = particles.kind[pairs.b]
+    kind_b = ctx.kind_b
     flowing = ctx.within & ((kind_b == Kind.FLUID) | (kind_b == Kind.OUTFLOW))
     vol_b = ctx.m_b / ctx.rho_b
     vel = particles.velocity
@@ -61,7 +63,9 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     w_ab = jnp.where(flowing, vol_b * kernels.w(ctx.r, h, dim), 0.0)
     vn = vel @ normal
     w_self = particles.mass / particles.density * kernels.w(jnp.zeros((), dtype), h, dim)
-    v_conv = (pair_sum(w_ab * vn[pairs.b], pairs, n) + w_self * vn) / (
+    w_self, vn_a = w_self[rows], vn[rows]
+    vn_b, rho_own_b = take_b(pairs, vn, particles.density)
+    v_conv = (pair_sum(w_ab * vn_b, pairs, n) + w_self * vn_a) / (
         pair_sum(w_ab, pairs, n) + w_self)
 
     s_ab = ctx.x_ab @ normal  # x_ob . n
@@ -85,10 +89,10 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     norm = pair_sum(w_up * s_ab, pairs, n)
     norm = jnp.where(norm > 0, norm, 1.0)
 
-    def d_dn(phi):
-        return pair_sum(w_up * (phi[pairs.a] - phi[pairs.b]), pairs, n) / norm
+    def d_dn(phi, phi_b):
+        return pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n) / norm
 
-    c = eos.sound_speed(particles.density, params)
-    accel = accel - (c * d_dn(vn))[:, None] * normal
-    drho = -(v_conv + c) * d_dn(particles.density)
+    c = eos.sound_speed(particles.density[rows], params)
+    accel = accel - (c * d_dn(vn, vn_b))[:, None] * normal
+    drho = -(v_conv + c) * d_dn(particles.density, rho_own_b)
     return accel, drho

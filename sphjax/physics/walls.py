@@ -22,15 +22,18 @@ from sphjax.neighbors import Pairs, pair_sum
 from sphjax.state import Kind
 
 
-def viscous_velocity(particles, pairs: Pairs, h: float, dim: int):
-    """(N, d) velocity used by the viscous term: extrapolated on walls, v elsewhere."""
+def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim: int,
+                     rows=slice(None)):
+    """Velocity used by the viscous term on the rows of ``pairs`` (the particles
+    ``rows``, a slice or index array; default all, shape (N, d)): extrapolated on walls,
+    v elsewhere. ``kind_b``, ``velocity_b``: the neighbours' kind and velocity per pair."""
     n = particles.n
-    kind_b = particles.kind[pairs.b]
     flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
     fluid_b = flowing & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
-    mean_v = pair_sum(weight[..., None] * particles.velocity[pairs.b], pairs, n)
+    mean_v = pair_sum(weight[..., None] * velocity_b, pairs, n)
     mean_v = mean_v / jnp.where(total > 0, total, 1.0)[:, None]
-    wall = (particles.kind == Kind.WALL) & (total > 0)
-    return jnp.where(wall[:, None], 2.0 * particles.velocity - mean_v, particles.velocity)
+    velocity = particles.velocity[rows]
+    wall = (particles.kind[rows] == Kind.WALL) & (total > 0)
+    return jnp.where(wall[:, None], 2.0 * velocity - mean_v, velocity)
