@@ -80,13 +80,18 @@ def scene_for(resolution: int, h_over_dx: float = 3.0, fmt: str = "dense", effec
 
 def sort_by_cell(scene, cell: float):
     """Permute the particle slots into cell order (lexicographic, x slowest): neighbours
-    in space become neighbours in memory. The physics does not depend on slot order."""
+    in space become neighbours in memory. The physics does not depend on slot order,
+    except that walls stay the last ``spec.wall_rows`` slots: each group is sorted apart."""
     import jax
     import numpy as np
 
+    from sphjax.state import Kind
+
     pos = np.asarray(scene.particles.position)
     cells = np.floor(pos / cell).astype(np.int64)
-    order = np.lexsort(tuple(cells[:, k] for k in reversed(range(pos.shape[1]))))
+    wall = np.asarray(scene.particles.kind) == Kind.WALL
+    keys = tuple(cells[:, k] for k in reversed(range(pos.shape[1]))) + (wall,)
+    order = np.lexsort(keys)  # the last key (wall) is the primary one
     scene.particles = jax.tree.map(lambda a: a[order], scene.particles)
     return scene
 

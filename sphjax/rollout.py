@@ -74,6 +74,18 @@ def describe_failure(spec: Spec, state: SimState) -> str:
     return "\n".join(lines)
 
 
+def check_wall_rows(spec: Spec, particles) -> None:
+    """``Spec.wall_rows``: the rates give the last slots wall treatment only, so they must
+    hold walls (``Scene`` puts them there; a permuted state would be silently wrong)."""
+    if spec.wall_rows:
+        tail = np.asarray(particles.kind[particles.n - spec.wall_rows:])
+        if not np.all(tail == Kind.WALL):
+            raise ValueError(f"Spec.wall_rows = {spec.wall_rows}, but the last "
+                             f"{spec.wall_rows} particle slots are not all walls: keep "
+                             "wall particles last (as sphjax.scene builds them) or set "
+                             "wall_rows=0")
+
+
 def _observed_body(step, params, t_end, observe, every):
     """Scan body over ``every`` steps followed by one ``observe`` (or plain steps)."""
 
@@ -166,6 +178,7 @@ class Runner:
                                  self.observe, self.sample_every)
 
     def allocate(self, state: SimState):
+        check_wall_rows(self.spec, state.particles)
         self.neighbors = self.neighbor_fn.allocate(
             state.particles.position, extra_capacity=self.extra_capacity
         )
