@@ -148,6 +148,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "neighbors": {
         "format": Key(str, "dense", "jax-md list format", choices=("dense", "sparse")),
+        "blocked": Key(bool, False, "build the list and evaluate the rates in blocks of "
+                       "neighbors.block_rows rows (bounded memory: no temporary grows with "
+                       "N; dense only); false = jax-md's build, whole-list rates"),
+        "block_rows": Key(int, 4096, "rows a block when neighbors.blocked", lo=1),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
         "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "
@@ -280,6 +284,9 @@ def _check_elem(name, v, key: Key):
 def _check_consistency(cfg: dict, raw: dict):
     dim = cfg["scene"]["dimension"]
     geom = cfg["scene"]["geometry"]
+    if cfg["neighbors"]["blocked"] and cfg["neighbors"]["format"] != "dense":
+        raise ConfigError("neighbors.blocked: blocks need a dense list; set "
+                          "neighbors.format = \"dense\" or neighbors.blocked = false")
     gkeys = GEOMETRY_KEYS[geom]
     given = set(raw.get("geometry", {}))
     extra = given - gkeys

@@ -41,12 +41,18 @@ class Domain:
 
 @dataclasses.dataclass(frozen=True)
 class NeighborSpec:
-    """cutoff: kernel support h (m); skin: extra radius (m); format: 'dense'|'sparse'."""
+    """cutoff: kernel support h (m); skin: extra radius (m); format: 'dense'|'sparse'.
+    blocked: build the list (``sphjax.cells``: jax-md's cell test, in blocks of rows) and
+    evaluate the rates (``sphjax.physics.rates.by_rows``) in blocks of ``block_rows``
+    rows, so that no temporary grows with N x K; dense only. False: jax-md's build and
+    whole-list rates."""
 
     cutoff: float
     skin: float
     capacity_multiplier: float = 1.25
     format: str = "dense"
+    blocked: bool = False
+    block_rows: int = 4096
 
 
 def make_space(domain: Domain):
@@ -73,6 +79,12 @@ def make_space(domain: Domain):
 
 def neighbor_fn(domain: Domain, spec: NeighborSpec):
     """jax-md ``NeighborListFns`` for this domain (cell list, skin, capacity)."""
+    if spec.blocked:
+        if spec.format != "dense":
+            raise ValueError("neighbors.blocked builds dense lists only")
+        from sphjax.cells import blocked_neighbor_fn
+
+        return blocked_neighbor_fn(domain, spec)
     box = jnp.asarray(domain.box)
     if any(domain.periodic):
         disp, _ = space.periodic(box)

@@ -118,6 +118,8 @@ def build(cfg: dict, source: str = "") -> Scene:
             cutoff=h,
             skin=skin_over_dx * dx,
             capacity_multiplier=cfg["neighbors"]["capacity_multiplier"],
+            blocked=cfg["neighbors"]["blocked"],
+            block_rows=cfg["neighbors"]["block_rows"],
             format=cfg["neighbors"]["format"],
         ),
         time=TimeSpec(

@@ -13,6 +13,7 @@ from sphjax.state import Params
 
 
 def random_scene(dim, periodic, fmt, n_side=None):
+    """``fmt``: 'dense', 'sparse' or 'blocked' (dense, built by ``sphjax.cells``)."""
     n_side = n_side or (12 if dim == 2 else 8)
     dx = 0.1
     side = n_side * dx
@@ -29,7 +30,10 @@ def random_scene(dim, periodic, fmt, n_side=None):
     h = 2.5 * dx
     spec = Spec(dim=dim, dx=dx, h=h, effects=frozenset({"viscosity", "shifting", "body_force"} |
                 ({"periodic"} if periodic else set())), domain=domain,
-                neighbors=NeighborSpec(cutoff=h, skin=0.05, format=fmt),
+                neighbors=NeighborSpec(cutoff=h, skin=0.05,
+                                       format="sparse" if fmt == "sparse" else "dense",
+                                       blocked=fmt == "blocked",
+                                       block_rows=100),
                 time=TimeSpec(), dtype="float64")
     particles = Particles(
         position=jnp.asarray(pos),
@@ -45,9 +49,11 @@ def random_scene(dim, periodic, fmt, n_side=None):
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("periodic", [True, False])
-@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+@pytest.mark.parametrize("fmt", ["dense", "sparse", "blocked"])
 def test_neighbor_sums_equal_brute_force(dim, periodic, fmt):
-    spec, params, particles = random_scene(dim, periodic, fmt)
+    # the blocked builder needs 3 cells along a periodic axis: 10 spacings in 3D
+    n_side = 10 if (fmt == "blocked" and dim == 3) else None
+    spec, params, particles = random_scene(dim, periodic, fmt, n_side)
     nbr_fn = neighbors.neighbor_fn(spec.domain, spec.neighbors)
     nbrs = nbr_fn.allocate(particles.position)
     rates = make_rates(spec)
@@ -72,3 +78,72 @@ def test_gradient_through_padded_neighbour_slots_is_finite():
     g = jax.grad(lambda x: jnp.sum(rates(params, particles._replace(position=x), nbrs.idx)
                                    .acceleration ** 2))(particles.position)
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def neighbour_sets(idx, n):
+    idx = np.asarray(idx)
+    return [frozenset(row[row < n].tolist()) for row in idx]
+
+
+def test_blocked_builder_lists_the_same_pairs_as_jax_md():
+    """Same cells, same test, blocks of rows: the same neighbours in every row, the same
+    capacities, at allocation and after a rebuild inside ``update``, on a bend (walls,
+    inflow, outflow, a parked reservoir; non-periodic 3D) with blocks not dividing N."""
+    import dataclasses
+
+    from helpers import load
+
+    sc = load("bend_re500_cpu", "geometry.resolution=4")
+    pos = sc.particles.position
+    n = pos.shape[0]
+    ref = neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors)
+    blk = neighbors.neighbor_fn(sc.spec.domain, dataclasses.replace(
+        sc.spec.neighbors, blocked=True, block_rows=333))
+    a, b = ref.allocate(pos), blk.allocate(pos)
+    assert b.idx.shape == a.idx.shape and b.cell_list_capacity == a.cell_list_capacity
+    assert neighbour_sets(b.idx, n) == neighbour_sets(a.idx, n)
+    rng = np.random.default_rng(3)
+    moved = pos + jnp.asarray(rng.uniform(-0.4, 0.4, pos.shape) * sc.spec.neighbors.skin,
+                              pos.dtype)
+    a2, b2 = jax.jit(ref.update)(moved, a), jax.jit(blk.update)(moved, b)
+    assert not bool(b2.did_buffer_overflow)
+    assert np.array_equal(np.asarray(b2.reference_position), np.asarray(moved))  # rebuilt
+    assert neighbour_sets(b2.idx, n) == neighbour_sets(a2.idx, n)
+    # below half the skin nothing is rebuilt
+    still = jax.jit(blk.update)(pos + 0.1 * sc.spec.neighbors.skin, b)
+    assert np.array_equal(np.asarray(still.reference_position), np.asarray(pos))
+
+
+def test_blocked_builder_flags_overflow():
+    spec, params, particles = random_scene(2, False, "blocked")
+    fn = neighbors.neighbor_fn(spec.domain, spec.neighbors)
+    nbrs = fn.allocate(particles.position)
+    centre = jnp.mean(particles.position, axis=0)
+    crowded = centre + 0.5 * (particles.position - centre)  # four times the density
+    assert bool(fn.update(crowded, nbrs).did_buffer_overflow)
+    # re-allocation at the new positions has room again
+    assert not bool(fn.update(crowded, fn.allocate(crowded)).did_buffer_overflow)
+
+
+def test_blocked_run_matches_whole_list_run():
+    """50 steps of the open channel blocked (list and rates in blocks of 100 rows) and
+    not: the same state to float64 round-off (the builders order neighbours differently,
+    so sums differ in the last bits only)."""
+    from helpers import load
+
+    from sphjax.rollout import Runner
+
+    runs = []
+    for blocked in ("false", "true"):
+        sc = load("channel_open", "geometry.length=1.0", "geometry.resolution=8",
+                  'run.dtype="float64"', f"neighbors.blocked={blocked}",
+                  "neighbors.block_rows=100")
+        runs.append(Runner(sc.spec, chunk_steps=25).run(sc.params, sc.initial_state(), 1e9,
+                                                        max_steps=50))
+    a, b = (r.particles for r in runs)
+    assert int(runs[0].step) == int(runs[1].step) == 50
+    np.testing.assert_array_equal(np.asarray(a.kind), np.asarray(b.kind))
+    np.testing.assert_allclose(np.asarray(b.position), np.asarray(a.position), rtol=0,
+                               atol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0,
+                               atol=1e-10 * float(np.max(np.abs(np.asarray(a.velocity)))))

@@ -112,6 +112,20 @@ def pair_context(spec: Spec, pairs, particles: Particles, nb: NeighbourValues, r
     )
 
 
+def by_rows(fn, idx, rows, block: int, n: int):
+    """``fn(idx_block, rows_block)`` -> per-row results (a pytree of (B, ...)), evaluated
+    over blocks of ``block`` rows with ``lax.map`` and joined: the pair temporaries are
+    those of one block. Padding rows have index ``n`` (every pair masked)."""
+    r = rows.shape[0]
+    n_blocks = -(-r // block)
+    pad = n_blocks * block - r
+    idx_p = jnp.pad(idx, ((0, pad), (0, 0)), constant_values=n)
+    rows_p = jnp.pad(rows, (0, pad), constant_values=n)
+    out = jax.lax.map(lambda a: fn(*a), (idx_p.reshape(n_blocks, block, idx.shape[1]),
+                                         rows_p.reshape(n_blocks, block)))
+    return jax.tree.map(lambda x: x.reshape((n_blocks * block,) + x.shape[2:])[:r], out)
+
+
 def make_rates(spec: Spec):
     """Return ``rates(params, particles, idx) -> Rates`` for this scene.
 
@@ -124,9 +138,17 @@ def make_rates(spec: Spec):
       stress are never used) and dt is set by fluid particles only;
     * outflow rows, ``spec.open.outflow_capacity`` rows gathered by kind: the outflow
       equations (eqs. 14-17), which the other rows would discard.
+
+    The work runs in stages, each needing the previous one's per-particle result at every
+    neighbour: summed density; the walls' no-slip velocity and continuity; the pair sums
+    of eqs. 9-11 (and the LES velocity gradient); the LES stress divergence. With
+    ``spec.neighbors.blocked`` every stage runs over blocks of ``block_rows`` rows
+    (``by_rows``), so no pair temporary spans the whole list; otherwise each group's
+    pairs are gathered once and shared by the stages.
     """
     displacement, _ = make_space(spec.domain)
     dense = spec.neighbors.format == "dense"
+    blocked = dense and spec.neighbors.blocked
     need_signal = spec.time.fixed_dt is None
     h_dt = spec.smoothing_length
     n_wall = spec.wall_rows if dense else 0
@@ -139,96 +161,145 @@ def make_rates(spec: Spec):
         dtype = particles.position.dtype
         kind = particles.kind
         mob = slice(0, m)
-        pairs = gather_pairs(idx[:m] if dense else idx, particles.position, displacement,
-                             dense)
-        wall_pairs = None
+        groups = {"mobile": (idx[:m], jnp.arange(m)) if dense else (idx, None)}
         if n_wall:
-            wall_pairs = gather_pairs(idx[m:], particles.position, displacement, dense,
-                                      rows=jnp.arange(m, n))
-        nb = neighbour_values(pairs, particles)
-        wall_nb = neighbour_values(wall_pairs, particles) if n_wall else None
-        if open_:
-            # parked particles neither receive nor give anything (exactly, by mask)
-            pairs = pairs._replace(mask=pairs.mask & (take_a(pairs, kind) != Kind.PARKED)
-                                   & (nb.kind != Kind.PARKED))
-            if n_wall:
-                wall_pairs = wall_pairs._replace(mask=wall_pairs.mask
-                                                 & (wall_nb.kind != Kind.PARKED))
+            groups["wall"] = (idx[m:], jnp.arange(m, n))
+        cache = {}
+
+        def pairs_of(group, i, r):
+            """Pairs of rows ``r`` and their neighbour values; parked ends masked."""
+            if not blocked and group in cache:
+                return cache[group]
+            pairs = gather_pairs(i, particles.position, displacement, dense, r)
+            nb = neighbour_values(pairs, particles)
+            if open_:  # parked particles neither receive nor give anything (by mask)
+                pairs = pairs._replace(mask=pairs.mask & (take_a(pairs, kind) != Kind.PARKED)
+                                       & (nb.kind != Kind.PARKED))
+            if not blocked:
+                cache[group] = pairs, nb
+            return pairs, nb
+
+        def stage(group, fn):
+            """fn(pairs, nb, rows) -> per-row results, on every row of the group."""
+            i, r = groups[group]
+
+            def on(ib, rb):
+                pairs, nb = pairs_of(group, ib, rb)
+                return fn(pairs, nb, slice(None) if pairs.rows is None else pairs.rows)
+
+            return by_rows(on, i, r, spec.neighbors.block_rows, n) if blocked else on(i, r)
 
         rho = particles.density
         if spec.has("summation_density"):
             with jax.named_scope("summation_density"):
-                rho = rho.at[mob].set(summed_density(spec, particles, pairs, nb.mass, mob))
+                rho = rho.at[mob].set(stage("mobile", lambda pairs, nb, rows: summed_density(
+                    spec, particles, pairs, nb.mass, rows)))
         p = eos.pressure(rho, params)
-        v_visc = None
-        if spec.has("no_slip"):
+
+        v_visc, drho_wall = None, None
+        if n_wall:
+            def wall_terms(pairs, nb, rows):
+                v_ab = take_a(pairs, particles.velocity) - nb.velocity
+                wctx = PairContext(  # what continuity needs, nothing else
+                    mask=pairs.mask, within=None, x_ab=pairs.x_ab, r=pairs.r,
+                    grad_f=kernels.grad_factor(pairs.r, spec.h, spec.dim), m_b=nb.mass,
+                    rho_a=None, rho_b=None, p_a=None, p_b=None, v_ab=v_ab, v_ab_viscous=v_ab,
+                    kind_a=None, kind_b=nb.kind, h_smooth=spec.smoothing_length,
+                    eps_factor=spec.eps_factor)
+                out = {"drho": pair_sum(continuity.density_rate(wctx, params), pairs, n)}
+                if spec.has("no_slip"):
+                    out["v_visc"] = walls.viscous_velocity(particles, pairs, nb.kind,
+                                                           nb.velocity, spec.h, spec.dim, rows)
+                return out
+
+            with jax.named_scope("walls"):
+                wall_out = stage("wall", wall_terms)
+            drho_wall = wall_out["drho"]
+            if spec.has("no_slip"):
+                v_visc = particles.velocity.at[m:].set(wall_out["v_visc"])
+        elif spec.has("no_slip"):
             with jax.named_scope("no_slip"):
-                if n_wall:
-                    v_wall = walls.viscous_velocity(particles, wall_pairs, wall_nb.kind,
-                                                    wall_nb.velocity, spec.h, spec.dim,
-                                                    slice(m, n))
-                    v_visc = particles.velocity.at[m:].set(v_wall)
-                else:
-                    v_visc = walls.viscous_velocity(particles, pairs, nb.kind, nb.velocity,
-                                                    spec.h, spec.dim)
-        ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)
+                v_visc = particles.velocity.at[mob].set(stage(
+                    "mobile", lambda pairs, nb, rows: walls.viscous_velocity(
+                        particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows)))
 
-        drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
-        if spec.has("density_diffusion"):
-            with jax.named_scope("density_diffusion"):
-                drho = drho + pair_sum(diffusion.density_rate(
-                    ctx, params, ctx.kind_a, ctx.kind_b), pairs, n)
+        def mobile_terms(pairs, nb, rows):
+            ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)
+            out = {}
+            drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
+            if spec.has("density_diffusion"):
+                with jax.named_scope("density_diffusion"):
+                    drho = drho + pair_sum(diffusion.density_rate(
+                        ctx, params, ctx.kind_a, ctx.kind_b), pairs, n)
+            out["drho"] = drho
+            pair_accel = pressure.acceleration(ctx, params)
+            if spec.has("viscosity"):
+                with jax.named_scope("viscosity"):
+                    pair_accel = pair_accel + viscosity.acceleration(ctx, params)
+            out["accel"] = pair_sum(pair_accel, pairs, n)
+            if spec.has("les"):
+                with jax.named_scope("les"):
+                    out["grad_v"] = les.velocity_gradient(pairs, ctx.within, ctx.grad_f,
+                                                          ctx.v_ab, ctx.m_b / ctx.rho_b, n)
+            if open_ and not out_cap:  # the outflow equations on every row
+                with jax.named_scope("open_boundaries"):
+                    out["out_accel"], out_drho = outflow.outflow_rates(
+                        ctx, pairs, particles, params, spec.open, spec.h, spec.dim,
+                        spec.has("viscosity"), rows)
+                    if out_drho is not None:
+                        out["out_drho"] = out_drho
+            if spec.has("shifting"):
+                with jax.named_scope("shifting"):
+                    out["shift"] = shifting.shift_velocity(ctx, pairs, params, n)
+            if need_signal:
+                xv = (jnp.abs(jnp.sum(ctx.x_ab * ctx.v_ab, axis=-1)) * h_dt
+                      / (ctx.r**2 + ctx.eps2))
+                out["signal"] = pair_max(jnp.where(ctx.mask, xv, 0.0), pairs, n)
+            return out
+
+        out = stage("mobile", mobile_terms)
+        drho, accel = out["drho"], out["accel"]
+        kind_m = kind[mob]
         if spec.has("summation_density"):
-            drho = jnp.where(kind[mob] == Kind.FLUID, 0.0, drho)
-
-        pair_accel = pressure.acceleration(ctx, params)
-        if spec.has("viscosity"):
-            with jax.named_scope("viscosity"):
-                pair_accel = pair_accel + viscosity.acceleration(ctx, params)
+            drho = jnp.where(kind_m == Kind.FLUID, 0.0, drho)
         if spec.has("les"):
             with jax.named_scope("les"):
-                grad_v = les.velocity_gradient(pairs, ctx.within, ctx.grad_f, ctx.v_ab,
-                                               ctx.m_b / ctx.rho_b, n)
-                tau, _, _ = les.stress(grad_v, rho[mob], params, spec.h)
-                tau = jnp.where((kind[mob] == Kind.FLUID)[:, None, None], tau, 0.0)
+                tau, _, _ = les.stress(out["grad_v"], rho[mob], params, spec.h)
+                tau = jnp.where((kind_m == Kind.FLUID)[:, None, None], tau, 0.0)
                 tau = jnp.zeros((n, spec.dim, spec.dim), dtype).at[mob].set(tau)
-                pair_accel = pair_accel + les.acceleration(pairs, ctx.within, ctx.grad_f, tau,
-                                                           rho, ctx.m_b)
-        accel = pair_sum(pair_accel, pairs, n)
+
+                def stress_terms(pairs, nb, rows):
+                    within = pairs.mask & (pairs.r < spec.h)
+                    grad_f = kernels.grad_factor(pairs.r, spec.h, spec.dim)
+                    return pair_sum(les.acceleration(pairs, within, grad_f, tau, rho, nb.mass),
+                                    pairs, n)
+
+                accel = accel + stage("mobile", stress_terms)
         if spec.has("body_force"):
             with jax.named_scope("body_force"):
                 accel = accel + params.body_force
 
         if open_:
             with jax.named_scope("open_boundaries"):
-                accel, drho = _outflow(spec, params, particles, idx, pairs, ctx, rho, p,
-                                       v_visc, accel, drho, m, out_cap, displacement, dense)
-                prescribed = (kind[mob] == Kind.INFLOW) | (kind[mob] == Kind.PARKED)
+                is_out = kind_m == Kind.OUTFLOW
+                if out_cap:
+                    accel, drho = _outflow_rows(spec, params, particles, idx, rho, p, v_visc,
+                                                accel, drho, m, out_cap, displacement, dense)
+                else:
+                    accel = jnp.where(is_out[:, None], out["out_accel"], accel)
+                    if "out_drho" in out:
+                        drho = jnp.where(is_out, out["out_drho"], drho)
+                prescribed = (kind_m == Kind.INFLOW) | (kind_m == Kind.PARKED)
                 drho = jnp.where(prescribed, 0.0, drho)
                 accel = jnp.where(prescribed[:, None], 0.0, accel)
 
-        shift_v = None
-        if spec.has("shifting"):
-            with jax.named_scope("shifting"):
-                shift_v = shifting.shift_velocity(ctx, pairs, params, n)
-                if open_:  # shifting moves fluid particles only
-                    shift_v = jnp.where((kind[mob] == Kind.FLUID)[:, None], shift_v, 0.0)
-
-        signal = None
-        if need_signal:
-            xv = jnp.abs(jnp.sum(ctx.x_ab * ctx.v_ab, axis=-1)) * h_dt / (ctx.r**2 + ctx.eps2)
-            signal = pair_max(jnp.where(ctx.mask, xv, 0.0), pairs, n)
+        shift_v = out.get("shift")
+        if shift_v is not None and open_:  # shifting moves fluid particles only
+            shift_v = jnp.where((kind_m == Kind.FLUID)[:, None], shift_v, 0.0)
+        signal = out.get("signal")
 
         if n_wall:  # walls: eq. 9 only; zero acceleration, shift and signal
-            v_ab = take_a(wall_pairs, particles.velocity) - wall_nb.velocity
-            wctx = PairContext(  # what continuity needs, nothing else
-                mask=wall_pairs.mask, within=None, x_ab=wall_pairs.x_ab, r=wall_pairs.r,
-                grad_f=kernels.grad_factor(wall_pairs.r, spec.h, spec.dim),
-                m_b=wall_nb.mass, rho_a=None, rho_b=None, p_a=None, p_b=None, v_ab=v_ab,
-                v_ab_viscous=v_ab, kind_a=None, kind_b=wall_nb.kind,
-                h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor)
-            drho = jnp.concatenate([drho, pair_sum(continuity.density_rate(wctx, params),
-                                                   wall_pairs, n)])
+            drho = jnp.concatenate([drho, drho_wall])
             accel = jnp.concatenate([accel, jnp.zeros((n_wall, spec.dim), dtype)])
             if shift_v is not None:
                 shift_v = jnp.concatenate([shift_v, jnp.zeros((n_wall, spec.dim), dtype)])
@@ -239,20 +310,13 @@ def make_rates(spec: Spec):
     return rates
 
 
-def _outflow(spec, params, particles, idx, pairs, ctx, rho, p, v_visc, accel, drho, m,
-             out_cap, displacement, dense):
-    """Replace the rates of outflow particles by eqs. 14-17 (rows 0 .. m-1)."""
+def _outflow_rows(spec, params, particles, idx, rho, p, v_visc, accel, drho, m, out_cap,
+                  displacement, dense):
+    """Replace the rates of outflow particles (rows 0 .. m-1) by eqs. 14-17, evaluated
+    on ``out_cap`` rows gathered by kind: fixed size, padded with row index N (all pairs
+    masked)."""
     kind = particles.kind
     is_out = kind[:m] == Kind.OUTFLOW
-    if not out_cap:  # every mobile row
-        out_accel, out_drho = outflow.outflow_rates(
-            ctx, pairs, particles, params, spec.open, spec.h, spec.dim,
-            spec.has("viscosity"), slice(0, m))
-        accel = jnp.where(is_out[:, None], out_accel, accel)
-        if out_drho is not None:
-            drho = jnp.where(is_out, out_drho, drho)
-        return accel, drho
-    # the outflow rows, gathered: fixed size, padded with row index n (all pairs masked)
     n = particles.n
     rows = jnp.nonzero(is_out, size=out_cap, fill_value=n)[0]
     out_pairs = gather_pairs(idx[jnp.minimum(rows, n - 1)], particles.position,
