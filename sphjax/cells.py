@@ -96,16 +96,10 @@ def blocked_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbo
         idx, most = jax.lax.map(one_block, rows)
         return idx.reshape(-1, max_neighbors)[:n], jnp.max(most), jnp.max(counts)
 
-    def make(position, idx, most, fullest, max_neighbors, cell_capacity, error=None):
-        code = jnp.zeros((), jnp.uint8) if error is None else error.code
-        err = partition.PartitionError(code)
+    def flags(error_code, most, fullest, max_neighbors, cell_capacity):
+        err = partition.PartitionError(error_code)
         err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, most > max_neighbors)
-        err = err.update(PEC.CELL_LIST_OVERFLOW, fullest > cell_capacity)
-        return partition.NeighborList(
-            idx=idx, reference_position=position, error=err,
-            cell_list_capacity=cell_capacity, max_occupancy=max_neighbors,
-            format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
-            update_fn=update)
+        return err.update(PEC.CELL_LIST_OVERFLOW, fullest > cell_capacity)
 
     def allocate(position, extra_capacity: int = 0, **_):
         position = jnp.asarray(position)
@@ -118,16 +112,22 @@ def blocked_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbo
         max_neighbors = max(max_neighbors, 1)
         idx, most, fullest = jax.jit(build, static_argnums=(1, 2))(
             position, max_neighbors, cell_capacity)
-        return make(position, idx, most, fullest, max_neighbors, cell_capacity)
+        return partition.NeighborList(
+            idx=idx, reference_position=position,
+            error=flags(jnp.zeros((), jnp.uint8), most, fullest, max_neighbors, cell_capacity),
+            cell_list_capacity=cell_capacity, max_occupancy=max_neighbors,
+            format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
+            update_fn=update)
 
     def update(position, nbrs, **_):
         moved = displacement(position, nbrs.reference_position)
         stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
 
         def rebuild(_):
-            idx, most, fullest = build(position, nbrs.max_occupancy, nbrs.cell_list_capacity)
-            return make(position, idx, most, fullest, nbrs.max_occupancy,
-                        nbrs.cell_list_capacity, nbrs.error)
+            k, cap = nbrs.max_occupancy, nbrs.cell_list_capacity
+            idx, most, fullest = build(position, k, cap)
+            return nbrs.set(idx=idx, reference_position=position,
+                            error=flags(nbrs.error.code, most, fullest, k, cap))
 
         return jax.lax.cond(stale, rebuild, lambda _: nbrs, None)
 

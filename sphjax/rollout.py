@@ -103,11 +103,15 @@ def _observed_body(step, params, t_end, observe, every):
     return body
 
 
-def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1):
+def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
+               donate_neighbors: bool = False):
     """Jitted ``chunk(params, state, neighbors, acc, t_end) -> (state, neighbors, acc)``.
 
     ``observe(params, state, acc) -> acc`` (optional) runs after every ``sample_every``
     steps inside the scan (running diagnostics); ``acc`` is passed through otherwise.
+    ``donate_neighbors``: the input list's buffers are reused for the output list (the
+    (N, K) index array is most of a chunk's arguments); the caller must not use the list
+    it passed in again.
     """
     step = make_step(spec, neighbor_fn)
     every = sample_every if observe is not None else 1
@@ -115,14 +119,13 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
         raise ValueError(f"chunk of {n_steps} steps is not a multiple of sample_every = "
                          f"{every}")
 
-    @jax.jit
     def chunk(params: Params, state: SimState, neighbors, acc, t_end):
         body = _observed_body(step, params, t_end, observe, every)
         (state, neighbors, acc), _ = jax.lax.scan(body, (state, neighbors, acc), None,
                                                   length=n_steps // every)
         return state, neighbors, acc
 
-    return chunk
+    return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
 
 
 def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_end=jnp.inf,
@@ -174,14 +177,17 @@ class Runner:
     def __post_init__(self):
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
+        # the list is donated: a chunk that overflows is re-run on a fresh allocation
         self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps,
-                                 self.observe, self.sample_every)
+                                 self.observe, self.sample_every, donate_neighbors=True)
 
     def allocate(self, state: SimState):
         check_wall_rows(self.spec, state.particles)
-        self.neighbors = self.neighbor_fn.allocate(
-            state.particles.position, extra_capacity=self.extra_capacity
-        )
+        nbrs = self.neighbor_fn.allocate(state.particles.position,
+                                         extra_capacity=self.extra_capacity)
+        # the chunk donates the list: its buffers must not be the state's own
+        self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,
+                                                               copy=True))
         return self.neighbors
 
     def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
@@ -215,7 +221,7 @@ class Runner:
             if tries >= self.max_reallocations:
                 raise self._overflow_error(state, new_neighbors, tries)
             tries += 1
-            old = capacity(self.neighbors)
+            old = capacity(new_neighbors)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
             self.extra_capacity += max(4, per_particle // 2)
