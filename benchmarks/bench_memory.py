@@ -1,6 +1,8 @@
 """Device memory per particle of the full bend step, whole-list vs blocked (compile only).
 
     python benchmarks/bench_memory.py --resolutions 6 14 24 36 60 --block-rows 4096
+    python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
+        --block-rows 65536
 
 For each size the bend of ``bench_throughput.bend_config`` (every effect of the Re 43,000
 scene, float32, symplectic) is laid out on the host and a chunk of 2 steps is compiled
@@ -64,6 +66,8 @@ def main(argv=None):
     ap.add_argument("--capacity-resolution", type=int, default=14)
     ap.add_argument("--jaxmd-sample", type=int, default=20000)
     ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--config", help="a scene TOML instead of the benchmark bend (its "
+                    "geometry.resolution set from --resolutions)")
     a = ap.parse_args(argv)
 
     import jax
@@ -75,6 +79,12 @@ def main(argv=None):
     from sphjax.scene import from_dict
 
     def scene(res, blocked):
+        if a.config:
+            from sphjax.scene import load
+
+            return load(a.config, [f"geometry.resolution={res}", 'run.dtype="float32"',
+                                   f"neighbors.blocked={str(blocked).lower()}",
+                                   f"neighbors.block_rows={a.block_rows}"])
         cfg = bend_config(res)
         cfg["neighbors"] = {**cfg["neighbors"], "blocked": blocked,
                             "block_rows": a.block_rows}

@@ -23,7 +23,7 @@ the device memory a step needs) and the growth of the process's max RSS per part
 ``--profile`` (default on) times jitted parts at ``--profile-resolution``: the neighbour
 update without and with a rebuild, one rates pass (all pair terms), the pass without LES,
 no_slip or summation density, and the whole step. ``--layouts`` (default on) tries there:
-the jax-md sparse format and particles sorted by cell. ``--cost-model`` fits
+the jax-md sparse format, particles sorted by cell, and the blocked list and rates. ``--cost-model`` fits
 t_step / N = a + b n_nb on every size but the largest plus the smallest at h/dx0 =
 ``--fit-h``, checks it on the largest, and extrapolates to the paper's 4,042,185 and
 16,056,513 particles. ``--memory`` reports XLA's memory analysis of one rates pass, of
@@ -55,7 +55,8 @@ def bend_config(resolution: int, h_over_dx: float = 3.0, fmt: str = "dense",
                 effects=EFFECTS) -> dict:
     """A CPU-sized 90-degree bend (``geometry = "pipe_bend"``): D = 48 mm, Rc = 2.8 D,
     1 D upstream, 6 D downstream, water (nu = 1.005e-6 m^2/s), bulk inflow 10.5 mm/s,
-    c0 = 0.25 m/s; ``resolution`` particles across D (even)."""
+    c0 = 0.25 m/s; ``resolution`` particles across D (even). ``fmt``: 'dense', 'sparse'
+    or 'blocked' (dense, ``neighbors.blocked``: list and rates in blocks of 4096 rows)."""
     return {
         "scene": {"name": "bend_bench", "geometry": "pipe_bend", "dimension": 3,
                   "effects": list(effects)},
@@ -67,7 +68,8 @@ def bend_config(resolution: int, h_over_dx: float = 3.0, fmt: str = "dense",
         "initial": {"velocity": "uniform", "amplitude": 0.0105},
         "time": {"end_time": 1e9, "scheme": "symplectic"},
         "kernel": {"h_over_dx": h_over_dx},
-        "neighbors": {"format": fmt},
+        "neighbors": ({"format": "dense", "blocked": True, "block_rows": 4096}
+                      if fmt == "blocked" else {"format": fmt}),
         "run": {"dtype": "float32"},
     }
 
@@ -173,7 +175,7 @@ def profile(resolution: int, repeats: int) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     from sphjax.physics.rates import make_rates
-    from sphjax.rollout import Runner
+    from sphjax.rollout import Runner, make_chunk
 
     scene = scene_for(resolution)
     runner = Runner(scene.spec, chunk_steps=10)
@@ -203,7 +205,8 @@ def profile(resolution: int, repeats: int) -> dict:
         out[f"rates_without_{effect}_s"] = timed(jax.jit(make_rates(fewer.spec)),
                                                  fewer.params, p, nbrs.idx)
     t_end = jax.numpy.asarray(1e9, state.time.dtype)
-    out["step_s"] = timed(runner._chunk, scene.params, state, nbrs, (), t_end) / 10
+    chunk = make_chunk(scene.spec, runner.neighbor_fn, 10)  # Runner's donates its list
+    out["step_s"] = timed(chunk, scene.params, state, nbrs, (), t_end) / 10
     moved = abs(state.particles.position - scene.particles.position).max()
     out["max_move_over_dx_10_steps"] = float(moved) / scene.spec.dx
     return out
@@ -346,7 +349,7 @@ def main(argv=None):
     mid = args.profile_resolution or args.resolutions[len(args.resolutions) // 2]
     if args.layouts:
         print(f"\nlayout changes at resolution {mid}:\n{HEADER}", flush=True)
-        for fmt, sort in (("sparse", False), ("dense", True)):
+        for fmt, sort in (("sparse", False), ("dense", True), ("blocked", False)):
             row = run("measure", resolution=mid, h_over_dx=3.0, fmt=fmt, sort=sort, **common)
             result["layouts"].append(row)
             print(row_line(row), flush=True)

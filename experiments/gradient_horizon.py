@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -62,6 +63,7 @@ def main(argv=None):
     ap.add_argument("--scene", default=str(ROOT / "configs" / "shear_les.toml"))
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--horizons", default="6,24,96")
+    argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     scene = sphjax.load(a.scene, ['run.dtype="float64"', *a.set])
     rows = []
