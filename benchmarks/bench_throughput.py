@@ -23,7 +23,8 @@ the device memory a step needs) and the growth of the process's max RSS per part
 ``--profile`` (default on) times jitted parts at ``--profile-resolution``: the neighbour
 update without and with a rebuild, one rates pass (all pair terms), the pass without LES,
 no_slip or summation density, and the whole step. ``--layouts`` (default on) tries there:
-the jax-md sparse format, particles sorted by cell, and the blocked list and rates. ``--cost-model`` fits
+the jax-md sparse format, particles sorted by cell, and the blocked list and rates.
+``--cost-model`` fits
 t_step / N = a + b n_nb on every size but the largest plus the smallest at h/dx0 =
 ``--fit-h``, checks it on the largest, and extrapolates to the paper's 4,042,185 and
 16,056,513 particles. ``--memory`` reports XLA's memory analysis of one rates pass, of

@@ -17,6 +17,7 @@ Writes experiments/results/windows[_<scene>].md.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -39,6 +40,7 @@ def main(argv=None):
     ap.add_argument("--windows", type=int, default=6)
     ap.add_argument("--stride", type=int, default=20)
     ap.add_argument("--steps", type=int, default=6)
+    argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     scene = sphjax.load(a.scene, a.set)
     st = cal.scene_stations(scene)
@@ -61,6 +63,8 @@ def main(argv=None):
         rows.append((k, float(s.time), float(value), float(g[0]), float(g[1])))
         print(rows[-1], flush=True)
     g = np.asarray([r[3:] for r in rows])
+    finite = np.all(np.isfinite(g), axis=1)  # a non-finite window is reported, not averaged
+    g = g[finite]
     mean, std = g.mean(0), g.std(0, ddof=1)
     snr = np.abs(mean) / (std / np.sqrt(len(g)))
     lines = [f"# Gradient across windows ({scene.name}, {scene.particles.n} particles, "
@@ -71,7 +75,11 @@ def main(argv=None):
              f"{time.perf_counter() - t0:.0f} s wall.", "",
              "| window | t start (s) | loss | dL/dlogC_s | dL/dlogC_I |", "|---|---|---|---|---|"]
     lines += [f"| {k} | {t:.3g} | {v:.4g} | {a_:.4g} | {b:.4g} |" for k, t, v, a_, b in rows]
-    lines += ["", "| | dL/dlogC_s | dL/dlogC_I |", "|---|---|---|",
+    lines += ["", f"Statistics over the {int(finite.sum())} windows of {len(finite)} whose "
+              "gradient is finite" + ("." if finite.all() else
+                                      f" (non-finite: windows "
+                                      f"{', '.join(str(k) for k in np.flatnonzero(~finite))})."),
+              "", "| | dL/dlogC_s | dL/dlogC_I |", "|---|---|---|",
               f"| mean | {mean[0]:.4g} | {mean[1]:.4g} |",
               f"| std across windows | {std[0]:.3g} | {std[1]:.3g} |",
               f"| SNR = mean / std err | {snr[0]:.3g} | {snr[1]:.3g} |"]
