@@ -10,6 +10,7 @@ Writes experiments/results/twin[_<scene>]/ (history.csv, history.png, summary.md
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -33,6 +34,7 @@ def main(argv=None):
     ap.add_argument("--spinup-steps", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--float32", action="store_true")
+    argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     dtype = [] if a.float32 else ['run.dtype="float64"']
     scene = sphjax.load(a.scene, [*dtype, *a.set])
