@@ -96,6 +96,8 @@ def blocked_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbo
         idx, most = jax.lax.map(one_block, rows)
         return idx.reshape(-1, max_neighbors)[:n], jnp.max(most), jnp.max(counts)
 
+    build_jit = jax.jit(build, static_argnums=(1, 2, 3))  # one compile per capacity
+
     def flags(error_code, most, fullest, max_neighbors, cell_capacity):
         err = partition.PartitionError(error_code)
         err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, most > max_neighbors)
@@ -107,11 +109,10 @@ def blocked_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbo
         fullest = int(np.max(np.bincount(np.asarray(cid), minlength=n_cells)))
         cell_capacity = int(math.ceil(fullest * spec.capacity_multiplier))
         # a counting pass sizes the rows
-        _, most, _ = jax.jit(build, static_argnums=(1, 2, 3))(position, 1, cell_capacity, True)
+        _, most, _ = build_jit(position, 1, cell_capacity, True)
         max_neighbors = int(math.ceil(int(most) * spec.capacity_multiplier)) + extra_capacity
         max_neighbors = max(max_neighbors, 1)
-        idx, most, fullest = jax.jit(build, static_argnums=(1, 2))(
-            position, max_neighbors, cell_capacity)
+        idx, most, fullest = build_jit(position, max_neighbors, cell_capacity)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, fullest, max_neighbors, cell_capacity),

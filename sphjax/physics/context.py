@@ -16,7 +16,8 @@ class PairContext(NamedTuple):
     rho_a, rho_b: densities (kg/m^3).  p_a, p_b: pressures (Pa).
     v_ab: v_a - v_b (m/s).  v_ab_viscous: the same with the wall velocity seen by the
     viscous term (equal to v_ab unless the ``no_slip`` effect is on).
-    kind_a, kind_b: ``Kind`` of the two ends (int32).
+    kind_a, kind_b: ``Kind`` of the two ends (int32); None where no term of the scene
+    reads kinds (``rates.needs_kind``).
     Receiving-side values of a dense list (rho_a, p_a, kind_a) have shape (R, 1): they
     broadcast along the row.
     h_smooth: smoothing length of eqs. 10 and 20 (m, static),

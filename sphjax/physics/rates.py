@@ -69,14 +69,24 @@ def summed_density(spec: Spec, particles: Particles, pairs, m_b, rows=slice(None
 
 
 class NeighbourValues(NamedTuple):
-    """Per-particle values gathered at the neighbour end of each pair (one gather)."""
+    """Per-particle values gathered at the neighbour end of each pair (one gather).
+    kind is None where no term of the scene reads it."""
 
     velocity: jax.Array
     mass: jax.Array
-    kind: jax.Array
+    kind: jax.Array | None
 
 
-def neighbour_values(pairs, particles: Particles) -> NeighbourValues:
+def needs_kind(spec: Spec) -> bool:
+    """Whether any term reads the neighbour's kind (walls' no-slip average, density
+    diffusion, the open boundaries' masks and outflow sums)."""
+    return (spec.has("open_boundaries") or spec.has("no_slip")
+            or spec.has("density_diffusion"))
+
+
+def neighbour_values(pairs, particles: Particles, with_kind: bool = True) -> NeighbourValues:
+    if not with_kind:
+        return NeighbourValues(*take_b(pairs, particles.velocity, particles.mass), None)
     return NeighbourValues(*take_b(pairs, particles.velocity, particles.mass, particles.kind))
 
 
@@ -105,7 +115,7 @@ def pair_context(spec: Spec, pairs, particles: Particles, nb: NeighbourValues, r
         p_b=p_b,
         v_ab=v_ab,
         v_ab_viscous=v_ab_viscous,
-        kind_a=take_a(pairs, particles.kind),
+        kind_a=None if nb.kind is None else take_a(pairs, particles.kind),
         kind_b=nb.kind,
         h_smooth=spec.smoothing_length,
         eps_factor=spec.eps_factor,
@@ -154,6 +164,7 @@ def make_rates(spec: Spec):
     n_wall = spec.wall_rows if dense else 0
     open_ = spec.has("open_boundaries")
     out_cap = spec.open.outflow_capacity if (open_ and dense) else 0
+    with_kind = needs_kind(spec)  # static: a scene without such terms never gathers kinds
 
     def rates(params: Params, particles: Particles, idx) -> Rates:
         n = particles.n
@@ -171,7 +182,7 @@ def make_rates(spec: Spec):
             if not blocked and group in cache:
                 return cache[group]
             pairs = gather_pairs(i, particles.position, displacement, dense, r)
-            nb = neighbour_values(pairs, particles)
+            nb = neighbour_values(pairs, particles, with_kind)
             if open_:  # parked particles neither receive nor give anything (by mask)
                 pairs = pairs._replace(mask=pairs.mask & (take_a(pairs, kind) != Kind.PARKED)
                                        & (nb.kind != Kind.PARKED))
