@@ -119,6 +119,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                 "outflow equations are evaluated on); default 2 x the "
                                 "inflow-zone count + 16; exceeding it stops the run",
                                 lo=1),
+        "outflow_relaxation": Key(float, 0.0, "sigma of the partially non-reflecting "
+                                  "outlet: relaxes the outlet density to rho0 on the time "
+                                  "L / (sigma c), L the inlet-to-outlet distance "
+                                  "(characteristic outflow only; 0 = off)", lo=0, hi=10),
         "outflow_axial": Key(bool, False, "outflow particles keep only the velocity "
                              "component along the outlet normal (stops a swirling outflow, "
                              "e.g. the Dean flow after a bend, from carrying them into the "
@@ -386,6 +390,10 @@ def _check_open(cfg: dict, geom: str, effects: list):
             f"open.zone_layers: {op['zone_layers']} columns do not cover the kernel support "
             f"kernel.h_over_dx = {cfg['kernel']['h_over_dx']:g}; fluid at the inlet would "
             "see a gap")
+    if op["outflow_relaxation"] and op["outflow"] != "characteristic":
+        raise ConfigError(f"open.outflow_relaxation: {op['outflow_relaxation']:g} needs "
+                          "open.outflow = \"characteristic\" (the convective zone carries "
+                          "no pressure wave to relax)")
     prof = op["profile"]
     if prof:
         r = [a for a, _ in prof]

@@ -210,6 +210,8 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
         outflow_axial=cfg["open"]["outflow_axial"],
         outflow_capacity=(cfg["open"]["outflow_capacity"]
                           or 2 * o.zone_count + 16),
+        outflow_relaxation=cfg["open"]["outflow_relaxation"],
+        relaxation_length=float(np.linalg.norm(np.subtract(o.outlet_point, o.inlet_point))),
     )
 
 

@@ -102,6 +102,9 @@ class OpenSpec:
     outflow_capacity: the most outflow particles at once. With a dense neighbour list the
       outflow equations are evaluated on that many gathered rows instead of on every
       particle (``Status.OUTFLOW_FULL`` stops a run that exceeds it); 0 = every row.
+    outflow_relaxation: sigma of the partially non-reflecting outlet (characteristic mode;
+      0 = purely non-reflecting, see ``sphjax.physics.outflow``).
+    relaxation_length: L of that relaxation (m), the inlet-to-outlet distance.
     """
 
     inlet_point: tuple[float, ...]
@@ -118,11 +121,15 @@ class OpenSpec:
     outflow: str = "convective"
     outflow_axial: bool = False
     outflow_capacity: int = 0
+    outflow_relaxation: float = 0.0
+    relaxation_length: float = 1.0
 
     def __post_init__(self):
         if self.outflow not in ("convective", "characteristic"):
             raise ValueError(f"outflow must be 'convective' or 'characteristic', "
                              f"got {self.outflow!r}")
+        if self.outflow_relaxation and self.outflow != "characteristic":
+            raise ValueError("outflow_relaxation needs outflow = 'characteristic'")
 
     @property
     def parking_spots(self) -> int:

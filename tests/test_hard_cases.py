@@ -409,9 +409,11 @@ LONG_SHORT_STEPS = 1000
 LONG_STEPS = 20000
 
 
-@pytest.mark.xfail(strict=True, reason="measured: fluid-mass trend 0.16 % over 1,000 steps "
-                   "at d/8 (bound 0.005 %), 4.8 % over 2,000 steps; the mass between the "
-                   "planes jumps by whole particles (+-2 %), and drifts")
+@pytest.mark.xfail(strict=True, reason="measured at d/8 with open.outflow_relaxation = 2: "
+                   "fluid-mass trend 1.2 % over 1,000 steps (0.16 % without it; bound "
+                   "0.005 %). At this horizon the trend is set by the +-1.3 % fluctuation "
+                   "of the mass between the planes (whole particles crossing them, and "
+                   "acoustic noise), not by a drift")
 def test_long_channel_short_version_mass_drift():
     """1,000 steps (t = 2.2 s) at d/8: fluid mass drift below 0.1 % x 1,000 / 20,000 =
     0.005 % (the long run's bound in proportion to its length)."""
@@ -424,8 +426,11 @@ def test_long_channel_short_version_mass_drift():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="not run to the end in this session (about 10 min "
-                   "on 2 CPU cores); 2,000 steps drift 4.8 %")
+@pytest.mark.xfail(strict=True, reason="measured over 20,000 steps (t = 43 s, about 3 min on "
+                   "2 CPU cores): fluid-mass trend 0.13 % at d/8 with "
+                   "open.outflow_relaxation = 2, 0.32 % without it, 0.38 % at d/16 with it "
+                   "(t = 21 s); the bound is 0.1 %. The mass itself wanders by 0.3-0.75 % "
+                   "(std) on time scales of seconds")
 def test_long_channel_20000_steps_mass_drift():
     scene = load("long_channel")
     _, rec, err = run_case(scene, LONG_STEPS, chunk=20)

@@ -122,11 +122,11 @@ def test_channel_inflow_equals_outflow_at_steady_state(developed_channel):
     assert abs(rate_out - rate_in) < 0.02 * rate_in
 
 
-def _pulse_signal(outlet: str, length: float):
+def _pulse_signal(outlet: str, length: float, relaxation: float = 0.0):
     """Probe density of a right-going acoustic pulse in a channel at rest (U = 0).
 
     outlet: 'convective' / 'characteristic' (outflow zone modes) or 'closed' (the outflow
-    zone turned into fixed wall particles)."""
+    zone turned into fixed wall particles). relaxation: open.outflow_relaxation."""
     c0 = 20.0
     mode = "characteristic" if outlet == "closed" else outlet
     sc = sphjax.from_dict({
@@ -134,7 +134,7 @@ def _pulse_signal(outlet: str, length: float):
                   "effects": ["viscosity", "walls", "open_boundaries"]},
         "fluid": {"rho0": 1.0, "nu": 0.01, "c0": c0, "v_max": 2.0},
         "geometry": {"width": 1.0, "length": length, "resolution": 10},
-        "open": {"outflow": mode},
+        "open": {"outflow": mode, "outflow_relaxation": relaxation},
         "time": {"end_time": 0.65, "scheme": "symplectic"},
     })
     p = sc.particles
@@ -178,8 +178,8 @@ def test_pressure_pulse_leaves_through_the_characteristic_outlet():
     t_back = t_peak + 2 * 3.0 / c_eff
     window = np.abs(t - t_back) < 0.1
 
-    def reflection(outlet):
-        sig = _pulse_signal(outlet, 8.0)
+    def reflection(outlet, relaxation=0.0):
+        sig = _pulse_signal(outlet, 8.0, relaxation)
         n = min(len(sig), len(ref))
         diff = np.abs(sig[:n, 1] - ref[:n])
         return diff[window[:n]].max() / incident
@@ -190,6 +190,41 @@ def test_pressure_pulse_leaves_through_the_characteristic_outlet():
     assert r_closed > 0.6  # a closed end reflects most of it (measured 0.79)
     assert r_paper > 0.6  # eq. 14 at U = 0 freezes the outlet: a closed end (0.79)
     assert r_char < 0.10  # measured 0.07
+    # the partially non-reflecting outlet reflects only frequencies below ~ K = sigma c / L
+    # (here 1.25 / s against the pulse's ~ 30 / s): it still absorbs the pulse
+    assert reflection("characteristic", 0.5) < 0.10
+
+
+def _mean_overpressure(relaxation: float, end_time: float = 2.0):
+    """Mean fluid density / rho0 - 1 after every chunk of a d/8 plane channel at rest (no
+    inflow) that starts 1 % over-dense everywhere except the inflow zone."""
+    sc = small_channel("open.inlet_velocity=0.0", 'initial.velocity="rest"',
+                       'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries"]',
+                       f"open.outflow_relaxation={relaxation}")
+    p = sc.particles
+    p = p._replace(density=jnp.where(p.kind != Kind.INFLOW, 1.01 * p.density, p.density))
+    trace = []
+
+    def on_chunk(s):
+        q = s.particles
+        fluid = np.asarray(q.kind) == Kind.FLUID
+        trace.append((float(s.time), float(np.mean(np.asarray(q.density)[fluid])) - 1.0))
+
+    Runner(sc.spec, chunk_steps=50).run(sc.params, SimState.create(p), end_time,
+                                        on_chunk=on_chunk)
+    return np.array(trace).T
+
+
+def test_outflow_relaxation_restores_the_mean_pressure():
+    """The purely non-reflecting outlet has nothing that fixes the mean pressure: a 1 %
+    over-pressure in a short channel at rest (L = d = 1) vents, overshoots, draws fluid
+    back through the outlet and settles 4.8 % over-dense (measured at t = 2-3 s). With
+    open.outflow_relaxation = 2 (K = sigma c / L = 60 / s) |mean rho / rho0 - 1| stays
+    below 0.2 % from t = 1 s on (measured at most 0.08 %, 0.02 % at t = 3 s)."""
+    _, pure = _mean_overpressure(0.0)
+    assert pure[-1] > 0.01, pure[-1]
+    t, relaxed = _mean_overpressure(2.0)
+    assert np.max(np.abs(relaxed[t >= 1.0])) < 2e-3, relaxed
 
 
 def test_reservoir_exhaustion_is_a_clear_error():
@@ -320,3 +355,56 @@ def test_outflow_axial_keeps_only_the_normal_velocity_of_outflow_particles():
     np.testing.assert_allclose(vel[outflow], [[1.0, 0.0, 0.0]] * int(outflow.sum()), atol=1e-6)
     keep = (kind == Kind.FLUID) | (kind == Kind.WALL)
     np.testing.assert_array_equal(vel[keep], np.asarray(v)[keep])
+
+
+def developed_pipe(*overrides):
+    """The pipe_straight scene (D = 1, U_b = 1, Re = 50, plug inflow, 10 particles across D)
+    to t = 8 s. Returns (scene, final state, log, r bin centres, time-averaged u_x(r)) with
+    u_x averaged over t = 6 .. 8 s and 3.25 D .. 4.25 D past the inlet (entrance length at
+    Re = 50 about 3 D by the correlation of Durst et al. 2005)."""
+    sc = load("pipe_straight", *overrides)
+    o, dx = sc.spec.open, sc.spec.dx
+    nbins = sc.config["geometry"]["resolution"] // 2
+    acc, cnt = np.zeros(nbins), np.zeros(nbins)
+    log = {"t": [], "in": [], "out": [], "counts": [], "finite": []}
+
+    def on_chunk(s):
+        p = s.particles
+        k, v = np.asarray(p.kind), np.asarray(p.velocity)
+        log["t"].append(float(s.time))
+        log["in"].append(float(s.mass_in))
+        log["out"].append(float(s.mass_out))
+        log["counts"].append(np.bincount(k, minlength=5))
+        log["finite"].append(all(np.isfinite(np.asarray(a)).all() for a in p))
+        if float(s.time) >= 6.0:
+            along, r = (np.asarray(a) for a in open_boundary.inlet_coordinates(o, p.position))
+            m = (k == Kind.FLUID) & (along >= 3.25) & (along < 4.25)
+            j = np.clip(np.floor(r[m] / dx).astype(int), 0, nbins - 1)
+            np.add.at(acc, j, v[m, 0])
+            np.add.at(cnt, j, 1)
+
+    state = Runner(sc.spec, chunk_steps=50).run(sc.params, sc.initial_state(), sc.end_time,
+                                                 on_chunk=on_chunk)
+    return sc, state, log, (np.arange(nbins) + 0.5) * dx, acc / cnt
+
+
+@pytest.mark.slow
+def test_straight_pipe_develops_hagen_poiseuille():
+    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 8 s (about 4,000 steps):
+    the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
+    every radial bin of width dx, and the mass rates in and out agree within 2 % over
+    t = 4 .. 8 s. Counts are kept and nothing goes non-finite."""
+    sc, state, log, r, u = developed_pipe()
+    assert all(log["finite"])
+    counts = np.array(log["counts"])
+    assert np.all(counts.sum(axis=1) == sc.particles.n)
+    u_b = float(sc.params.inlet_velocity)
+    radius = 0.5 * sc.spec.open.diameter
+    exact = 2.0 * u_b * (1.0 - (r / radius) ** 2)
+    err = np.max(np.abs(u - exact)) / (2.0 * u_b)
+    assert err < 0.05, (err, u, exact)
+    t, m_in, m_out = (np.array(log[k]) for k in ("t", "in", "out"))
+    late = t >= 4.0
+    rate_in = np.polyfit(t[late], m_in[late], 1)[0]
+    rate_out = np.polyfit(t[late], m_out[late], 1)[0]
+    assert abs(rate_out - rate_in) < 0.02 * rate_in, (rate_in, rate_out)

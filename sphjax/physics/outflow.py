@@ -29,6 +29,20 @@ one-sided from upstream neighbours (upwind, so the fast advection stays stable):
     D_n phi_o = sum_up w_b (phi_o - phi_b) / sum_up w_b (x_ob . n),  w_b = -V_b F_ob (x_ob . n),
 
 exact for fields linear along n; "up" is b with x_ob . n > 0.
+
+``outflow_relaxation = sigma > 0`` (characteristic mode only; our extension): a perfectly
+non-reflecting outlet has nothing that fixes the mean pressure, so the mean density of a
+duct with a prescribed inflow velocity wanders and the duct rings (measured on the long
+channel: mean fluid density +2.9 %, bulk speed swinging 0.64-1.26 U). Following the
+partially non-reflecting condition of Rudy & Strikwerda (1980) and Poinsot & Lele (1992),
+the incoming wave amplitude is set to L_in = K (p - p_ref) with p_ref = p(rho0) = 0 and
+K = sigma c (1 - M^2) / L, L the inlet-to-outlet distance. In density and velocity,
+with p - p_ref ~ c^2 (rho - rho0):
+
+    d rho_o/dt  += -K (rho_o - rho0) / 2,    d(v.n)_o/dt += +K c (rho_o - rho0) / (2 rho_o),
+
+so an over-pressure at the outlet lets fluid out and relaxes towards rho0 on the time
+L / (sigma c). sigma ~ 0.25-0.6 is the usual range; sigma = 0 is the pure condition.
 """
 
 from __future__ import annotations
@@ -92,7 +106,15 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     def d_dn(phi, phi_b):
         return pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n) / norm
 
-    c = eos.sound_speed(particles.density[rows], params)
-    accel = accel - (c * d_dn(vn, vn_b))[:, None] * normal
+    rho_a = particles.density[rows]
+    c = eos.sound_speed(rho_a, params)
+    accel_n = -c * d_dn(vn, vn_b)
     drho = -(v_conv + c) * d_dn(particles.density, rho_own_b)
+    if open_spec.outflow_relaxation > 0:  # static: traced only for scenes that ask for it
+        mach2 = (v_conv / c) ** 2
+        k = open_spec.outflow_relaxation * c * (1.0 - mach2) / open_spec.relaxation_length
+        excess = rho_a - params.rho0
+        drho = drho - 0.5 * k * excess
+        accel_n = accel_n + 0.5 * k * c * excess / rho_a
+    accel = accel + accel_n[:, None] * normal
     return accel, drho
