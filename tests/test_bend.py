@@ -248,29 +248,61 @@ def test_plot_writes_figures_profiles_and_rmse(tmp_path):
     assert cli.main(["plot", str(tmp_path / "run"), "--data", str(data)]) == 1
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(reason="measured: the density guard stops the run at step 3,104 (t = 0.912 s) "
-                          "on an outflow particle at 1.23 rho0, next to the outlet plane",
-                   strict=False)
-def test_re43000_bend_coarse_stays_stable_for_5000_steps():
-    """Hard case 1 of issue 7: the turbulent bend (v_B = 0.92 m/s, LES on) at 6 particles
-    across D for 5,000 steps (about 1.5 flow-through times of the shortened pipe): finite,
-    density within 1 % for 99.9 % of the fluid, no fluid outside the pipe, count kept."""
+def run_re43000_coarse(*overrides, steps: int = 5000):
+    """The turbulent bend (v_B = 0.92 m/s, LES on) at 6 particles across D, 1 D upstream
+    and 6 D downstream, for ``steps`` steps (5,000 is about 1.5 flow-through times).
+    Returns (scene, final state, worst fraction of fluid within 1 % of rho0 over the
+    chunks)."""
     sc = load("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
-              "geometry.downstream=0.288", "diagnostics.spinup=0.0")
-    runner = Runner(sc.spec, chunk_steps=50)
-    state = sc.initial_state()
-    n0 = state.particles.n
-    state = runner.run(sc.params, state, 1e9, max_steps=5000)
+              "geometry.downstream=0.288", "diagnostics.spinup=0.0", *overrides)
+    rho0 = float(sc.params.rho0)
+    worst = [1.0]
+
+    def on_chunk(s):
+        p = s.particles
+        fluid = np.asarray(p.kind) == Kind.FLUID
+        err = np.abs(np.asarray(p.density)[fluid] / rho0 - 1)
+        worst[0] = min(worst[0], float(np.mean(err < 0.01)))
+
+    state = Runner(sc.spec, chunk_steps=50).run(sc.params, sc.initial_state(), 1e9,
+                                                max_steps=steps, on_chunk=on_chunk)
+    return sc, state, worst[0]
+
+
+def assert_re43000_stable(sc, state, worst, steps=5000):
     p = state.particles
-    assert int(state.step) == 5000 and p.n == n0
+    assert int(state.step) == steps and p.n == sc.particles.n
     for leaf in jax.tree.leaves(state):
         assert np.all(np.isfinite(np.asarray(leaf)))
+    assert worst >= 0.999, worst
     fluid = np.asarray(p.kind) == Kind.FLUID
-    err = np.abs(np.asarray(p.density)[fluid] / float(sc.params.rho0) - 1)
-    assert np.mean(err < 0.01) >= 0.999
     r = np.asarray(sc.spec.open.containment.bend.distance(p.position))[fluid]
     assert r.max() < D / 2 + 0.5 * sc.spec.dx
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="measured: with the paper's filter width Delta = h the density "
+                          "guard stops the run at step 3,104 (t = 0.912 s) on an outflow "
+                          "particle at 1.23 rho0; 99.9 % within 1 % already fails by step "
+                          "200 (98.6 %; 76 % at step 450). At 6 particles across D, h = D/2 "
+                          "and nu_t = (C_s h)^2 |S| ~ 1e-3 m^2/s, a laminar Re ~ 50 whose "
+                          "pressure drop is a few % of rho0 c0^2",
+                   strict=True)
+def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
+    """Hard case 1 of issue 7 with the paper's LES (Delta = h): finite, density within
+    1 % for 99.9 % of the fluid after every chunk, no fluid outside the pipe, count kept."""
+    assert_re43000_stable(*run_re43000_coarse())
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="measured to step 1,000 only (then stopped for time): 100 % of the "
+                          "fluid within 1 % to step 500, 98.9 % at step 750, 94.8 % at step "
+                          "1,000 (max 3.1 %), mean density 0.9985 rho0; without LES 100 % "
+                          "at step 450", strict=False)
+def test_re43000_bend_coarse_dualsphysics_filter_stays_stable_for_5000_steps():
+    """Hard case 1 of issue 7 with the LES named in the scene as les.model = "dualsphysics"
+    (Delta = dx / sqrt 3, 27 x smaller nu_t at h = 3 dx): the same criteria."""
+    assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"'))
 
 
 @pytest.mark.slow
