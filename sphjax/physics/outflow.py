@@ -32,8 +32,8 @@ exact for fields linear along n; "up" is b with x_ob . n > 0.
 
 ``outflow_relaxation = sigma > 0`` (characteristic mode only; our extension): a perfectly
 non-reflecting outlet has nothing that fixes the mean pressure, so the mean density of a
-duct with a prescribed inflow velocity wanders and the duct rings (measured on the long
-channel: mean fluid density +2.9 %, bulk speed swinging 0.64-1.26 U). Following the
+duct with a prescribed inflow velocity wanders (measured: a short channel at rest started
+1 % over-dense settles 4.8 % over-dense; tests/test_open_boundaries.py). Following the
 partially non-reflecting condition of Rudy & Strikwerda (1980) and Poinsot & Lele (1992),
 the incoming wave amplitude is set to L_in = K (p - p_ref) with p_ref = p(rho0) = 0 and
 K = sigma c (1 - M^2) / L, L the inlet-to-outlet distance. In density and velocity,
@@ -42,7 +42,9 @@ with p - p_ref ~ c^2 (rho - rho0):
     d rho_o/dt  += -K (rho_o - rho0) / 2,    d(v.n)_o/dt += +K c (rho_o - rho0) / (2 rho_o),
 
 so an over-pressure at the outlet lets fluid out and relaxes towards rho0 on the time
-L / (sigma c). sigma ~ 0.25-0.6 is the usual range; sigma = 0 is the pure condition.
+L / (sigma c). sigma = 0 is the pure condition. The literature's sigma ~ 0.25-0.6 leaves
+that channel ringing here (sigma = 0.5: back to +1.1 % after 2 s); sigma = 2 holds it
+within 0.08 %.
 """
 
 from __future__ import annotations
