@@ -42,9 +42,9 @@ with p - p_ref ~ c^2 (rho - rho0):
     d rho_o/dt  += -K (rho_o - rho0) / 2,    d(v.n)_o/dt += +K c (rho_o - rho0) / (2 rho_o),
 
 so an over-pressure at the outlet lets fluid out and relaxes towards rho0 on the time
-L / (sigma c). sigma = 0 is the pure condition. The literature's sigma ~ 0.25-0.6 leaves
-that channel ringing here (sigma = 0.5: back to +1.1 % after 2 s); sigma = 2 holds it
-within 0.08 %.
+L / (sigma c). sigma = 0 is the pure condition. The literature's sigma ~ 0.25-0.6 rings
+here (a 3 d channel at rest, 1 % over-dense, sigma = 0.5: down to -0.2 % at 1.4 s, back to
++1.1 % at 2.2 s); sigma = 2 holds the short channel within 0.08 % after 1 s.
 """
 
 from __future__ import annotations
