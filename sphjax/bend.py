@@ -92,13 +92,13 @@ class Bend:
         return self.arc_length + value * D
 
     def distance(self, position):
-        """Distance of each position (N, 3) from the centreline, extended beyond the
+        """Distance of each position (..., 3) from the centreline, extended beyond the
         inlet and outlet planes as straight lines (jnp)."""
         dtype = position.dtype
         rel = position - jnp.asarray(self.centre, dtype)
         a = math.radians(self.angle)
         # in-plane coordinates: p along the upstream direction, q towards C
-        p, q, z = rel[:, 0], -rel[:, 1], rel[:, 2]
+        p, q, z = rel[..., 0], -rel[..., 1], rel[..., 2]
         rc = self.bend_radius
         up = jnp.where(p <= 0, (q - rc) ** 2, p**2 + (q - rc) ** 2)
         phi = jnp.arctan2(p, q)
@@ -187,7 +187,8 @@ def layout(diameter, bend_radius, angle, upstream, downstream, resolution: int,
     p_in, t_in, _ = bend.frame(-upstream)
     p_out, t_out, _ = bend.frame(la + downstream)
     lay = Layout(pos, kind, np.zeros_like(pos), domain, dx, {}, volume=volume,
-                 flow_direction=tangent)
+                 flow_direction=tangent,
+                 wall_surface=dict(shape="bend", radius=float(diameter / 2), bend=bend))
     lay.open = OpenLayout(
         inlet_point=tuple(map(float, p_in)),
         outlet_point=tuple(map(float, p_out)),

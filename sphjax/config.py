@@ -35,7 +35,8 @@ class Key:
     pairs: bool = False  # a list of [x, y] number pairs
 
 
-GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe", "pipe_bend")
+GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe", "pipe_bend",
+              "pipe_periodic")
 OPEN_GEOMETRIES = ("channel_open", "pipe", "pipe_bend")
 
 SCHEMA: dict[str, dict[str, Key]] = {
@@ -66,7 +67,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "geometry": {
         "size": Key(list, None, "periodic_box: side lengths (m)", length="dim"),
         "width": Key(float, None, "channel, channel_open: gap d; tank: width (m)", gt=0),
-        "diameter": Key(float, None, "pipe, pipe_bend: diameter D (m)", gt=0),
+        "diameter": Key(float, None, "pipe, pipe_bend, pipe_periodic: diameter D (m)", gt=0),
         "bend_radius": Key(float, None, "pipe_bend: centreline radius Rc (m); default 2.8 D",
                            gt=0),
         "bend_angle": Key(float, 90.0, "pipe_bend: bend angle (degrees)", gt=0, hi=180),
@@ -74,8 +75,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "default 5 D", gt=0),
         "downstream": Key(float, None, "pipe_bend: straight length after the bend (m); "
                           "default 10 D", gt=0),
-        "length": Key(float, None, "channel: periodic length; channel_open, pipe: length "
-                      "between inlet and outlet planes (m)", gt=0),
+        "length": Key(float, None, "channel, pipe_periodic: periodic length; channel_open, "
+                      "pipe: length between inlet and outlet planes (m)", gt=0),
         "depth": Key(float, None, "tank: fluid depth H (m)", gt=0),
         "height": Key(float, None, "tank: wall height (m)", gt=0),
         "resolution": Key(int, REQUIRED, "particles along axis 0 / across the channel, "
@@ -96,6 +97,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                   lo=0),
         "filter": Key(float, None, "filter width Delta / kernel support radius; default "
                       "from les.model (paper: 1)", gt=0),
+    },
+    "walls": {
+        "extrapolation": Key(str, "distance", "no_slip: wall velocity from the fluid's "
+                             "distances to the no-slip surface ('distance', exact for a "
+                             "linear profile) or 2 v_wall - Shepard mean ('shepard', Adami "
+                             "2012; the only one for tank)", choices=("distance", "shepard")),
     },
     "diffusion": {
         "delta": Key(float, 0.1, "delta of the density_diffusion effect (Molteni & "
@@ -135,6 +142,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "amplitude": Key(float, 0.0, "velocity amplitude U (m/s)"),
         "jitter": Key(float, 0.0, "random position noise, fraction of dx", lo=0, hi=0.45),
         "hydrostatic": Key(bool, False, "Tait-consistent hydrostatic density (tank)"),
+        "pressure": Key(bool, False, "taylor_green: start from the exact solution's pressure "
+                        "(density by eq. 3) instead of rho0 everywhere"),
         "seed": Key(int, 0, "random seed for the jitter"),
     },
     "time": {
@@ -190,6 +199,7 @@ GEOMETRY_KEYS = {
     "tank": {"width", "depth", "height", "resolution", "wall_layers", "column_width", "lid"},
     "channel_open": {"width", "length", "resolution", "wall_layers"},
     "pipe": {"diameter", "length", "resolution", "wall_layers"},
+    "pipe_periodic": {"diameter", "length", "resolution", "wall_layers"},
     "pipe_bend": {"diameter", "bend_radius", "bend_angle", "upstream", "downstream",
                   "resolution", "wall_layers"},
 }
@@ -314,7 +324,7 @@ def _check_consistency(cfg: dict, raw: dict):
                               f"got {len(v)}")
     if geom in ("channel", "tank", "channel_open") and dim != 2:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
-    if geom in ("pipe", "pipe_bend") and dim != 3:
+    if geom in ("pipe", "pipe_bend", "pipe_periodic") and dim != 3:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 3D only (got {dim})")
     if geom == "pipe_bend":
         _check_bend(cfg)
@@ -322,11 +332,15 @@ def _check_consistency(cfg: dict, raw: dict):
     _check_open(cfg, geom, effects)
     if len(set(effects)) != len(effects):
         raise ConfigError(f"scene.effects: listed twice in {effects}")
-    if geom in ("channel", "tank", *OPEN_GEOMETRIES) and "walls" not in effects:
+    if geom in ("channel", "tank", "pipe_periodic", *OPEN_GEOMETRIES) and "walls" not in effects:
         raise ConfigError(f"scene.effects: geometry '{geom}' has walls; add \"walls\"")
     if "no_slip" in effects and ("walls" not in effects or "viscosity" not in effects):
         raise ConfigError("scene.effects: \"no_slip\" needs \"walls\" and \"viscosity\"")
-    if geom in ("periodic_box", "channel") and "periodic" not in effects:
+    if ("no_slip" in effects and geom == "tank"
+            and cfg["walls"]["extrapolation"] == "distance"):
+        raise ConfigError("walls.extrapolation: a tank's walls have no single no-slip surface "
+                          "for \"distance\"; set walls.extrapolation = \"shepard\"")
+    if geom in ("periodic_box", "channel", "pipe_periodic") and "periodic" not in effects:
         raise ConfigError(f"scene.effects: geometry '{geom}' is periodic; add \"periodic\"")
     if geom == "tank" and "periodic" in effects:
         raise ConfigError("scene.effects: geometry 'tank' has no periodic axis; "

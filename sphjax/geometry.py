@@ -45,6 +45,9 @@ class Layout:
     volume: np.ndarray | None = None  # (N,) m^(d), mass / rho0; None means dx^d each
     open: OpenLayout | None = None  # inlet, outlet and reservoir (open ducts only)
     flow_direction: np.ndarray | None = None  # (N, d) unit vectors for "uniform"; None = +x
+    # the no-slip surface as keyword arguments of sphjax.spec.Containment (fluid inside),
+    # or None where the walls have no single surface (a tank)
+    wall_surface: dict | None = None
 
     def __post_init__(self):
         # plain Python floats stay weakly typed in JAX (a numpy float64 would promote
@@ -131,7 +134,10 @@ def channel(width, length, resolution: int, wall_layers: int, margin: float,
         lower=(0.0, offset - reach),
         upper=(float(length), offset + width + reach),
     )
-    return Layout(pos, kind, vel, domain, dx, {"bottom": offset, "top": offset + width})
+    surface = (dict(shape="slab", axis=1, lo=float(offset), hi=float(offset + width))
+               if staggered else None)  # unstaggered: the no-slip surface is the wall layer
+    return Layout(pos, kind, vel, domain, dx, {"bottom": offset, "top": offset + width},
+                  wall_surface=surface)
 
 
 def tank(width, depth, height, resolution: int, wall_layers: int, margin: float,
@@ -282,10 +288,12 @@ def open_channel(width, length, resolution: int, wall_layers: int, margin: float
                               off + width + dx * (np.arange(wall_layers) + 0.5)])
     m = dx**2  # volume per particle
     lo, hi = off - 0.5 * dx, off + width + 0.5 * dx
-    return _open_duct(ys[:, None], np.full(resolution, m), ys_wall[:, None],
-                      np.full(len(ys_wall), m), dx, length, zone_layers, reservoir,
-                      parking_spots, margin, reach, width, [off + 0.5 * width],
-                      lambda c: dict(shape="slab", axis=1, lo=float(lo), hi=float(hi)))
+    layout = _open_duct(ys[:, None], np.full(resolution, m), ys_wall[:, None],
+                        np.full(len(ys_wall), m), dx, length, zone_layers, reservoir,
+                        parking_spots, margin, reach, width, [off + 0.5 * width],
+                        lambda c: dict(shape="slab", axis=1, lo=float(lo), hi=float(hi)))
+    layout.wall_surface = dict(shape="slab", axis=1, lo=float(off), hi=float(off + width))
+    return layout
 
 
 def pipe_section(radius_cells: int, first_ring: int = 0, rings: int | None = None):
@@ -343,8 +351,49 @@ def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, rea
     f_pts, f_area = pipe_section(J)
     w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
     radius = diameter / 2 + 0.5 * dx
-    return _open_duct(centre + dx * f_pts, f_area * dx**3, centre + dx * w_pts,
-                      w_area * dx**3, dx, length, zone_layers, reservoir, parking_spots,
-                      margin, reach, diameter, [centre, centre],
-                      lambda c: dict(shape="tube", point=(0.0, *map(float, c)),
-                                     direction=(1.0, 0.0, 0.0), radius=float(radius)))
+    layout = _open_duct(centre + dx * f_pts, f_area * dx**3, centre + dx * w_pts,
+                        w_area * dx**3, dx, length, zone_layers, reservoir, parking_spots,
+                        margin, reach, diameter, [centre, centre],
+                        lambda c: dict(shape="tube", point=(0.0, *map(float, c)),
+                                       direction=(1.0, 0.0, 0.0), radius=float(radius)))
+    layout.wall_surface = dict(shape="tube", point=(0.0, float(centre), float(centre)),
+                               direction=(1.0, 0.0, 0.0), radius=float(diameter / 2))
+    return layout
+
+
+def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: float) -> Layout:
+    """3D circular pipe along x, periodic over ``length`` (a multiple of dx = D /
+    ``resolution``, even): the cross-section of ``pipe`` (``resolution / 2`` fluid rings,
+    then ``wall_layers`` wall rings; the no-slip surface r = D/2 half a spacing inside
+    the wall layer) repeated in slices at x = (i + 1/2) dx. Driven by a body force it is
+    Hagen-Poiseuille flow without open boundaries."""
+    if resolution % 2:
+        raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
+    dx = diameter / resolution
+    nx = int(round(length / dx))
+    if nx < 1 or abs(nx * dx - length) > 1e-9 * length:
+        raise ValueError(f"pipe length {length:g} is not a multiple of dx = {dx:g}")
+    J = resolution // 2
+    centre = margin + (J + wall_layers) * dx
+    f_pts, f_area = pipe_section(J)
+    w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
+    xs = (np.arange(nx) + 0.5) * dx
+
+    def extrude(section):
+        return np.column_stack([np.repeat(xs, len(section)),
+                                centre + dx * np.tile(section, (nx, 1))])
+
+    pos = np.concatenate([extrude(f_pts), extrude(w_pts)])
+    volume = np.concatenate([np.tile(f_area, nx), np.tile(w_area, nx)]) * dx**3
+    kind = np.concatenate([np.full(nx * len(f_pts), Kind.FLUID),
+                           np.full(nx * len(w_pts), Kind.WALL)]).astype(np.int32)
+    side = 2 * centre
+    reach = (J + wall_layers) * dx
+    domain = Domain(box=(float(length), float(side), float(side)),
+                    periodic=(True, False, False),
+                    lower=(0.0, float(centre - reach), float(centre - reach)),
+                    upper=(float(length), float(centre + reach), float(centre + reach)))
+    surface = dict(shape="tube", point=(0.0, float(centre), float(centre)),
+                   direction=(1.0, 0.0, 0.0), radius=float(diameter / 2))
+    return Layout(pos, kind, np.zeros_like(pos), domain, dx, {"axis": float(centre)},
+                  volume=volume, wall_surface=surface)

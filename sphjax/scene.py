@@ -74,6 +74,10 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
         return lay
     if kind == "periodic_box":
         return geometry.periodic_box(g["size"], g["resolution"])
+    if kind == "pipe_periodic":
+        dx = g["diameter"] / g["resolution"]
+        return geometry.periodic_pipe(g["diameter"], g["length"], g["resolution"],
+                                      g["wall_layers"], margin_over_dx * dx)
     if kind == "channel":
         dx = g["width"] / g["resolution"]
         return geometry.channel(g["width"], g["length"], g["resolution"], g["wall_layers"],
@@ -136,6 +140,9 @@ def build(cfg: dict, source: str = "") -> Scene:
         open=_open_spec(cfg, layout),
         wall_rows=(int(np.sum(layout.kind == Kind.WALL))
                    if "walls" in cfg["scene"]["effects"] else 0),
+        wall_surface=(Containment(**layout.wall_surface)
+                      if "no_slip" in cfg["scene"]["effects"] and layout.wall_surface
+                      and cfg["walls"]["extrapolation"] == "distance" else None),
     )
     params = Params.create(
         dim=dim,
@@ -249,6 +256,10 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         else:  # along the local pipe axis (bend)
             vel[moving] = U * layout.flow_direction[moving]
     rho = np.full(len(pos), fl["rho0"])
+    if init["velocity"] == "taylor_green" and init["pressure"]:
+        # the exact solution's pressure at t = 0: p = -rho0 U^2 (cos 2kx + cos 2ky) / 4
+        p0 = -0.25 * fl["rho0"] * U**2 * (np.cos(2 * kx) + np.cos(2 * ky))
+        rho = np.asarray(eos.density_from_pressure(p0, fl["rho0"], fl["c0"], fl["gamma"]))
     if init["hydrostatic"]:
         g = -(fl["body_force"] or [0.0] * dim)[-1]
         surface = layout.wall_plane["surface"]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
+
 from sphjax.neighbors import Domain, NeighborSpec
 
 #: Effects a scene may name. Continuity, pressure and the equation of state always run.
@@ -72,6 +74,21 @@ class Containment:
     direction: tuple[float, ...] = ()
     radius: float = 0.0
     bend: object = None
+
+    def depth(self, position):
+        """Signed distance from the region's boundary, positive inside (m; jnp, any
+        leading shape ``(..., d)``). The ``no_slip`` extrapolation reads the no-slip
+        surface this way (``Spec.wall_surface``)."""
+        if self.shape == "slab":
+            x = position[..., self.axis]
+            return jnp.minimum(x - self.lo, self.hi - x)
+        if self.shape == "bend":
+            return self.radius - self.bend.distance(position)
+        point = jnp.asarray(self.point, position.dtype)
+        direction = jnp.asarray(self.direction, position.dtype)
+        rel = position - point
+        perp = rel - jnp.sum(rel * direction, axis=-1, keepdims=True) * direction
+        return self.radius - jnp.sqrt(jnp.sum(perp**2, axis=-1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +162,10 @@ class Spec:
     effects: names from ``EFFECTS``.  domain, neighbors, time: see their classes.
     dtype: 'float32' or 'float64'.  eps_factor: epsilon / h of eq. 10 (0.1 = paper).
     open: inlet, outlet and reservoir of the ``open_boundaries`` effect, else None.
+    wall_surface: the no-slip surface of the walls as a ``Containment`` (fluid inside),
+      or None. With it the ``no_slip`` extrapolation weighs the fluid velocity by the
+      distances to that surface (``sphjax.physics.walls``); without it (a tank, or
+      ``walls.no_slip = "shepard"``) it uses the plain Shepard average.
     wall_rows: the last ``wall_rows`` slots are wall particles for the whole run (the
       scene puts them there). With a dense neighbour list their rows get only what walls
       need, continuity (eq. 9) and the no-slip extrapolation, not the momentum, LES,
@@ -161,6 +182,7 @@ class Spec:
     eps_factor: float = 0.1
     open: OpenSpec | None = None
     wall_rows: int = 0
+    wall_surface: Containment | None = None
 
     def __post_init__(self):
         unknown = set(self.effects) - set(EFFECTS)

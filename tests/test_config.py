@@ -74,7 +74,7 @@ def test_open_boundaries_need_an_open_geometry():
 
 
 @pytest.mark.parametrize("name", ["taylor_green", "poiseuille", "couette", "hydrostatic",
-                                  "channel_open", "pipe_straight"])
+                                  "channel_open", "pipe_straight", "pipe_periodic"])
 def test_shipped_configs_are_valid(name):
     scene = load(name)
     assert scene.particles.n > 0
@@ -102,6 +102,14 @@ def test_shipped_configs_are_valid(name):
     ("long_channel", 'open.outflow="convective"', "open.outflow_relaxation: 2 needs "
      "open.outflow = \"characteristic\""),
     ("channel_open", "open.outflow_relaxation=-1.0", "open.outflow_relaxation: must be >= 0"),
+    ("hydrostatic", 'scene.effects=["viscosity", "body_force", "walls", "no_slip"]',
+     "walls.extrapolation: a tank's walls have no single no-slip surface"),
+    ("poiseuille", 'walls.extrapolation="mirror"', "walls.extrapolation: 'mirror' is not "
+     "accepted"),
+    ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),
+    ("pipe_periodic", "geometry.length=0.55", "pipe length 0.55 is not a multiple of dx"),
+    ("pipe_periodic", "scene.dimension=2", "fluid.body_force: needs 2 components"),
+    ("pipe_periodic", 'scene.effects=["viscosity", "body_force", "walls"]', "add \"periodic\""),
 ])
 def test_more_bad_values_name_the_key(name, override, message):
     with pytest.raises(ConfigError) as info:

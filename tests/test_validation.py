@@ -1,4 +1,5 @@
-"""Analytic validation: Poiseuille and Couette start-up, Taylor-Green decay, hydrostatics."""
+"""Analytic validation: Poiseuille, Couette and Hagen-Poiseuille start-up, Taylor-Green
+decay, hydrostatics."""
 
 import numpy as np
 import pytest
@@ -37,13 +38,14 @@ TAUS = (0.05, 0.1, 0.5)
 
 
 def test_poiseuille_startup_within_one_percent():
-    # d/30, h = 3 dx, no-slip wall extrapolation; measured 0.26 %, 0.29 %, 0.71 %
+    # d/30, h = 3 dx, distance no-slip extrapolation; measured 0.18 %, 0.19 %, 0.58 %
+    # (the Shepard form: 0.26 %, 0.29 %, 0.63 %)
     errors = channel_errors("poiseuille", TAUS)
     assert max(errors) < 0.01, errors
 
 
 def test_couette_startup_within_one_percent():
-    errors = channel_errors("couette", TAUS)  # measured 0.20 %, 0.16 %, 0.04 %
+    errors = channel_errors("couette", TAUS)  # measured 0.21 %, 0.16 %, 0.02 %
     assert max(errors) < 0.01, errors
 
 
@@ -53,6 +55,33 @@ def test_plain_dynamic_boundary_bias_is_measured():
     errors = channel_errors("poiseuille", (0.5,),
                             'scene.effects=["viscosity", "body_force", "walls", "periodic"]')
     assert 0.01 < errors[0] < 0.05, errors
+
+
+def pipe_startup_errors(times, *overrides):
+    """max |u - u_exact| / U_max over the fluid of the periodic pipe at each time."""
+    scene = load("pipe_periodic", *overrides)
+    R = 0.5 * scene.config["geometry"]["diameter"]
+    force, nu = float(scene.params.body_force[0]), float(scene.params.nu)
+    axis = scene.layout.wall_plane["axis"]
+    runner = sphjax.Runner(scene.spec, chunk_steps=50)
+    state, errors = scene.initial_state(), []
+    for t in times:
+        state = runner.run(scene.params, state, t)
+        f = fluid(state)
+        r = np.hypot(f["position"][:, 1] - axis, f["position"][:, 2] - axis)
+        exact = analytic.hagen_poiseuille_startup(r, float(state.time), R, force, nu)
+        errors.append(np.max(np.abs(f["velocity"][:, 0] - exact)) / (force * R**2 / (4 * nu)))
+    return errors
+
+
+def test_hagen_poiseuille_startup_in_a_periodic_pipe():
+    # 3D, curved no-slip wall, 10 particles across D (the issue's pipe resolution), from
+    # rest to steady (nu t / R^2 = 0.1, 0.2, 1.2). Measured 1.75 %, 1.69 %, 2.68 % of
+    # U_max with the distance extrapolation (Shepard: 2.17, 2.27, 3.15 %). At 16 across
+    # (6 min): distance 0.75, 0.70, 1.32 %, Shepard 1.00, 1.02, 1.55 %. Bound 3.5 %: under
+    # the issue's 5 % for a pipe at this resolution, with room for float32 differences.
+    errors = pipe_startup_errors((0.25, 0.5, 3.0), "geometry.length=0.6")
+    assert max(errors) < 0.035, errors
 
 
 def taylor_green_rate(*overrides):

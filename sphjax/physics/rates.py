@@ -219,8 +219,9 @@ def make_rates(spec: Spec):
                     eps_factor=spec.eps_factor)
                 out = {"drho": pair_sum(continuity.density_rate(wctx, params), pairs, n)}
                 if spec.has("no_slip"):
-                    out["v_visc"] = walls.viscous_velocity(particles, pairs, nb.kind,
-                                                           nb.velocity, spec.h, spec.dim, rows)
+                    out["v_visc"] = walls.viscous_velocity(
+                        particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows,
+                        spec.wall_surface, spec.dx)
                 return out
 
             with jax.named_scope("walls"):
@@ -232,7 +233,8 @@ def make_rates(spec: Spec):
             with jax.named_scope("no_slip"):
                 v_visc = particles.velocity.at[mob].set(stage(
                     "mobile", lambda pairs, nb, rows: walls.viscous_velocity(
-                        particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows)))
+                        particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows,
+                        spec.wall_surface, spec.dx)))
 
         def mobile_terms(pairs, nb, rows):
             ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)

@@ -8,9 +8,21 @@ spacing inside the wall and over-predicts the near-wall velocity (measured: +2.7
 u_max for plane Poiseuille at d/30, see tests/test_validation.py).
 
 The ``no_slip`` effect (Morris et al. 1997; Adami et al. 2012) gives wall particles, *in
-the viscous term only*, the velocity 2 v_wall - v~_w, where v~_w is the kernel-weighted
-(Shepard) average of the neighbouring fluid velocity. The velocity field then changes
-sign across the wall, as the antisymmetric extension of a no-slip profile does.
+the viscous term only*, an extrapolated velocity, so that the velocity field changes sign
+across the wall as the antisymmetric extension of a no-slip profile does. With v~_w the
+kernel-weighted (Shepard) average of the neighbouring fluid velocity around wall particle
+w:
+
+* ``"distance"`` (default where the geometry knows its no-slip surface,
+  ``Spec.wall_surface``): v_w* = v_wall - (d_w / d~_w) (v~_w - v_wall), with d_w the
+  depth of w below the surface and d~_w the same kernel-weighted average of the fluid
+  neighbours' distances from it. It is exact for a velocity that varies linearly with the
+  distance from the wall, whatever the curvature of the surface (the distances are exact
+  for planes, tubes and the bend), where the plain form below assumes d~_w = d_w.
+  Measured on plane Poiseuille flow (tests/test_validation.py): the steady error falls
+  from 4.3 % to 2.0 % of u_max at d/10 and from 0.67 % to 0.62 % at d/30.
+* ``"shepard"`` (Adami et al. 2012 as printed; tanks, which have no single surface):
+  v_w* = 2 v_wall - v~_w.
 """
 
 from __future__ import annotations
@@ -18,22 +30,32 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from sphjax import kernels
-from sphjax.neighbors import Pairs, pair_sum
+from sphjax.neighbors import Pairs, pair_sum, take_a
 from sphjax.state import Kind
 
 
 def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim: int,
-                     rows=slice(None)):
+                     rows=slice(None), surface=None, dx: float = 0.0):
     """Velocity used by the viscous term on the rows of ``pairs`` (the particles
     ``rows``, a slice or index array; default all, shape (N, d)): extrapolated on walls,
-    v elsewhere. ``kind_b``, ``velocity_b``: the neighbours' kind and velocity per pair."""
+    v elsewhere. ``kind_b``, ``velocity_b``: the neighbours' kind and velocity per pair.
+    ``surface``: the no-slip surface (a ``sphjax.spec.Containment``) for the distance
+    form, None for the Shepard form; ``dx`` (m) floors d~_w at dx / 2, the distance of
+    the first fluid row, so that a wall particle seeing only grazing fluid stays bounded."""
     n = particles.n
     flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
     fluid_b = flowing & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
-    mean_v = pair_sum(weight[..., None] * velocity_b, pairs, n)
-    mean_v = mean_v / jnp.where(total > 0, total, 1.0)[:, None]
+    safe_total = jnp.where(total > 0, total, 1.0)
+    mean_v = pair_sum(weight[..., None] * velocity_b, pairs, n) / safe_total[:, None]
     velocity = particles.velocity[rows]
     wall = (particles.kind[rows] == Kind.WALL) & (total > 0)
-    return jnp.where(wall[:, None], 2.0 * velocity - mean_v, velocity)
+    if surface is None:
+        ratio = 1.0
+    else:
+        x_a = particles.position[rows]
+        x_b = take_a(pairs, particles.position) - pairs.x_ab  # the image next to a
+        mean_d = pair_sum(weight * surface.depth(x_b), pairs, n) / safe_total
+        ratio = (-surface.depth(x_a) / jnp.maximum(mean_d, 0.5 * dx))[:, None]
+    return jnp.where(wall[:, None], velocity - ratio * (mean_v - velocity), velocity)

@@ -1,0 +1,51 @@
+"""The no-slip extrapolation of dynamic walls (``sphjax.physics.walls``) against a field
+it must reproduce exactly."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import load
+
+from sphjax.neighbors import all_pairs_idx, gather_pairs, make_space, take_b
+from sphjax.physics import walls
+from sphjax.state import Kind
+
+
+def extrapolated(scene, shear, surface):
+    """Wall velocities of the viscous term for fluid moving at u_x = shear x depth, with
+    all pairs (brute force); returns (wall depth, wall u_x, floored rows)."""
+    spec = scene.spec
+    p = scene.particles
+    depth_of = scene.spec.wall_surface.depth
+    depth = np.asarray(depth_of(p.position))
+    vel = np.zeros(p.velocity.shape, np.float32)
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    vel[fluid, 0] = shear * depth[fluid]
+    p = p._replace(velocity=jnp.asarray(vel))
+    disp, _ = make_space(spec.domain)
+    pairs = gather_pairs(all_pairs_idx(p.n), p.position, disp, dense=True)
+    kind_b, vel_b = take_b(pairs, p.kind, p.velocity)
+    out = walls.viscous_velocity(p, pairs, kind_b.astype(jnp.int32), vel_b, spec.h, spec.dim,
+                                 surface=surface, dx=spec.dx)
+    wall = np.asarray(p.kind) == Kind.WALL
+    return depth[wall], np.asarray(out)[wall, 0]
+
+
+@pytest.mark.parametrize("name,overrides", [
+    ("pipe_periodic", ("geometry.length=0.6",)),                     # curved: a tube, 3D
+    ("poiseuille", ("geometry.resolution=10", "geometry.length=0.6")),  # flat: two planes
+])
+def test_distance_extrapolation_is_exact_for_a_linear_profile(name, overrides):
+    """u = G d (d the distance from the no-slip surface) continues antisymmetrically into
+    the wall, u_w* = -G d_w, on every wall particle that sees fluid, to float32
+    round-off (1e-5 of G dx); the Shepard form misses by a sizeable fraction of G dx on
+    the deeper layers, which is why ``walls.extrapolation = "distance"`` is the default."""
+    scene = load(name, *overrides)
+    shear, dx = 2.0, scene.spec.dx
+    d, u = extrapolated(scene, shear, scene.spec.wall_surface)
+    seen = -d + 0.5 * dx < 0.99 * scene.spec.h  # fluid inside their kernel support
+    assert seen.sum() > 0.3 * len(d)
+    np.testing.assert_allclose(u[seen], shear * d[seen], atol=1e-5 * shear * dx, rtol=0)
+    # the wall depth is negative, so the exact ghost is shear * d < 0
+    _, u_shepard = extrapolated(scene, shear, None)
+    assert np.max(np.abs(u_shepard[seen] - shear * d[seen])) > 0.3 * shear * dx
