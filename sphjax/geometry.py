@@ -13,6 +13,7 @@ import itertools
 
 import numpy as np
 
+from sphjax import kernels
 from sphjax.neighbors import Domain
 from sphjax.state import Kind
 
@@ -310,6 +311,37 @@ def pipe_section(radius_cells: int, first_ring: int = 0, rings: int | None = Non
     return np.concatenate(pts), np.concatenate(area)
 
 
+def balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx: float, tol: float = 1e-4):
+    """Fluid areas (units of dx^2) of a duct cross-section extruded at spacing dx, such
+    that the kernel sum sum_b V_b W_ab / sigma (``kernels.lattice_kernel_sum``) is 1 at
+    every fluid point: a layout at rest then has rho0 under the ``summation_density``
+    effect, like the inflow zone and the walls it meets. Wall areas are kept.
+
+    The ring section is not a lattice: its 3 innermost points sit 0.87 dx apart, and their
+    kernel sum is 6 % above the interior's (measured, 10 across D, h = 3 dx). Without this
+    balance the axis of an open pipe is over-pressured against the inflow zone's rho0.
+    Jacobi iteration V_a <- V_a / s_a on the fluid points, to 1e-4."""
+    n = int(np.ceil(h_over_dx))
+    pts = np.concatenate([f_pts, w_pts])
+    shifts = np.arange(-n, n + 1, dtype=float)
+    # every point of the 2n + 1 slices around the central one, relative to each fluid point
+    rel_t = f_pts[:, None, :] - pts[None, :, :]  # (F, P, 2)
+    r = np.sqrt(np.sum(rel_t**2, -1)[:, :, None] + shifts[None, None, :] ** 2)  # (F, P, S)
+    q = np.clip(r / h_over_dx, 0.0, 1.0)
+    w = kernels.normalisation(h_over_dx, 3) * (1 - q) ** 4 * (1 + 4 * q)
+    weight = w.sum(-1) / kernels.lattice_kernel_sum(h_over_dx, 3)  # (F, P)
+    area = np.concatenate([np.asarray(f_area, float), np.asarray(w_area, float)])
+    nf = len(f_pts)
+    for _ in range(500):
+        s = weight @ area
+        if np.max(np.abs(s - 1.0)) < tol:
+            break
+        area[:nf] = area[:nf] / s
+    else:
+        raise ValueError("the section's kernel sums did not balance in 500 sweeps")
+    return area[:nf]
+
+
 def reservoir_sizes(zone_count: int, reservoir=None, parking_spots=None) -> tuple[int, int]:
     """(parked particles at the start, parking spots) of an open duct: defaults 2 x the
     inflow-zone count and 2 x reservoir + the zone count (``open.reservoir``,
@@ -335,13 +367,16 @@ def lattice_section(r_min: float, r_max: float):
 
 
 def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, reach: float,
-         zone_layers: int = 5, reservoir=None, parking_spots=None) -> Layout:
+         zone_layers: int = 5, reservoir=None, parking_spots=None,
+         h_over_dx: float | None = None) -> Layout:
     """3D straight circular pipe along x with inflow and outflow zones.
 
     ``resolution`` (even) particles across D; dx = D / resolution. The cross-section is
     ``resolution / 2`` fluid rings (``pipe_section``); the wall layer and the outer layers
     are the next ``wall_layers`` rings, so the wall surface r = D/2 lies half a spacing
-    inside the wall layer. Particle volumes are (ring area per particle) x dx.
+    inside the wall layer. Particle volumes are (ring area per particle) x dx, or, with
+    ``h_over_dx``, the fluid's balanced so that the kernel sum is rho0 on the layout
+    (``balanced_section``).
     """
     if resolution % 2:
         raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
@@ -350,6 +385,8 @@ def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, rea
     centre = margin + (J + wall_layers) * dx
     f_pts, f_area = pipe_section(J)
     w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
+    if h_over_dx is not None:
+        f_area = balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx)
     radius = diameter / 2 + 0.5 * dx
     layout = _open_duct(centre + dx * f_pts, f_area * dx**3, centre + dx * w_pts,
                         w_area * dx**3, dx, length, zone_layers, reservoir, parking_spots,
@@ -361,12 +398,14 @@ def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, rea
     return layout
 
 
-def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: float) -> Layout:
+def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: float,
+                  h_over_dx: float | None = None) -> Layout:
     """3D circular pipe along x, periodic over ``length`` (a multiple of dx = D /
     ``resolution``, even): the cross-section of ``pipe`` (``resolution / 2`` fluid rings,
     then ``wall_layers`` wall rings; the no-slip surface r = D/2 half a spacing inside
     the wall layer) repeated in slices at x = (i + 1/2) dx. Driven by a body force it is
-    Hagen-Poiseuille flow without open boundaries."""
+    Hagen-Poiseuille flow without open boundaries. ``h_over_dx``: balance the fluid
+    volumes as in ``pipe``."""
     if resolution % 2:
         raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
     dx = diameter / resolution
@@ -377,6 +416,8 @@ def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: f
     centre = margin + (J + wall_layers) * dx
     f_pts, f_area = pipe_section(J)
     w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
+    if h_over_dx is not None:
+        f_area = balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx)
     xs = (np.arange(nx) + 0.5) * dx
 
     def extrude(section):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def normalisation(h: float, dim: int) -> float:
@@ -38,3 +39,13 @@ def grad_factor(r, h: float, dim: int):
     """
     q = jnp.clip(r / h, 0.0, 1.0)
     return -20.0 * normalisation(h, dim) * (1.0 - q) ** 3 / h**2
+
+
+def lattice_kernel_sum(h_over_dx: float, dim: int) -> float:
+    """sum_b dx^d W(|x_b|) over a cubic lattice of spacing dx (1 for an exact kernel;
+    Wendland C2 gives 1.0338 at h = 2 dx and 1.0031 at h = 3 dx in 3D)."""
+    n = int(np.ceil(h_over_dx))
+    axes = np.meshgrid(*[np.arange(-n, n + 1)] * dim, indexing="ij")
+    r = np.sqrt(sum(a.astype(float) ** 2 for a in axes))
+    q = np.clip(r / h_over_dx, 0.0, 1.0)
+    return float(normalisation(h_over_dx, dim) * np.sum((1 - q) ** 4 * (1 + 4 * q)))

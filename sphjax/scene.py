@@ -61,10 +61,11 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
     if kind in ("channel_open", "pipe"):
         size = g["width"] if kind == "channel_open" else g["diameter"]
         dx = size / g["resolution"]
-        make = geometry.open_channel if kind == "channel_open" else geometry.pipe
-        return make(size, g["length"], g["resolution"], g["wall_layers"],
-                    margin_over_dx * dx, reach_over_dx * dx, op["zone_layers"],
-                    op["reservoir"], op["parking_spots"])
+        args = (size, g["length"], g["resolution"], g["wall_layers"], margin_over_dx * dx,
+                reach_over_dx * dx, op["zone_layers"], op["reservoir"], op["parking_spots"])
+        if kind == "channel_open":
+            return geometry.open_channel(*args)
+        return geometry.pipe(*args, h_over_dx=cfg["kernel"]["h_over_dx"])
     if kind == "pipe_bend":
         dx = g["diameter"] / g["resolution"]
         lay, _ = bend.layout(g["diameter"], g["bend_radius"], g["bend_angle"], g["upstream"],
@@ -77,7 +78,8 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
     if kind == "pipe_periodic":
         dx = g["diameter"] / g["resolution"]
         return geometry.periodic_pipe(g["diameter"], g["length"], g["resolution"],
-                                      g["wall_layers"], margin_over_dx * dx)
+                                      g["wall_layers"], margin_over_dx * dx,
+                                      h_over_dx=cfg["kernel"]["h_over_dx"])
     if kind == "channel":
         dx = g["width"] / g["resolution"]
         return geometry.channel(g["width"], g["length"], g["resolution"], g["wall_layers"],

@@ -76,12 +76,12 @@ def pipe_startup_errors(times, *overrides):
 
 def test_hagen_poiseuille_startup_in_a_periodic_pipe():
     # 3D, curved no-slip wall, 10 particles across D (the issue's pipe resolution), from
-    # rest to steady (nu t / R^2 = 0.1, 0.2, 1.2). Measured 1.75 %, 1.69 %, 2.68 % of
-    # U_max with the distance extrapolation (Shepard: 2.17, 2.27, 3.15 %). At 16 across
-    # (6 min): distance 0.75, 0.70, 1.32 %, Shepard 1.00, 1.02, 1.55 %. Bound 3.5 %: under
-    # the issue's 5 % for a pipe at this resolution, with room for float32 differences.
+    # rest to steady (nu t / R^2 = 0.1, 0.2, 1.2). Measured 1.76 %, 1.70 %, 1.77 % of
+    # U_max with the distance extrapolation and balanced volumes (Shepard walls: 2.18,
+    # 2.27, 2.41 %; plain ring volumes: 1.75, 1.69, 2.68 %). Bound 3 %: under the issue's
+    # 5 % for a pipe at this resolution, with room for float32 differences.
     errors = pipe_startup_errors((0.25, 0.5, 3.0), "geometry.length=0.6")
-    assert max(errors) < 0.035, errors
+    assert max(errors) < 0.03, errors
 
 
 def taylor_green_rate(*overrides):
@@ -103,17 +103,35 @@ def taylor_green_rate(*overrides):
     return rate / analytic.taylor_green_decay_rate(re) - 1
 
 
+def test_taylor_green_starts_from_the_exact_pressure():
+    """initial.pressure: the density at t = 0 gives, by eq. 3, the vortex's pressure
+    p = -rho0 U^2 (cos 4 pi x + cos 4 pi y) / 4, to 1e-3 rho0 U^2 (float32 density
+    round-off, 6e-8 rho0, times c0^2 rho0 = 100 is 6e-6)."""
+    scene = load("taylor_green", "initial.pressure=true")
+    p = scene.particles
+    x, y = (np.asarray(p.position)[:, i] for i in (0, 1))
+    u = scene.config["initial"]["amplitude"]
+    exact = -0.25 * float(scene.params.rho0) * u**2 * (np.cos(4 * np.pi * x)
+                                                       + np.cos(4 * np.pi * y))
+    got = np.asarray(sphjax.eos.pressure(p.density, scene.params))
+    assert np.max(np.abs(got - exact)) < 1e-3 * u**2
+    assert np.ptp(got) > 0.9 * u**2  # the field is there (peak to peak rho0 U^2)
+
+
 def test_taylor_green_decay_perturbed_lattice():
-    # Re = 100, 100^2 particles, dx/8 jitter, shifting on: measured +1.5 % (2 % asked)
+    # Re = 100, 100^2 particles, dx/8 jitter, shifting on, exact initial pressure:
+    # measured +1.0 % (+1.5 % starting at rho0 everywhere; 2 % asked)
     err = taylor_green_rate("geometry.resolution=100", "time.end_time=0.3",
                             "kernel.viscous_eps=0.03")
     assert abs(err) < 0.02, err
 
 
-@pytest.mark.slow  # an xfail measurement (52 s): kept out of the default run
-@pytest.mark.xfail(reason="measured +8.4 % at 50^2 from a regular lattice: a perfect lattice "
-                   "is a degenerate SPH state and WCSPH without density diffusion "
-                   "accumulates noise there; the 2 % target is not reached", strict=False)
+@pytest.mark.slow  # an xfail measurement (75 s): kept out of the default run
+@pytest.mark.xfail(reason="measured at 100^2 from a regular lattice: +3.6 % with the exact "
+                   "initial pressure, +3.2 % starting at rho0 everywhere, +3.0 % with "
+                   "density_diffusion added (the jittered lattice: +1.0 %); a perfect "
+                   "lattice is a degenerate SPH state; the 2 % target is not reached",
+                   strict=True)
 def test_taylor_green_decay_regular_lattice():
     err = taylor_green_rate("geometry.resolution=100", "time.end_time=0.3",
                             "kernel.viscous_eps=0.03", "initial.jitter=0.0")

@@ -1,11 +1,12 @@
-"""The no-slip extrapolation of dynamic walls (``sphjax.physics.walls``) against a field
-it must reproduce exactly."""
+"""Walls and wall-bounded layouts: the no-slip extrapolation (``sphjax.physics.walls``)
+against a field it must reproduce exactly, and the pipe section's balanced volumes."""
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import load
 
+from sphjax import geometry, kernels
 from sphjax.neighbors import all_pairs_idx, gather_pairs, make_space, take_b
 from sphjax.physics import walls
 from sphjax.state import Kind
@@ -49,3 +50,30 @@ def test_distance_extrapolation_is_exact_for_a_linear_profile(name, overrides):
     # the wall depth is negative, so the exact ghost is shear * d < 0
     _, u_shepard = extrapolated(scene, shear, None)
     assert np.max(np.abs(u_shepard[seen] - shear * d[seen])) > 0.3 * shear * dx
+
+
+def test_pipe_section_volumes_balance_the_kernel_sum():
+    """The ring section's innermost points crowd (0.87 dx apart): with plain ring areas
+    their kernel sum is 6 % above rho0, an over-pressure on the axis of an open pipe
+    against the inflow zone's rho0. The balanced volumes make the summed density of the
+    layout rho0 at every fluid particle (to 1e-4, the balance's tolerance, plus float32
+    round-off), where the plain areas miss by > 5 %."""
+    scene = load("pipe_periodic", "geometry.length=0.6")
+    spec, p = scene.spec, scene.particles
+    disp, _ = make_space(spec.domain)
+    pairs = gather_pairs(all_pairs_idx(p.n), p.position, disp, dense=True)
+    fluid = np.asarray(p.kind) == Kind.FLUID
+
+    def summed(mass):
+        w = jnp.where(pairs.mask & (pairs.r < spec.h), kernels.w(pairs.r, spec.h, 3), 0.0)
+        rho = jnp.sum(w * mass[pairs.b], 1) + kernels.w(jnp.zeros(()), spec.h, 3) * mass
+        return np.asarray(rho)[fluid] / kernels.lattice_kernel_sum(spec.h / spec.dx, 3)
+
+    rho0 = float(scene.params.rho0)
+    assert np.max(np.abs(summed(p.mass) / rho0 - 1)) < 2e-4
+    # the same layout with the plain ring areas
+    J = scene.config["geometry"]["resolution"] // 2
+    _, plain = geometry.pipe_section(J)
+    mass = np.asarray(p.mass).copy()
+    mass[fluid] = rho0 * np.tile(plain, int(fluid.sum()) // len(plain)) * spec.dx**3
+    assert np.max(np.abs(summed(jnp.asarray(mass)) / rho0 - 1)) > 0.05

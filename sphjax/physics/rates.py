@@ -10,9 +10,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sphjax import eos, kernels
+from sphjax.kernels import lattice_kernel_sum
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum, take_a, take_b
 from sphjax.physics import continuity, diffusion, les, outflow, pressure, shifting, viscosity, walls
 from sphjax.physics.context import PairContext
@@ -42,16 +42,6 @@ def fluid_mask(spec: Spec, particles: Particles):
     if spec.has("walls"):
         return particles.kind == Kind.FLUID
     return jnp.ones(particles.n, bool)
-
-
-def lattice_kernel_sum(h_over_dx: float, dim: int) -> float:
-    """sum_b dx^d W(|x_b|) over a cubic lattice of spacing dx (1 for an exact kernel;
-    Wendland C2 gives 1.0338 at h = 2 dx and 1.0031 at h = 3 dx in 3D)."""
-    n = int(np.ceil(h_over_dx))
-    axes = np.meshgrid(*[np.arange(-n, n + 1)] * dim, indexing="ij")
-    r = np.sqrt(sum(a.astype(float) ** 2 for a in axes))
-    q = np.clip(r / h_over_dx, 0.0, 1.0)
-    return float(kernels.normalisation(h_over_dx, dim) * np.sum((1 - q) ** 4 * (1 + 4 * q)))
 
 
 def summed_density(spec: Spec, particles: Particles, pairs, m_b, rows=slice(None)):

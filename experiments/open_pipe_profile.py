@@ -1,0 +1,119 @@
+"""Where along an open 3D pipe does the profile depart from Hagen-Poiseuille, and where
+does the mass go?
+
+Runs ``configs/pipe_straight.toml`` (with ``--set`` overrides) and, from ``--average-from``
+seconds on, time-averages per slab of D/2 along the pipe: u_x in radial bins of width dx,
+the particle count per bin, and the mass flux sum(m u_x) / slab length. Prints those
+against u = 2 U_b (1 - r^2 / R^2) and the inflow rate, plus the rates in and out (slopes
+of the cumulative crossings) and the fluid count and mean density at the start and end.
+
+    python experiments/open_pipe_profile.py --end 3 --average-from 2 \\
+        --set fluid.nu=0.1 --set fluid.c0=20 --set geometry.length=3.0 \\
+        --set open.outflow_relaxation=2
+
+(Re 10, entrance length ~0.9 D: 17 min on this project's 2-core CPU.) Writes
+experiments/results/open_pipe_profile.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import sphjax
+from sphjax import open_boundary
+from sphjax.state import Kind
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--end", type=float, default=8.0, help="end time (s)")
+    ap.add_argument("--average-from", type=float, default=6.0, help="averaging start (s)")
+    ap.add_argument("--set", action="append", default=[], metavar="K=V",
+                    help="config override (repeatable)")
+    ap.add_argument("--out", default=str(ROOT / "experiments/results/open_pipe_profile.md"))
+    args = ap.parse_args(argv)
+
+    sc = sphjax.load(ROOT / "configs/pipe_straight.toml", args.set)
+    o, dx = sc.spec.open, sc.spec.dx
+    length = sc.config["geometry"]["length"]
+    nbins = sc.config["geometry"]["resolution"] // 2
+    edges = np.arange(0.0, length + 1e-9, 0.5 * o.diameter)
+    ns = len(edges) - 1
+    vel, cnt, flux = np.zeros((ns, nbins)), np.zeros((ns, nbins)), np.zeros(ns)
+    samples = 0
+    log = []
+
+    def on_chunk(s):
+        nonlocal samples
+        p = s.particles
+        k, v, m = (np.asarray(a) for a in (p.kind, p.velocity, p.mass))
+        fl = k == Kind.FLUID
+        log.append((float(s.time), float(s.mass_in), float(s.mass_out), int(fl.sum()),
+                    float(np.asarray(p.density)[fl].mean())))
+        if float(s.time) < args.average_from:
+            return
+        along, r = (np.asarray(a) for a in open_boundary.inlet_coordinates(o, p.position))
+        i = np.clip(np.searchsorted(edges, along[fl], side="right") - 1, 0, ns - 1)
+        j = np.clip(np.floor(r[fl] / dx).astype(int), 0, nbins - 1)
+        np.add.at(vel, (i, j), v[fl, 0])
+        np.add.at(cnt, (i, j), 1)
+        np.add.at(flux, i, m[fl] * v[fl, 0])
+        samples += 1
+
+    t0 = time.perf_counter()
+    state = sphjax.Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"]).run(
+        sc.params, sc.initial_state(), args.end, on_chunk=on_chunk)
+    wall = time.perf_counter() - t0
+    if not samples:
+        sys.exit(f"no samples: --average-from {args.average_from} is past --end {args.end}")
+
+    lg = np.array(log)
+    late = lg[:, 0] >= args.average_from
+    rate_in = np.polyfit(lg[late, 0], lg[late, 1], 1)[0]
+    rate_out = np.polyfit(lg[late, 0], lg[late, 2], 1)[0]
+    r = (np.arange(nbins) + 0.5) * dx
+    radius, u_b = 0.5 * o.diameter, float(sc.params.inlet_velocity)
+    exact = 2 * u_b * (1 - (r / radius) ** 2)
+    lines = [
+        "# Open pipe: profile and mass flux along the pipe",
+        "",
+        f"`python experiments/open_pipe_profile.py --end {args.end:g} --average-from "
+        f"{args.average_from:g}" + "".join(f" --set {s}" for s in args.set) + "`",
+        "",
+        f"N = {sc.particles.n}, {int(state.step)} steps, {wall:.0f} s wall "
+        f"(compile included), averaged over {samples} chunks from t = "
+        f"{args.average_from:g} s.",
+        "",
+        f"Rates (slopes of the cumulative crossings): in {rate_in:.4f}, out {rate_out:.4f} "
+        f"({100 * (rate_out / rate_in - 1):+.2f} %). Fluid particles {lg[0, 3]:.0f} -> "
+        f"{lg[-1, 3]:.0f}; mean fluid density / rho0 {lg[0, 4]:.4f} -> {lg[-1, 4]:.4f}.",
+        "",
+        "| x / D | u_x / U_b per radial bin (r/R = " + ", ".join(f"{v:.1f}" for v in r / radius)
+        + ") | particles per bin (fraction) | max err / U_max | mass flux / inflow rate |",
+        "| --- | --- | --- | --- | --- |",
+        f"| exact | {' '.join(f'{v:.3f}' for v in exact / u_b)} | "
+        f"{' '.join(f'{(2 * j + 1) / nbins**2:.3f}' for j in range(nbins))} (area) | | 1 |",
+    ]
+    for a in range(ns):
+        u = vel[a] / np.maximum(cnt[a], 1)
+        frac = cnt[a] / max(cnt[a].sum(), 1)
+        f = flux[a] / samples / (edges[a + 1] - edges[a]) / rate_in
+        lines.append(
+            f"| {edges[a] / o.diameter:.1f}–{edges[a + 1] / o.diameter:.1f} | "
+            f"{' '.join(f'{v:.3f}' for v in u / u_b)} | {' '.join(f'{v:.3f}' for v in frac)} | "
+            f"{np.abs(u - exact).max() / (2 * u_b):.3f} | {f:.3f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
