@@ -80,7 +80,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "depth": Key(float, None, "tank: fluid depth H (m)", gt=0),
         "height": Key(float, None, "tank: wall height (m)", gt=0),
         "resolution": Key(int, REQUIRED, "particles along axis 0 / across the channel, "
-                          "depth or pipe diameter (pipe: even)", lo=4, hi=100000),
+                          "depth or pipe diameter (pipe, pipe_bend, pipe_periodic: even)",
+                          lo=4, hi=100000),
         "wall_layers": Key(int, 3, "wall layer + outer layers (dynamic boundary)", lo=1, hi=8),
         "top_wall_velocity": Key(float, 0.0, "channel: speed of the top wall (m/s)"),
         "column_width": Key(float, None, "tank: width of a fluid column against the left "

@@ -84,11 +84,15 @@ class Containment:
             return jnp.minimum(x - self.lo, self.hi - x)
         if self.shape == "bend":
             return self.radius - self.bend.distance(position)
+        if self.shape != "tube":
+            raise ValueError(f"Containment.shape: {self.shape!r}; accepted: slab, tube, bend")
         point = jnp.asarray(self.point, position.dtype)
         direction = jnp.asarray(self.direction, position.dtype)
         rel = position - point
         perp = rel - jnp.sum(rel * direction, axis=-1, keepdims=True) * direction
-        return self.radius - jnp.sqrt(jnp.sum(perp**2, axis=-1))
+        r2 = jnp.sum(perp**2, axis=-1)
+        # double-where: sqrt has an infinite derivative on the axis
+        return self.radius - jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,7 +169,7 @@ class Spec:
     wall_surface: the no-slip surface of the walls as a ``Containment`` (fluid inside),
       or None. With it the ``no_slip`` extrapolation weighs the fluid velocity by the
       distances to that surface (``sphjax.physics.walls``); without it (a tank, or
-      ``walls.no_slip = "shepard"``) it uses the plain Shepard average.
+      ``walls.extrapolation = "shepard"``) it uses the plain Shepard average.
     wall_rows: the last ``wall_rows`` slots are wall particles for the whole run (the
       scene puts them there). With a dense neighbour list their rows get only what walls
       need, continuity (eq. 9) and the no-slip extrapolation, not the momentum, LES,

@@ -108,13 +108,17 @@ def test_shipped_configs_are_valid(name):
      "accepted"),
     ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),
     ("pipe_periodic", "geometry.length=0.55", "pipe length 0.55 is not a multiple of dx"),
-    ("pipe_periodic", "scene.dimension=2", "fluid.body_force: needs 2 components"),
     ("pipe_periodic", 'scene.effects=["viscosity", "body_force", "walls"]', "add \"periodic\""),
 ])
 def test_more_bad_values_name_the_key(name, override, message):
     with pytest.raises(ConfigError) as info:
         load(name, override)
     assert message in str(info.value)
+
+
+def test_periodic_pipe_is_3d_only():
+    with pytest.raises(ConfigError, match="geometry 'pipe_periodic' is 3D only"):
+        load("pipe_periodic", "scene.dimension=2", "fluid.body_force=[1.6, 0.0]")
 
 
 def test_unreadable_scene_files_name_the_file(tmp_path):

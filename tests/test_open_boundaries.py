@@ -389,11 +389,14 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured (4,839 steps, 2 h on 2 shared CPU cores): "
-                   "u/U_b in the 5 radial bins 1.77 1.66 1.36 1.03 0.53 against 1.98 1.82 "
-                   "1.50 1.02 0.38, largest error 10.5 % of U_max (bound 5 %; the profile "
-                   "is too flat: the centre slow, the wall bin fast); mass rates in 0.785, "
-                   "out 0.780, -0.7 % (passes)")
+@pytest.mark.xfail(strict=False, reason="measured (4,839 steps, 2 h on 2 shared CPU cores) "
+                   "with the Shepard no-slip walls and plain ring volumes, before both "
+                   "defaults changed (not re-run since): u/U_b in the 5 radial bins 1.77 "
+                   "1.66 1.36 1.03 0.53 against 1.98 1.82 1.50 1.02 0.38, largest error "
+                   "10.5 % of U_max (bound 5 %); mass rates in 0.785, out 0.780, -0.7 % "
+                   "(passes). The same walls give 1.8 % in the periodic pipe "
+                   "(test_hagen_poiseuille_startup_in_a_periodic_pipe): the deficit is "
+                   "the open pipe's (README, Open boundaries)")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 8 s (about 4,000 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in

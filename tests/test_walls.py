@@ -14,7 +14,7 @@ from sphjax.state import Kind
 
 def extrapolated(scene, shear, surface):
     """Wall velocities of the viscous term for fluid moving at u_x = shear x depth, with
-    all pairs (brute force); returns (wall depth, wall u_x, floored rows)."""
+    all pairs (brute force); returns (wall depth, wall u_x)."""
     spec = scene.spec
     p = scene.particles
     depth_of = scene.spec.wall_surface.depth

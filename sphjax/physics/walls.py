@@ -13,14 +13,19 @@ across the wall as the antisymmetric extension of a no-slip profile does. With v
 kernel-weighted (Shepard) average of the neighbouring fluid velocity around wall particle
 w:
 
-* ``"distance"`` (default where the geometry knows its no-slip surface,
-  ``Spec.wall_surface``): v_w* = v_wall - (d_w / d~_w) (v~_w - v_wall), with d_w the
-  depth of w below the surface and d~_w the same kernel-weighted average of the fluid
-  neighbours' distances from it. It is exact for a velocity that varies linearly with the
-  distance from the wall, whatever the curvature of the surface (the distances are exact
-  for planes, tubes and the bend), where the plain form below assumes d~_w = d_w.
-  Measured on plane Poiseuille flow (tests/test_validation.py): the steady error falls
-  from 4.3 % to 2.0 % of u_max at d/10 and from 0.67 % to 0.62 % at d/30.
+* ``"distance"`` (the default; ``Spec.wall_surface`` is the geometry's no-slip surface):
+  v_w* = v_wall - (d_w / d~_w) (v~_w - v_wall), with d_w the depth of w below the
+  surface and d~_w the same kernel-weighted average of the fluid neighbours' distances
+  from it (floored at dx / 2). It is exact for a velocity that varies linearly with the
+  distance from the wall, whatever the curvature of the surface, where the plain form
+  below assumes d~_w = d_w (at h = 3 dx the second wall layer, 1.5 dx deep, sees fluid
+  0.5 dx above the surface on average). Measured on plane Poiseuille flow: the steady
+  error falls from 4.3 % to 2.0 % of u_max at d/10 (t = 15 s) and from 0.63 % to 0.58 %
+  at d/30 (tests/test_validation.py). On the planes and ring sections of the channels
+  and pipes every fluid particle starts at least dx / 2 inside, so the floor does not
+  act; the bend's square-lattice section has fluid as close as 0.05 dx to the surface,
+  the floor holds on most of its wall particles, and there the form is close to
+  Shepard's (an error of 2.5 G dx against 2.7 G dx for u = G d at t = 0).
 * ``"shepard"`` (Adami et al. 2012 as printed; tanks, which have no single surface):
   v_w* = 2 v_wall - v~_w.
 """
@@ -42,6 +47,8 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
     ``surface``: the no-slip surface (a ``sphjax.spec.Containment``) for the distance
     form, None for the Shepard form; ``dx`` (m) floors d~_w at dx / 2, the distance of
     the first fluid row, so that a wall particle seeing only grazing fluid stays bounded."""
+    if surface is not None and not dx > 0:
+        raise ValueError("viscous_velocity: the distance form needs dx > 0")
     n = particles.n
     flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
     fluid_b = flowing & pairs.mask
