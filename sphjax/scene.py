@@ -109,6 +109,14 @@ def build(cfg: dict, source: str = "") -> Scene:
         raise config_mod.ConfigError("geometry.resolution: the scene has no fluid particles")
     dx = layout.dx
     h = h_over_dx * dx
+    for axis, (periodic, side) in enumerate(zip(layout.domain.periodic, layout.domain.box,
+                                                 strict=True)):
+        if periodic and side < 2 * h * (1 - 1e-9):
+            key = "geometry.size" if cfg["scene"]["geometry"] == "periodic_box" else \
+                "geometry.length"
+            raise config_mod.ConfigError(
+                f"{key}: the periodic length {side:g} m along axis {axis} is shorter than "
+                f"twice the kernel support, 2 h = {2 * h:g} m; a pair would see two images")
     fl = cfg["fluid"]
     tcfg = cfg["time"]
     dt_floor = tcfg["dt_floor"]

@@ -108,6 +108,9 @@ def test_shipped_configs_are_valid(name):
      "accepted"),
     ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),
     ("pipe_periodic", "geometry.length=0.55", "pipe length 0.55 is not a multiple of dx"),
+    ("pipe_periodic", "geometry.length=0.5", "geometry.length: the periodic length 0.5 m "
+     "along axis 0 is shorter than twice the kernel support"),
+    ("poiseuille", "geometry.resolution=10", "geometry.length: the periodic length 0.4 m"),
     ("pipe_periodic", 'scene.effects=["viscosity", "body_force", "walls"]', "add \"periodic\""),
 ])
 def test_more_bad_values_name_the_key(name, override, message):

@@ -20,7 +20,7 @@ w:
   distance from the wall, whatever the curvature of the surface, where the plain form
   below assumes d~_w = d_w (at h = 3 dx the second wall layer, 1.5 dx deep, sees fluid
   0.5 dx above the surface on average). Measured on plane Poiseuille flow: the steady
-  error falls from 4.3 % to 2.0 % of u_max at d/10 (t = 15 s) and from 0.63 % to 0.58 %
+  error falls from 2.2 % to 2.0 % of u_max at d/10 (t = 15 s) and from 0.63 % to 0.58 %
   at d/30 (tests/test_validation.py). On the planes and ring sections of the channels
   and pipes every fluid particle starts at least dx / 2 inside, so the floor does not
   act; the bend's square-lattice section has fluid as close as 0.05 dx to the surface,
