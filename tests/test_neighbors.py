@@ -147,3 +147,28 @@ def test_blocked_run_matches_whole_list_run():
                                atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0,
                                atol=1e-10 * float(np.max(np.abs(np.asarray(a.velocity)))))
+
+
+def test_no_slip_walls_sparse_and_dense_lists_agree():
+    """The distance no-slip extrapolation on a curved wall (periodic pipe, 3D) gives the
+    same rates from jax-md's sparse list as from the dense all-pairs reference (float64
+    round-off), random velocities, so that neither list format's pair layout (rows, images
+    across the periodic axis) is wrong in the wall terms."""
+    from helpers import load
+
+    short = "geometry.length=0.6"
+    sparse = load("pipe_periodic", short, 'run.dtype="float64"', 'neighbors.format="sparse"')
+    dense = load("pipe_periodic", short, 'run.dtype="float64"')
+    assert sparse.spec.wall_surface is not None
+    rng = np.random.default_rng(1)
+    p = sparse.particles
+    p = p._replace(velocity=jnp.asarray(rng.normal(size=p.velocity.shape)))
+    nbrs = neighbors.neighbor_fn(sparse.spec.domain, sparse.spec.neighbors).allocate(p.position)
+    fast = make_rates(sparse.spec)(sparse.params, p, nbrs.idx)
+    brute = make_rates(dense.spec)(dense.params, p, neighbors.all_pairs_idx(p.n))
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    for a, b in [(fast.density_rate, brute.density_rate),
+                 (np.asarray(fast.acceleration)[fluid], np.asarray(brute.acceleration)[fluid])]:
+        scale = float(np.max(np.abs(b)))
+        assert scale > 0
+        np.testing.assert_allclose(a, b, atol=1e-10 * scale)
