@@ -97,8 +97,11 @@ def _through_wall(scene):
         p._replace(position=p.position.at[i, 1].add(-1.5 * scene.spec.dx)))
 
 
+# initial.pressure = false: these states are built by hand from a uniform rho0 (with the
+# vortex's pressure field the density -1 below trips DT_FLOOR and DENSITY_RANGE at step 0
+# before the NaN it is meant to cause)
 TG = ["geometry.resolution=16", "time.end_time=0.05", "run.chunk_steps=10",
-      "output.every_steps=10"]
+      "initial.pressure=false", "output.every_steps=10"]
 CASES = {
     # a negative density (an equation-of-state domain error) turns the Tait pressure into
     # NaN, and the NaN spreads to the neighbours' accelerations in the next step
