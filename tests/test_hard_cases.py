@@ -273,7 +273,8 @@ def test_taylor_green_re10k_kinetic_energy_never_grows(taylor_green):
                    "balance with the vortex's pressure field, and shifting moves particles "
                    "without carrying their density: measured at 24^2: 2 % of the fluid "
                    "within 1 % at the worst chunk of 400 steps; with density_diffusion 26 %, with "
-                   "summation_density 76 % (200 steps)")
+                   "summation_density 76 % (200 steps); starting from the exact pressure "
+                   "(initial.pressure) 2.4 % at step 300")
 def test_taylor_green_re10k_density_within_one_percent(taylor_green):
     _, _, rec, _ = taylor_green
     assert_density(rec)
