@@ -366,6 +366,22 @@ def lattice_section(r_min: float, r_max: float):
     return pts[keep], np.ones(int(keep.sum()))
 
 
+def _ring_section(diameter, resolution: int, wall_layers: int, margin: float,
+                  h_over_dx: float | None):
+    """The pipes' cross-section: (dx, axis coordinate, fluid points / dx, fluid areas /
+    dx^2, wall points / dx, wall areas / dx^2), the fluid balanced when ``h_over_dx``."""
+    if resolution % 2:
+        raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
+    dx = diameter / resolution
+    J = resolution // 2
+    centre = margin + (J + wall_layers) * dx
+    f_pts, f_area = pipe_section(J)
+    w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
+    if h_over_dx is not None:
+        f_area = balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx)
+    return dx, centre, f_pts, f_area, w_pts, w_area
+
+
 def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, reach: float,
          zone_layers: int = 5, reservoir=None, parking_spots=None,
          h_over_dx: float | None = None) -> Layout:
@@ -378,15 +394,8 @@ def pipe(diameter, length, resolution: int, wall_layers: int, margin: float, rea
     ``h_over_dx``, the fluid's balanced so that the kernel sum is rho0 on the layout
     (``balanced_section``).
     """
-    if resolution % 2:
-        raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
-    dx = diameter / resolution
-    J = resolution // 2
-    centre = margin + (J + wall_layers) * dx
-    f_pts, f_area = pipe_section(J)
-    w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
-    if h_over_dx is not None:
-        f_area = balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx)
+    dx, centre, f_pts, f_area, w_pts, w_area = _ring_section(
+        diameter, resolution, wall_layers, margin, h_over_dx)
     radius = diameter / 2 + 0.5 * dx
     layout = _open_duct(centre + dx * f_pts, f_area * dx**3, centre + dx * w_pts,
                         w_area * dx**3, dx, length, zone_layers, reservoir, parking_spots,
@@ -406,18 +415,11 @@ def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: f
     the wall layer) repeated in slices at x = (i + 1/2) dx. Driven by a body force it is
     Hagen-Poiseuille flow without open boundaries. ``h_over_dx``: balance the fluid
     volumes as in ``pipe``."""
-    if resolution % 2:
-        raise ValueError(f"resolution (particles across D) must be even, got {resolution}")
-    dx = diameter / resolution
+    dx, centre, f_pts, f_area, w_pts, w_area = _ring_section(
+        diameter, resolution, wall_layers, margin, h_over_dx)
     nx = int(round(length / dx))
     if nx < 1 or abs(nx * dx - length) > 1e-9 * length:
         raise ValueError(f"pipe length {length:g} is not a multiple of dx = {dx:g}")
-    J = resolution // 2
-    centre = margin + (J + wall_layers) * dx
-    f_pts, f_area = pipe_section(J)
-    w_pts, w_area = pipe_section(J, first_ring=J, rings=wall_layers)
-    if h_over_dx is not None:
-        f_area = balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx)
     xs = (np.arange(nx) + 0.5) * dx
 
     def extrude(section):
@@ -429,7 +431,7 @@ def periodic_pipe(diameter, length, resolution: int, wall_layers: int, margin: f
     kind = np.concatenate([np.full(nx * len(f_pts), Kind.FLUID),
                            np.full(nx * len(w_pts), Kind.WALL)]).astype(np.int32)
     side = 2 * centre
-    reach = (J + wall_layers) * dx
+    reach = centre - margin  # the outer wall ring's radius + dx / 2
     domain = Domain(box=(float(length), float(side), float(side)),
                     periodic=(True, False, False),
                     lower=(0.0, float(centre - reach), float(centre - reach)),
