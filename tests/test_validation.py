@@ -118,23 +118,21 @@ def test_taylor_green_starts_from_the_exact_pressure():
     assert np.ptp(got) > 0.9 * u**2  # the field is there (peak to peak rho0 U^2)
 
 
+# Re = 100 at 70^2 (h = 3 dx), the scene's shifting beta = 0.1, fit over t = 0.05-0.3.
+# Measured: regular lattice +0.6 %, dx/8 jitter -0.3 % (at 100^2: +0.02 %, -0.6 %). With
+# the paper's beta = 0.04 the regular lattice gives +8.6 % at 70^2, +3.6 % at 100^2: it
+# breaks up along the strain axes from t ~ 0.1 (without shifting the energy halves by
+# t = 0.3); reproduce with the override shifting.beta=0.04.
+TG_RUN = ("geometry.resolution=70", "time.end_time=0.3", "kernel.viscous_eps=0.03")
+
+
 def test_taylor_green_decay_perturbed_lattice():
-    # Re = 100, 100^2 particles, dx/8 jitter, shifting on, exact initial pressure:
-    # measured +1.0 % (+1.5 % starting at rho0 everywhere; 2 % asked)
-    err = taylor_green_rate("geometry.resolution=100", "time.end_time=0.3",
-                            "kernel.viscous_eps=0.03")
+    err = taylor_green_rate(*TG_RUN)
     assert abs(err) < 0.02, err
 
 
-@pytest.mark.slow  # an xfail measurement (75 s): kept out of the default run
-@pytest.mark.xfail(reason="measured at 100^2 from a regular lattice: +3.6 % with the exact "
-                   "initial pressure, +3.2 % starting at rho0 everywhere, +3.0 % with "
-                   "density_diffusion added (the jittered lattice: +1.0 %); a perfect "
-                   "lattice is a degenerate SPH state; the 2 % target is not reached",
-                   strict=True)
 def test_taylor_green_decay_regular_lattice():
-    err = taylor_green_rate("geometry.resolution=100", "time.end_time=0.3",
-                            "kernel.viscous_eps=0.03", "initial.jitter=0.0")
+    err = taylor_green_rate(*TG_RUN, "initial.jitter=0.0")
     assert abs(err) < 0.02, err
 
 
