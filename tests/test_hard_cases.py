@@ -410,11 +410,11 @@ LONG_SHORT_STEPS = 1000
 LONG_STEPS = 20000
 
 
-@pytest.mark.xfail(strict=True, reason="measured at d/8 with open.outflow_relaxation = 2: "
-                   "fluid-mass trend 1.2 % over 1,000 steps (0.16 % without it; bound "
-                   "0.005 %). At this horizon the trend is set by the +-1.3 % fluctuation "
-                   "of the mass between the planes (whole particles crossing them, and "
-                   "acoustic noise), not by a drift")
+@pytest.mark.xfail(strict=True, reason="measured at d/8 with open.outflow_relaxation = 5: "
+                   "fluid-mass trend 0.015 % over 1,000 steps (bound 0.005 %; 0.17 % with "
+                   "sigma = 2, 0.048 % with 10). At this horizon the trend is set by the "
+                   "+-1.2 % fluctuation of the mass between the planes (whole particles "
+                   "crossing them), not by a drift: over 20,000 steps it passes (slow test)")
 def test_long_channel_short_version_mass_drift():
     """1,000 steps (t = 2.2 s) at d/8: fluid mass drift below 0.1 % x 1,000 / 20,000 =
     0.005 % (the long run's bound in proportion to its length)."""
@@ -426,13 +426,11 @@ def test_long_channel_short_version_mass_drift():
     assert drift < 1e-3 * LONG_SHORT_STEPS / LONG_STEPS, drift
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured over 20,000 steps (t = 43 s, about 3 min on "
-                   "2 CPU cores): fluid-mass trend 0.13 % at d/8 with "
-                   "open.outflow_relaxation = 2, 0.32 % without it, 0.38 % at d/16 with it "
-                   "(t = 21 s); the bound is 0.1 %. The mass itself wanders by 0.3-0.75 % "
-                   "(std) on time scales of seconds")
+@pytest.mark.slow  # 20,000 steps, t = 44 s, about 3 min on 2 CPU cores
 def test_long_channel_20000_steps_mass_drift():
+    """Measured at d/8: fluid-mass trend 0.044 % with the scene's open.outflow_relaxation
+    = 5 (0.32 % without it, 0.13 % with 2, 0.005 % with 10; 0.38 % at d/16 with 2). The
+    mass itself fluctuates by 1.4 % (std): whole particles crossing the planes."""
     scene = load("long_channel")
     _, rec, err = run_case(scene, LONG_STEPS, chunk=20)
     assert err is None, err.report
