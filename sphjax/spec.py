@@ -25,6 +25,8 @@ EFFECTS = {
     "les": "sub-particle stresses: Smagorinsky + Yoshizawa (eqs. 7-8, eq. 10 third term)",
     "density_diffusion": "delta-SPH density diffusion in eq. 9 (Molteni & Colagrossi 2009; "
                          "remedy)",
+    "gradient_correction": "eq. 9 with the renormalised kernel gradient (Bonet & Lok 1999), "
+                           "exact for linear velocity fields (remedy)",
 }
 
 

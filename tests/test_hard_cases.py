@@ -275,24 +275,36 @@ def test_taylor_green_re10k_kinetic_energy_never_grows(taylor_green):
     assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
 
 
-@pytest.mark.xfail(strict=True, reason="the lattice starts at rho0 everywhere, out of "
-                   "balance with the vortex's pressure field, and shifting moves particles "
-                   "without carrying their density: measured at 24^2: 2 % of the fluid "
-                   "within 1 % at the worst chunk of 400 steps; with density_diffusion 26 %, with "
-                   "summation_density 76 % (200 steps); starting from the exact pressure "
-                   "(initial.pressure) 2.4 % at step 300")
+@pytest.mark.xfail(strict=True, reason="measured at 24^2 with gradient_correction and the "
+                   "exact initial pressure: 92 % of the fluid within 1 % at step 300 (max "
+                   "1.65 %; the mean density still creeps up, +0.4 %); without the "
+                   "correction 2.4 %. At 48^2: 100 % to step 300, 99.2 % at step 600")
 def test_taylor_green_re10k_density_within_one_percent(taylor_green):
     _, _, rec, _ = taylor_green
     assert_density(rec)
 
 
+def test_taylor_green_re10k_mean_density_needs_the_gradient_correction(taylor_green):
+    """Plain eq. 9 reads the lattice sheared by the vortex as a compression: the mean
+    density rises (measured at step 300: +2.2 %). With the scene's gradient_correction
+    (the fixture) it stays within 0.6 % (measured +0.4 %)."""
+    scene, state, _, _ = taylor_green
+    rho0 = float(scene.params.rho0)
+    assert abs(float(np.mean(state.particles.density)) / rho0 - 1) < 0.006
+    plain = load(*TG, 'scene.effects=["viscosity", "shifting", "periodic"]')
+    state, _, err = run_case(plain, TG_STEPS)
+    assert err is None, err.report
+    assert float(np.mean(state.particles.density)) / rho0 - 1 > 0.015
+
+
 @pytest.mark.slow
 def test_taylor_green_re10k_long():
-    """The shipped scene (40^2) to t = 2, about 2,000 steps."""
+    """The shipped scene (40^2) to t = 2: 1,434 steps (measured; 1,557 before the scene
+    named gradient_correction and its exact initial pressure)."""
     scene = load("taylor_green_re10k")
     _, rec, err = run_case(scene, 100000, chunk=100)
     assert err is None, err.report
-    assert_stable(rec, 2000)
+    assert_stable(rec, 1400)
     ke = rec.arrays("kinetic")
     assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
 

@@ -2,7 +2,6 @@
 decay, hydrostatics."""
 
 import numpy as np
-import pytest
 from helpers import fluid, load
 
 import sphjax

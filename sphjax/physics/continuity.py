@@ -1,13 +1,60 @@
-"""Continuity equation (eq. 9): d rho_a/dt = sum_b m_b (v_a - v_b) . grad_a W_ab."""
+"""Continuity equation (eq. 9): d rho_a/dt = sum_b m_b (v_a - v_b) . grad_a W_ab.
+
+``gradient_correction`` (a remedy, not in the seed paper): eq. 9 with the kernel gradient
+renormalised (Bonet & Lok 1999), grad W -> M_a^-1 grad W with
+
+    M_a = -(1/rho_a) sum_b m_b F_ab x_ab (x) x_ab,        grad_a W_ab = F_ab x_ab,
+
+the identity on a regular lattice. The corrected rate is exact for a linear velocity
+field v = G x on *any* particle arrangement, d rho_a/dt = -rho_a tr G; plain eq. 9 gives
+-rho_a tr(G M_a), so a lattice sheared by the flow (M_a no longer the identity) turns a
+divergence-free strain into a spurious compression. In the Taylor-Green vortex at
+Re = 10,000 that bias raises the mean density steadily (+2.7 % by t = 0.85 at 24^2,
+measured). Per row it needs only sums over the row's own pairs:
+
+    A_a = sum_b m_b F_ab x_ab (x) x_ab,   C_a = sum_b m_b F_ab v_ab (x) x_ab,
+    d rho_a/dt = -rho_a tr(A_a^-1 C_a^T)     (plain eq. 9: tr C_a).
+
+Where M_a is far from the identity (a free surface, a particle with few neighbours:
+det M_a < ``MIN_DET``), the row keeps plain eq. 9.
+"""
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
+from sphjax.neighbors import is_dense, pair_sum
 from sphjax.physics.context import PairContext
+
+#: det M_a below which a row keeps plain eq. 9. Measured (Wendland C2, h = 2.5-3 dx, 2D and
+#: 3D): 0.93-1.00 on a lattice, 0.68-1.23 on a lattice jittered by +-0.3 dx, 0.28-0.37 on
+#: the top layer of a lattice (a flat free surface, half the kernel missing)
+MIN_DET = 0.4
 
 
 def density_rate(ctx: PairContext, params):
     """Per-pair contribution to d rho_a / dt (kg m^-3 s^-1)."""
     vx = jnp.sum(ctx.v_ab * ctx.x_ab, axis=-1)
     return jnp.where(ctx.mask, ctx.m_b * ctx.grad_f * vx, 0.0)
+
+
+def corrected_density_rate(ctx: PairContext, pairs, rho_rows, n: int):
+    """d rho_a / dt per row with the renormalised kernel gradient (module docstring).
+    ``rho_rows``: the density of the rows, shape (R,)."""
+    w = jnp.where(ctx.mask, ctx.m_b * ctx.grad_f, 0.0)
+    if is_dense(pairs):  # row sums as contractions: no (R, K, d, d) temporary
+        wx = w[..., None] * ctx.x_ab
+        a = jnp.einsum("rki,rkj->rij", wx, ctx.x_ab)
+        c = jnp.einsum("rki,rkj->rij", ctx.v_ab, wx)
+    else:
+        w = w[..., None, None]
+        a = pair_sum(w * ctx.x_ab[..., :, None] * ctx.x_ab[..., None, :], pairs, n)
+        c = pair_sum(w * ctx.v_ab[..., :, None] * ctx.x_ab[..., None, :], pairs, n)
+    dim = a.shape[-1]
+    eye = jnp.eye(dim, dtype=a.dtype)
+    m = -a / rho_rows[:, None, None]
+    ok = jnp.linalg.det(m) > MIN_DET
+    a_safe = jnp.where(ok[:, None, None], a, -rho_rows[:, None, None] * eye)
+    corrected = -rho_rows * jnp.trace(jnp.linalg.solve(a_safe, jnp.swapaxes(c, -1, -2)),
+                                      axis1=-2, axis2=-1)
+    return jnp.where(ok, corrected, jnp.trace(c, axis1=-2, axis2=-1))

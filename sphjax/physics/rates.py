@@ -229,7 +229,11 @@ def make_rates(spec: Spec):
         def mobile_terms(pairs, nb, rows):
             ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)
             out = {}
-            drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
+            if spec.has("gradient_correction"):
+                with jax.named_scope("gradient_correction"):
+                    drho = continuity.corrected_density_rate(ctx, pairs, rho[rows], n)
+            else:
+                drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
             if spec.has("density_diffusion"):
                 with jax.named_scope("density_diffusion"):
                     drho = drho + pair_sum(diffusion.density_rate(
