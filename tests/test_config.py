@@ -99,7 +99,7 @@ def test_shipped_configs_are_valid(name):
     ("taylor_green", "time.dt_floor=-1.0", "time.dt_floor: must be >= 0"),
     ("hydrostatic", "geometry.height=0.05", "geometry.height: must be at least geometry.depth"),
     ("hydrostatic", 'scene.effects=["viscosity", "body_force"]', "add \"walls\""),
-    ("long_channel", 'open.outflow="convective"', "open.outflow_relaxation: 2 needs "
+    ("long_channel", 'open.outflow="convective"', "open.outflow_relaxation: 5 needs "
      "open.outflow = \"characteristic\""),
     ("channel_open", "open.outflow_relaxation=-1.0", "open.outflow_relaxation: must be >= 0"),
     ("hydrostatic", 'scene.effects=["viscosity", "body_force", "walls", "no_slip"]',
