@@ -280,6 +280,15 @@ def assert_re43000_stable(sc, state, worst, steps=5000):
     assert r.max() < D / 2 + 0.5 * sc.spec.dx
 
 
+def test_re43000_bend_coarse_short_version():
+    """Hard case 1 of issue 7, short version for the default suite: 200 steps of the
+    turbulent bend with les.model = "dualsphysics" (the slow tests run 5,000). Finite,
+    density within 1 % for 99.9 % of the fluid after every chunk (measured: 100 % to
+    step 500), no fluid outside the pipe, count kept."""
+    assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"', steps=200),
+                          steps=200)
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(reason="measured: with the paper's filter width Delta = h the density "
                           "guard stops the run at step 3,104 (t = 0.912 s) on an outflow "
