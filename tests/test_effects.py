@@ -53,3 +53,14 @@ def test_density_diffusion_is_traced_only_when_named():
     assert "/density_diffusion/" in text_with
     assert "/density_diffusion/" not in text_without
     assert n_without < n_with
+
+
+def test_gradient_correction_is_traced_only_when_named():
+    with_it = load("taylor_green_re10k", 'scene.effects=["periodic", "gradient_correction"]',
+                   "geometry.resolution=12")
+    without = load("taylor_green_re10k", 'scene.effects=["periodic"]', "geometry.resolution=12")
+    text_with, n_with = lowered_text(with_it)
+    text_without, n_without = lowered_text(without)
+    assert "/gradient_correction/" in text_with
+    assert "/gradient_correction/" not in text_without
+    assert n_without < n_with
