@@ -9,14 +9,18 @@ the identity on a regular lattice. The corrected rate is exact for a linear velo
 field v = G x on *any* particle arrangement, d rho_a/dt = -rho_a tr G; plain eq. 9 gives
 -rho_a tr(G M_a), so a lattice sheared by the flow (M_a no longer the identity) turns a
 divergence-free strain into a spurious compression. In the Taylor-Green vortex at
-Re = 10,000 that bias raises the mean density steadily (+2.7 % by t = 0.85 at 24^2,
-measured). Per row it needs only sums over the row's own pairs:
+Re = 10,000 that bias raises the mean density steadily (24^2, exact initial pressure,
+measured: +2.2 % at step 300, t = 0.65; +0.4 % with the correction). Per row it needs
+only sums over the row's own pairs:
 
     A_a = sum_b m_b F_ab x_ab (x) x_ab,   C_a = sum_b m_b F_ab v_ab (x) x_ab,
     d rho_a/dt = -rho_a tr(A_a^-1 C_a^T)     (plain eq. 9: tr C_a).
 
-Where M_a is far from the identity (a free surface, a particle with few neighbours:
-det M_a < ``MIN_DET``), the row keeps plain eq. 9.
+Where M_a is far from the identity (a free surface, a particle with few neighbours) the
+row keeps plain eq. 9: fully below det M_a = ``MIN_DET``, blended linearly up to
+``MIN_DET + BLEND``, so that d rho/dt stays continuous in the positions. M_a uses
+m_b / rho_a where Bonet & Lok use V_b = m_b / rho_b; rho_a cancels from the corrected
+rate, it only sets the scale of det M_a.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from sphjax.physics.context import PairContext
 #: 3D): 0.93-1.00 on a lattice, 0.68-1.23 on a lattice jittered by +-0.3 dx, 0.28-0.37 on
 #: the top layer of a lattice (a flat free surface, half the kernel missing)
 MIN_DET = 0.4
+BLEND = 0.2
 
 
 def density_rate(ctx: PairContext, params):
@@ -52,9 +57,10 @@ def corrected_density_rate(ctx: PairContext, pairs, rho_rows, n: int):
         c = pair_sum(w * ctx.v_ab[..., :, None] * ctx.x_ab[..., None, :], pairs, n)
     dim = a.shape[-1]
     eye = jnp.eye(dim, dtype=a.dtype)
-    m = -a / rho_rows[:, None, None]
-    ok = jnp.linalg.det(m) > MIN_DET
-    a_safe = jnp.where(ok[:, None, None], a, -rho_rows[:, None, None] * eye)
+    det = jnp.linalg.det(-a / rho_rows[:, None, None])
+    weight = jnp.clip((det - MIN_DET) / BLEND, 0.0, 1.0)  # 0: plain eq. 9, 1: corrected
+    a_safe = jnp.where((det > MIN_DET)[:, None, None], a, -eye)  # never solved singular
     corrected = -rho_rows * jnp.trace(jnp.linalg.solve(a_safe, jnp.swapaxes(c, -1, -2)),
                                       axis1=-2, axis2=-1)
-    return jnp.where(ok, corrected, jnp.trace(c, axis1=-2, axis2=-1))
+    plain = jnp.trace(c, axis1=-2, axis2=-1)
+    return plain + weight * (corrected - plain)
