@@ -396,7 +396,10 @@ def developed_pipe(*overrides):
                    "10.5 % of U_max (bound 5 %); mass rates in 0.785, out 0.780, -0.7 % "
                    "(passes). The same walls give 1.8 % in the periodic pipe "
                    "(test_hagen_poiseuille_startup_in_a_periodic_pipe): the deficit is "
-                   "the open pipe's (README, Open boundaries)")
+                   "the open pipe's (README, Open boundaries). The scene now names "
+                   "shifting (beta = 0.1): in a Re 10 open pipe that cut the largest error "
+                   "at 1-2.5 D from 8-10 % to 2.3-3.0 % of U_max "
+                   "(experiments/results/open_pipe_profile_shifting.md); not re-run at Re 50")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 8 s (about 4,000 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
