@@ -278,19 +278,29 @@ def test_taylor_green_re10k_kinetic_energy_never_grows(taylor_green):
     assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
 
 
-@pytest.mark.xfail(strict=True, reason="measured at 24^2 with gradient_correction and the "
-                   "exact initial pressure: 92 % of the fluid within 1 % at step 300 (max "
-                   "1.65 %; the mean density still creeps up, +0.4 %); without the "
-                   "correction 2.4 %. At 48^2: 100 % to step 300, 99.2 % at step 600")
 def test_taylor_green_re10k_density_within_one_percent(taylor_green):
+    """With the scene's remedies (gradient_correction + density_diffusion) and its exact
+    initial pressure: measured 100 % of the fluid within 1 % after every chunk of 300
+    steps, max |rho/rho0 - 1| 0.86 %."""
     _, _, rec, _ = taylor_green
     assert_density(rec)
 
 
+def test_taylor_green_re10k_density_needs_the_diffusion_too():
+    """gradient_correction alone (no density_diffusion): the 1 % criterion fails (measured
+    93 % of the fluid within 1 %, max 1.66 %, at 24^2 over 300 steps)."""
+    scene = load(*TG, 'scene.effects=["viscosity", "shifting", "periodic", '
+                 '"gradient_correction"]')
+    _, rec, err = run_case(scene, TG_STEPS)
+    assert err is None, err.report
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+
+
 def test_taylor_green_re10k_mean_density_needs_the_gradient_correction(taylor_green):
     """Plain eq. 9 reads the lattice sheared by the vortex as a compression: the mean
-    density rises (measured at step 300: +2.2 %). With the scene's gradient_correction
-    (the fixture) it stays within 0.6 % (measured +0.4 %)."""
+    density rises (measured at step 300: +2.2 %, without either remedy). With the scene's
+    gradient_correction (the fixture, density_diffusion on too) it stays within 0.6 %
+    (measured +0.24 %; +0.40 % with the correction alone)."""
     scene, state, _, _ = taylor_green
     rho0 = float(scene.params.rho0)
     assert abs(float(np.mean(state.particles.density)) / rho0 - 1) < 0.006
@@ -302,8 +312,9 @@ def test_taylor_green_re10k_mean_density_needs_the_gradient_correction(taylor_gr
 
 @pytest.mark.slow
 def test_taylor_green_re10k_long():
-    """The shipped scene (40^2) to t = 2: 1,434 steps (measured; 1,557 before the scene
-    named gradient_correction and its exact initial pressure)."""
+    """The shipped scene (40^2) to t = 2: 1,417 steps (measured; 1,557 before the scene
+    named its remedies and its exact initial pressure). Density, measured and not
+    asserted: 99.9 % within 1 % at the worst chunk, max 1.04 %."""
     scene = load("taylor_green_re10k")
     _, rec, err = run_case(scene, 100000, chunk=100)
     assert err is None, err.report
