@@ -327,8 +327,7 @@ def balanced_section(f_pts, f_area, w_pts, w_area, h_over_dx: float, tol: float 
     # every point of the 2n + 1 slices around the central one, relative to each fluid point
     rel_t = f_pts[:, None, :] - pts[None, :, :]  # (F, P, 2)
     r = np.sqrt(np.sum(rel_t**2, -1)[:, :, None] + shifts[None, None, :] ** 2)  # (F, P, S)
-    q = np.clip(r / h_over_dx, 0.0, 1.0)
-    w = kernels.normalisation(h_over_dx, 3) * (1 - q) ** 4 * (1 + 4 * q)
+    w = kernels.w_numpy(r, h_over_dx, 3)
     weight = w.sum(-1) / kernels.lattice_kernel_sum(h_over_dx, 3)  # (F, P)
     area = np.concatenate([np.asarray(f_area, float), np.asarray(w_area, float)])
     nf = len(f_pts)

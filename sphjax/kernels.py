@@ -31,6 +31,12 @@ def w(r, h: float, dim: int):
     return normalisation(h, dim) * (1.0 - q) ** 4 * (1.0 + 4.0 * q)
 
 
+def w_numpy(r, h: float, dim: int):
+    """``w`` on the host in float64 (NumPy), for layouts built before anything is traced."""
+    q = np.clip(np.asarray(r, float) / h, 0.0, 1.0)
+    return normalisation(h, dim) * (1.0 - q) ** 4 * (1.0 + 4.0 * q)
+
+
 def grad_factor(r, h: float, dim: int):
     """F(r) such that grad_a W_ab = F(r_ab) * x_ab (units 1/m^(dim+2)).
 
@@ -47,5 +53,4 @@ def lattice_kernel_sum(h_over_dx: float, dim: int) -> float:
     n = int(np.ceil(h_over_dx))
     axes = np.meshgrid(*[np.arange(-n, n + 1)] * dim, indexing="ij")
     r = np.sqrt(sum(a.astype(float) ** 2 for a in axes))
-    q = np.clip(r / h_over_dx, 0.0, 1.0)
-    return float(normalisation(h_over_dx, dim) * np.sum((1 - q) ** 4 * (1 + 4 * q)))
+    return float(np.sum(w_numpy(r, h_over_dx, dim)))

@@ -80,8 +80,7 @@ def test_kernel_sum_has_no_gaps_or_overlaps_at_the_bend(res8):
     fluid = np.flatnonzero(lay.kind[keep] == Kind.FLUID)
     dist = tree.sparse_distance_matrix(cKDTree(pos[fluid] / lay.dx), h / lay.dx,
                                        output_type="coo_matrix")
-    q = dist.data / (h / lay.dx)
-    w = kernels.normalisation(h / lay.dx, 3) * (1 - q) ** 4 * (1 + 4 * q)
+    w = kernels.w_numpy(dist.data, h / lay.dx, 3)
     # (the self pair is in the distance matrix, at distance 0)
     sums = (np.bincount(dist.col, w * vol[dist.row] / lay.dx**3, minlength=len(fluid))
             / lattice_kernel_sum(3.0, 3))
