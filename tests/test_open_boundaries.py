@@ -359,9 +359,10 @@ def test_outflow_axial_keeps_only_the_normal_velocity_of_outflow_particles():
 
 def developed_pipe(*overrides):
     """The pipe_straight scene (D = 1, U_b = 1, Re = 50, plug inflow, 10 particles across D)
-    to t = 8 s. Returns (scene, final state, log, r bin centres, time-averaged u_x(r)) with
-    u_x averaged over t = 6 .. 8 s and 3.25 D .. 4.25 D past the inlet (entrance length at
-    Re = 50 about 3 D by the correlation of Durst et al. 2005)."""
+    to its end time, t = 7 s. Returns (scene, final state, log, r bin centres, time-averaged
+    u_x(r)) with u_x averaged over t = 5 .. 7 s and 3.25 D .. 4.25 D past the inlet
+    (entrance length at Re = 50 about 3 D by the correlation of Durst et al. 2005; the
+    slowest start-up mode exp(-j0^2 nu t / R^2) is down to 10 % by t = 5 s)."""
     sc = load("pipe_straight", *overrides)
     o, dx = sc.spec.open, sc.spec.dx
     nbins = sc.config["geometry"]["resolution"] // 2
@@ -376,7 +377,7 @@ def developed_pipe(*overrides):
         log["out"].append(float(s.mass_out))
         log["counts"].append(np.bincount(k, minlength=5))
         log["finite"].append(all(np.isfinite(np.asarray(a)).all() for a in p))
-        if float(s.time) >= 6.0:
+        if float(s.time) >= 5.0:
             along, r = (np.asarray(a) for a in open_boundary.inlet_coordinates(o, p.position))
             m = (k == Kind.FLUID) & (along >= 3.25) & (along < 4.25)
             j = np.clip(np.floor(r[m] / dx).astype(int), 0, nbins - 1)
@@ -401,10 +402,10 @@ def developed_pipe(*overrides):
                    "at 1-2.5 D from 8-10 % to 2.3-3.0 % of U_max "
                    "(experiments/results/open_pipe_profile_shifting.md); not re-run at Re 50")
 def test_straight_pipe_develops_hagen_poiseuille():
-    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 8 s (about 4,000 steps):
+    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,600 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
     every radial bin of width dx, and the mass rates in and out agree within 2 % over
-    t = 4 .. 8 s. Counts are kept and nothing goes non-finite."""
+    t = 4 .. 7 s. Counts are kept and nothing goes non-finite."""
     sc, state, log, r, u = developed_pipe()
     assert all(log["finite"])
     counts = np.array(log["counts"])
