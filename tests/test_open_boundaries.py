@@ -390,17 +390,12 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured (4,839 steps, 2 h on 2 shared CPU cores) "
-                   "with the Shepard no-slip walls and plain ring volumes, before both "
-                   "defaults changed (not re-run since): u/U_b in the 5 radial bins 1.77 "
-                   "1.66 1.36 1.03 0.53 against 1.98 1.82 1.50 1.02 0.38, largest error "
-                   "10.5 % of U_max (bound 5 %); mass rates in 0.785, out 0.780, -0.7 % "
-                   "(passes). The same walls give 1.8 % in the periodic pipe "
-                   "(test_hagen_poiseuille_startup_in_a_periodic_pipe): the deficit is "
-                   "the open pipe's (README, Open boundaries). The scene now names "
-                   "shifting (beta = 0.1): in a Re 10 open pipe that cut the largest error "
-                   "at 1-2.5 D from 8-10 % to 2.3-3.0 % of U_max "
-                   "(experiments/results/open_pipe_profile_shifting.md); not re-run at Re 50")
+@pytest.mark.xfail(strict=True, reason="measured (2026-12-14, the current walls and ring "
+                   "volumes, open.outflow_relaxation = 2): the density guard stops the run "
+                   "at step 1,281 (t = 2.04 s) on an outflow particle just past the outlet "
+                   "plane; without the relaxation at step 765. Mass in and out agreed until "
+                   "then (1.56 / 1.60 by t = 1.99 s). An earlier run (Shepard walls, plain "
+                   "ring volumes) reached t = 8 s and missed the profile by 10.5 % of U_max")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,600 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
