@@ -25,16 +25,20 @@ def normalisation(h: float, dim: int) -> float:
     raise ValueError(f"dimension must be 2 or 3, got {dim}")
 
 
+def _shape(q):
+    """(1 - q)^4 (1 + 4 q): eq. 13 without its constant, for q already clipped to [0, 1]
+    (plain arithmetic, so it serves JAX and NumPy arrays alike)."""
+    return (1.0 - q) ** 4 * (1.0 + 4.0 * q)
+
+
 def w(r, h: float, dim: int):
     """W(r, h) = alpha (1 - q)^4 (1 + 4 q) for q = r/h <= 1, else 0 (eq. 13)."""
-    q = jnp.clip(r / h, 0.0, 1.0)
-    return normalisation(h, dim) * (1.0 - q) ** 4 * (1.0 + 4.0 * q)
+    return normalisation(h, dim) * _shape(jnp.clip(r / h, 0.0, 1.0))
 
 
 def w_numpy(r, h: float, dim: int):
     """``w`` on the host in float64 (NumPy), for layouts built before anything is traced."""
-    q = np.clip(np.asarray(r, float) / h, 0.0, 1.0)
-    return normalisation(h, dim) * (1.0 - q) ** 4 * (1.0 + 4.0 * q)
+    return normalisation(h, dim) * _shape(np.clip(np.asarray(r, float) / h, 0.0, 1.0))
 
 
 def grad_factor(r, h: float, dim: int):

@@ -397,7 +397,8 @@ def developed_pipe(*overrides):
                    "then (1.56 / 1.60 by t = 1.99 s). An earlier run (Shepard walls, plain "
                    "ring volumes) reached t = 8 s and missed the profile by 10.5 % of U_max")
 def test_straight_pipe_develops_hagen_poiseuille():
-    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,600 steps):
+    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
+    at the dt measured to step 1,250):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
     every radial bin of width dx, and the mass rates in and out agree within 2 % over
     t = 4 .. 7 s. Counts are kept and nothing goes non-finite."""
