@@ -1,5 +1,7 @@
 """Open boundaries: inflow zone, outflow zone, reservoir (section 2.4 of the seed paper)."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -390,12 +392,12 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured (2026-12-14, the current walls and ring "
-                   "volumes, open.outflow_relaxation = 2): the density guard stops the run "
-                   "at step 1,281 (t = 2.04 s) on an outflow particle just past the outlet "
-                   "plane; without the relaxation at step 765. Mass in and out agreed until "
-                   "then (1.56 / 1.60 by t = 1.99 s). An earlier run (Shepard walls, plain "
-                   "ring volumes) reached t = 8 s and missed the profile by 10.5 % of U_max")
+@pytest.mark.xfail(strict=True, reason="measured (2026-12-14, open.outflow_relaxation = 2): "
+                   "one run stopped at step 1,281 (density guard, an outflow particle at "
+                   "the outlet plane); a re-run after a round-off change went past it with "
+                   "mass rates in = out within 0.2 % over t = 4-5.2 s but the profile 9.6 % "
+                   "of U_max off (too flat) at t = 5.2 s. Particles pair up along the pipe "
+                   "(38-50 % within 0.5 dx of a neighbour at 4-5 D; experiments/pairing.py)")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
     at the dt measured to step 1,250):
@@ -416,3 +418,33 @@ def test_straight_pipe_develops_hagen_poiseuille():
     rate_in = np.polyfit(t[late], m_in[late], 1)[0]
     rate_out = np.polyfit(t[late], m_out[late], 1)[0]
     assert abs(rate_out - rate_in) < 0.02 * rate_in, (rate_in, rate_out)
+
+
+def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
+    """experiments/pairing.py: the initial pipe lattice has no pairs (nearest neighbour
+    >= 0.5 dx everywhere); moving one fluid particle 0.1 dx from another makes exactly
+    those two paired, in the slab that holds them."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "pairing.py"
+    spec_ = importlib.util.spec_from_file_location("pairing", path)
+    pairing = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(pairing)
+
+    sc = load("pipe_straight")
+    state = sc.initial_state()
+    rho0 = float(sc.params.rho0)
+    rows = pairing.pairing_table(state, sc.spec, rho0, 1.0, 0.5)
+    assert [r[3] for r in rows] == [0.0] * len(rows)
+
+    p = state.particles
+    kind = np.asarray(p.kind)
+    x = np.array(p.position)
+    along = (x - np.asarray(sc.spec.open.inlet_point)) @ np.asarray(sc.spec.open.outlet_normal)
+    a, b = np.nonzero((kind == Kind.FLUID) & (along > 2.2) & (along < 2.8))[0][:2]
+    x[b] = x[a] + np.array([0.1 * sc.spec.dx, 0.0, 0.0])
+    moved = state._replace(particles=p._replace(position=jnp.asarray(x)))
+    rows = pairing.pairing_table(moved, sc.spec, rho0, 1.0, 0.5)
+    paired = {round(r[0]): r[3] * r[2] for r in rows}
+    assert round(paired[2]) == 2
+    assert sum(round(v) for k, v in paired.items() if k != 2) == 0

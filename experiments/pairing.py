@@ -1,0 +1,73 @@
+"""Are the particles of an open duct pairing up? Nearest-neighbour distances along the flow.
+
+Reads a restart checkpoint (``sphjax run SCENE --out DIR --set
+output.checkpoint_every_steps=50`` writes DIR/checkpoint.npz) and prints, per slab of
+``--slab`` metres along the outlet normal: the particle count, the fraction of fluid and
+outflow particles whose nearest mobile neighbour is closer than ``--below`` x dx, the
+fraction of fluid particles below rho0 (negative pressure without a background pressure:
+the regime of the tensile instability) and the mean fluid density.
+
+    python experiments/pairing.py runs/pipe/checkpoint.npz
+
+The nearest neighbour is found with a k-d tree over the fluid and outflow particles
+(positions in a non-periodic frame, which is what the open scenes use).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sphjax import checkpoint, scene
+from sphjax.state import Kind
+
+
+def pairing_table(state, spec, rho0: float, slab: float, below: float):
+    """Rows (lo, hi, n, paired fraction, fraction with rho < rho0, mean fluid rho)."""
+    p = state.particles
+    kind = np.asarray(p.kind)
+    x = np.asarray(p.position)
+    rho = np.asarray(p.density)
+    mobile = (kind == Kind.FLUID) | (kind == Kind.OUTFLOW)
+    nearest = cKDTree(x[mobile]).query(x[mobile], k=2)[0][:, 1]
+    normal = np.asarray(spec.open.outlet_normal)
+    along_all = (x - np.asarray(spec.open.inlet_point)) @ normal
+    along, fluid_m = along_all[mobile], kind[mobile] == Kind.FLUID
+    rows = []
+    for lo in np.arange(np.floor(along.min() / slab) * slab, along.max(), slab):
+        m = (along >= lo) & (along < lo + slab)
+        if not m.any():
+            continue
+        f = m & fluid_m
+        rho_f = rho[mobile][f]
+        rows.append((lo, lo + slab, int(m.sum()), float(np.mean(nearest[m] < below * spec.dx)),
+                     float(np.mean(rho_f < rho0)) if f.any() else float("nan"),
+                     float(rho_f.mean()) if f.any() else float("nan")))
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", help="DIR or DIR/checkpoint.npz written by sphjax run")
+    ap.add_argument("--slab", type=float, default=None, help="slab length (m); default D")
+    ap.add_argument("--below", type=float, default=0.5, help="pair threshold in units of dx")
+    args = ap.parse_args(argv)
+    ck = checkpoint.load(args.checkpoint)
+    sc = scene.build(ck.config, ck.source)
+    spec = sc.spec
+    if spec.open is None:
+        raise SystemExit(f"{args.checkpoint}: the scene has no open boundaries")
+    slab = args.slab or spec.open.diameter
+    print(f"step {int(ck.state.step)}, t = {float(ck.state.time):.4g} s; pairs: nearest "
+          f"fluid/outflow neighbour < {args.below} dx")
+    print("| from (m) | to (m) | particles | paired | fluid below rho0 | mean rho/rho0 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for lo, hi, n, paired, neg, mean in pairing_table(ck.state, spec, float(sc.params.rho0), slab,
+                                                        args.below):
+        print(f"| {lo:.2f} | {hi:.2f} | {n} | {paired:.3f} | {neg:.2f} | {mean:.4f} |")
+
+
+if __name__ == "__main__":
+    main()
