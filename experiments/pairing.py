@@ -2,10 +2,10 @@
 
 Reads a restart checkpoint (``sphjax run SCENE --out DIR --set
 output.checkpoint_every_steps=50`` writes DIR/checkpoint.npz) and prints, per slab of
-``--slab`` metres along the outlet normal: the particle count, the fraction of fluid and
-outflow particles whose nearest mobile neighbour is closer than ``--below`` x dx, the
-fraction of fluid particles below rho0 (negative pressure without a background pressure:
-the regime of the tensile instability) and the mean fluid density.
+``--slab`` metres past the inlet plane along the inflow direction: the particle count, the
+fraction of fluid and outflow particles whose nearest mobile neighbour is closer than
+``--below`` x dx, the fraction of fluid particles below rho0 (negative pressure without
+a background pressure: the regime of the tensile instability) and the mean fluid density.
 
     python experiments/pairing.py runs/pipe/checkpoint.npz
 
@@ -20,7 +20,7 @@ import argparse
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sphjax import checkpoint, scene
+from sphjax import checkpoint, open_boundary, scene
 from sphjax.state import Kind
 
 
@@ -32,16 +32,15 @@ def pairing_table(state, spec, rho0: float, slab: float, below: float):
     rho = np.asarray(p.density)
     mobile = (kind == Kind.FLUID) | (kind == Kind.OUTFLOW)
     nearest = cKDTree(x[mobile]).query(x[mobile], k=2)[0][:, 1]
-    normal = np.asarray(spec.open.outlet_normal)
-    along_all = (x - np.asarray(spec.open.inlet_point)) @ normal
-    along, fluid_m = along_all[mobile], kind[mobile] == Kind.FLUID
+    along = np.asarray(open_boundary.inlet_coordinates(spec.open, p.position)[0])[mobile]
+    rho, fluid_m = rho[mobile], kind[mobile] == Kind.FLUID
     rows = []
     for lo in np.arange(np.floor(along.min() / slab) * slab, along.max(), slab):
         m = (along >= lo) & (along < lo + slab)
         if not m.any():
             continue
         f = m & fluid_m
-        rho_f = rho[mobile][f]
+        rho_f = rho[f]
         rows.append((lo, lo + slab, int(m.sum()), float(np.mean(nearest[m] < below * spec.dx)),
                      float(np.mean(rho_f < rho0)) if f.any() else float("nan"),
                      float(rho_f.mean()) if f.any() else float("nan")))

@@ -1,5 +1,6 @@
 """Shared helpers for the tests (analytic references live in sphjax.analytic)."""
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -7,7 +8,17 @@ import numpy as np
 import sphjax
 from sphjax.state import Kind
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+
+
+def load_script(relative: str):
+    """Import a script of the repository (e.g. ``experiments/pairing.py``) as a module."""
+    path = ROOT / relative
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def load(name: str, *overrides: str) -> sphjax.Scene:

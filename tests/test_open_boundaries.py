@@ -1,12 +1,10 @@
 """Open boundaries: inflow zone, outflow zone, reservoir (section 2.4 of the seed paper)."""
 
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load
+from helpers import load, load_script
 
 import sphjax
 from sphjax import open_boundary
@@ -424,13 +422,7 @@ def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
     """experiments/pairing.py: the initial pipe lattice has no pairs (nearest neighbour
     >= 0.5 dx everywhere); moving one fluid particle 0.1 dx from another makes exactly
     those two paired, in the slab that holds them."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "pairing.py"
-    spec_ = importlib.util.spec_from_file_location("pairing", path)
-    pairing = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(pairing)
-
+    pairing = load_script("experiments/pairing.py")
     sc = load("pipe_straight")
     state = sc.initial_state()
     rho0 = float(sc.params.rho0)
@@ -440,7 +432,7 @@ def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
     p = state.particles
     kind = np.asarray(p.kind)
     x = np.array(p.position)
-    along = (x - np.asarray(sc.spec.open.inlet_point)) @ np.asarray(sc.spec.open.outlet_normal)
+    along = np.asarray(open_boundary.inlet_coordinates(sc.spec.open, p.position)[0])
     a, b = np.nonzero((kind == Kind.FLUID) & (along > 2.2) & (along < 2.8))[0][:2]
     x[b] = x[a] + np.array([0.1 * sc.spec.dx, 0.0, 0.0])
     moved = state._replace(particles=p._replace(position=jnp.asarray(x)))
