@@ -109,6 +109,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "delta": Key(float, 0.1, "delta of the density_diffusion effect (Molteni & "
                      "Colagrossi 2009; Params.diffusion_delta)", lo=0, hi=1),
     },
+    "artificial_stress": {
+        "epsilon": Key(float, 0.2, "epsilon of the artificial_stress effect (Monaghan "
+                       "2000; Params.artificial_stress)", lo=0, hi=1),
+    },
     "open": {
         "inlet_velocity": Key(float, 0.0, "bulk inflow speed v_B (m/s), a Params field",
                               lo=0),

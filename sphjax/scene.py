@@ -167,6 +167,7 @@ def build(cfg: dict, source: str = "") -> Scene:
         body_force=fl["body_force"],
         inlet_velocity=cfg["open"]["inlet_velocity"],
         diffusion_delta=cfg["diffusion"]["delta"],
+        artificial_stress=cfg["artificial_stress"]["epsilon"],
         **les_params(cfg),
     )
     particles = _initial_particles(cfg, layout, dtype)

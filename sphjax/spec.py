@@ -27,6 +27,8 @@ EFFECTS = {
                          "remedy)",
     "gradient_correction": "eq. 9 with the renormalised kernel gradient (Bonet & Lok 1999), "
                            "exact for linear velocity fields (remedy)",
+    "artificial_stress": "repulsion between close pairs under tension (Monaghan 2000; "
+                         "remedy for the tensile instability)",
 }
 
 

@@ -74,6 +74,7 @@ class Params(NamedTuple):
     les_shear: factor on the 2 nu_t S_ij shear term of eq. 7 (paper: 1; DualSPHysics'
       SPS form: 2/3, i.e. 4/3 nu_t S_ij).
     diffusion_delta: delta of the ``density_diffusion`` remedy (-), 0.1 by default.
+    artificial_stress: epsilon of the ``artificial_stress`` remedy (-), 0.2 by default.
     """
 
     rho0: jax.Array
@@ -90,12 +91,13 @@ class Params(NamedTuple):
     les_filter: jax.Array
     les_shear: jax.Array
     diffusion_delta: jax.Array
+    artificial_stress: jax.Array
 
     @classmethod
     def create(cls, *, dim, dtype=jnp.float32, body_force=None, **values) -> Params:
         defaults = dict(gamma=7.0, nu=0.0, background_pressure=0.0, shift_beta=0.04, v_max=1.0,
                         inlet_velocity=0.0, les_cs=0.12, les_ci=0.00066, les_filter=1.0,
-                        les_shear=1.0, diffusion_delta=0.1)
+                        les_shear=1.0, diffusion_delta=0.1, artificial_stress=0.2)
         defaults.update(values)
         bf = jnp.zeros(dim) if body_force is None else jnp.asarray(body_force)
         if bf.shape != (dim,):

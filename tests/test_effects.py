@@ -64,3 +64,14 @@ def test_gradient_correction_is_traced_only_when_named():
     assert "/gradient_correction/" in text_with
     assert "/gradient_correction/" not in text_without
     assert n_without < n_with
+
+
+def test_artificial_stress_is_traced_only_when_named():
+    with_it = load("disordered_box", 'scene.effects=["viscosity", "walls", "summation_density", '
+                   '"artificial_stress"]', "geometry.resolution=8")
+    without = load("disordered_box", "geometry.resolution=8")
+    text_with, n_with = lowered_text(with_it)
+    text_without, n_without = lowered_text(without)
+    assert "/artificial_stress/" in text_with
+    assert "/artificial_stress/" not in text_without
+    assert n_without < n_with

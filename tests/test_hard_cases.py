@@ -377,6 +377,19 @@ def test_disordered_start_clumps_without_background_pressure():
     assert min(rec.extra) < 0.3, min(rec.extra)
 
 
+def test_disordered_start_stays_apart_with_artificial_stress_instead():
+    """The other remedy for the same clumping, local to close pairs: without the
+    background pressure, the artificial_stress effect keeps the minimum pair distance
+    above 0.3 dx over 300 steps (measured at 16^2: 0.546 dx, the initial lattice's, and
+    0.67-0.81 dx after every chunk; 0.21 dx with neither remedy)."""
+    scene = load(*BOX, "fluid.background_pressure=0.0", 'scene.effects=["viscosity", '
+                 '"walls", "summation_density", "artificial_stress"]')
+    _, rec, err = run_case(scene, 300, probe=min_pair_distance)
+    assert err is None, err.report
+    assert_stable(rec, 300)
+    assert min(rec.extra) > 0.3, min(rec.extra)
+
+
 # --- 5. backflow at the outlet -----------------------------------------------------------
 
 BACKFLOW_PHASES = (100, 200, 200)  # normal, reversed (0.5 s), restored

@@ -240,6 +240,10 @@ def make_rates(spec: Spec):
                         ctx, params, ctx.kind_a, ctx.kind_b), pairs, n)
             out["drho"] = drho
             pair_accel = pressure.acceleration(ctx, params)
+            if spec.has("artificial_stress"):
+                with jax.named_scope("artificial_stress"):
+                    pair_accel = pair_accel + pressure.artificial_stress(
+                        ctx, params, spec.dx, spec.h, spec.dim)
             if spec.has("viscosity"):
                 with jax.named_scope("viscosity"):
                     pair_accel = pair_accel + viscosity.acceleration(ctx, params)
