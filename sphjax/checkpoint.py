@@ -29,6 +29,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from sphjax import config as config_mod
 from sphjax.scene import enable_float64_if
 from sphjax.state import Particles, SimState
 
@@ -145,4 +146,5 @@ def load(directory: str | Path) -> Checkpoint:
     except (KeyError, TypeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{path}: incomplete checkpoint (missing {exc})") from None
     return Checkpoint(state, neighbors, meta["extra_capacity"], meta["reallocations"],
-                      meta["config"], meta["source"], meta["overrides"], acc)
+                      config_mod.with_new_defaults(meta["config"]), meta["source"],
+                      meta["overrides"], acc)

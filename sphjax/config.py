@@ -501,6 +501,18 @@ def resolve(raw: dict, overrides: list[str] = ()) -> dict:
     return validate(raw)
 
 
+def with_new_defaults(cfg: dict) -> dict:
+    """A resolved config written by an older sphjax (a checkpoint's) with the defaults of
+    the keys added since filled in; keys it has are kept as they are."""
+    out = copy.deepcopy(cfg)
+    for section, keys in SCHEMA.items():
+        sec = out.setdefault(section, {})
+        for name, key in keys.items():
+            if name not in sec and key.default is not REQUIRED:
+                sec[name] = copy.deepcopy(key.default)
+    return out
+
+
 def schema_markdown() -> str:
     rows = ["| key | default | meaning |", "| --- | --- | --- |"]
     for section, keys in SCHEMA.items():

@@ -128,3 +128,26 @@ def test_checkpoint_interval_must_fit_the_chunks(every, tmp_path, capsys):
 def test_keys_lists_the_checkpoint_key(capsys):
     assert cli.main(["keys"]) == 0
     assert "`output.checkpoint_every_steps`" in capsys.readouterr().out
+
+
+def test_a_checkpoint_from_before_a_new_key_loads_with_its_default(tmp_path):
+    """A checkpoint's stored config lacks keys added to sphjax after it was written (here
+    the artificial_stress section, dropped from the meta by hand): ``checkpoint.load``
+    fills in their defaults, so ``scene.build(ck.config, ck.source)`` still works."""
+    import json
+
+    from sphjax import scene
+
+    run = tmp_path / "run"
+    assert cli.main(["run", SCENE, "--out", str(run), "--max-steps", "50", *SETS]) == 0
+    path = checkpoint.path_in(run)
+    with np.load(path) as data:
+        content = {k: data[k] for k in data.files}
+    meta = json.loads(str(content["meta"]))
+    del meta["config"]["artificial_stress"]
+    content["meta"] = np.asarray(json.dumps(meta))
+    np.savez(path, **content)
+    ck = checkpoint.load(run)
+    assert ck.config["artificial_stress"] == {"epsilon": 0.2}
+    sc = scene.build(ck.config, ck.source)
+    assert float(sc.params.artificial_stress) == pytest.approx(0.2)
