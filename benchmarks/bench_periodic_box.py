@@ -5,7 +5,8 @@
 For each size and dtype: compile time (first call of a jitted chunk) apart from run time,
 median over ``--repeats`` timed chunks of particle-steps/s and pair interactions/s (each
 pair within the support counted once per step). Then the cost of each effect at the
-middle size, float32: the step with all effects against the step without that one.
+middle size, float32: the step with all effects against the step without that one, and
+with the artificial_stress remedy added (a negative share: what adding it costs).
 """
 
 from __future__ import annotations
@@ -89,6 +90,10 @@ def main():
         t = measure(box_scene(n, "float32", rest), args.steps, args.repeats)["run"]
         print(f"| {effect} | {t / args.steps * 1e3:.1f} | {(base - t) / base * 100:.0f} % |",
               flush=True)
+    for effect in ("artificial_stress",):  # a remedy, off unless named: the cost of adding it
+        t = measure(box_scene(n, "float32", full + (effect,)), args.steps, args.repeats)["run"]
+        print(f"| {effect} (added) | {t / args.steps * 1e3:.1f} | "
+              f"{(base - t) / base * 100:.0f} % |", flush=True)
 
 
 if __name__ == "__main__":
