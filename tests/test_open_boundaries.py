@@ -395,7 +395,9 @@ def developed_pipe(*overrides):
                    "the outlet plane); a re-run after a round-off change went past it with "
                    "mass rates in = out within 0.2 % over t = 4-5.2 s but the profile 9.6 % "
                    "of U_max off (too flat) at t = 5.2 s. Particles pair up along the pipe "
-                   "(38-50 % within 0.5 dx of a neighbour at 4-5 D; experiments/pairing.py)")
+                   "(38-50 % within 0.5 dx of a neighbour at 4-5 D; experiments/pairing.py); "
+                   "the artificial_stress effect removes the pairs but the pipe then drains "
+                   "(mass out 1.91 against 1.49 in by t = 1.92 s, a cavity on the axis)")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
     at the dt measured to step 1,250):
