@@ -442,3 +442,31 @@ def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
     paired = {round(r[0]): r[3] * r[2] for r in rows}
     assert round(paired[2]) == 2
     assert sum(round(v) for k, v in paired.items() if k != 2) == 0
+
+
+def test_slab_table_reads_flux_one_and_full_bins_on_the_initial_pipe_and_finds_a_cavity():
+    """experiments/pairing.py's second table: on the initial pipe (uniform u = v_B, volumes
+    balanced to the kernel sum) the mass flux per slab of D/2 is the inflow rate within
+    1 % and every radial bin holds its initial count; parking the fluid within dx of the
+    axis in one slab (a cavity) empties exactly that bin of that slab."""
+    pairing = load_script("experiments/pairing.py")
+    sc = load("pipe_straight")
+    state = sc.initial_state()
+    args = (sc.spec, float(sc.params.rho0), float(sc.params.inlet_velocity), 0.5)
+    rows = pairing.slab_table(state, state, *args)
+    inside = [r for r in rows if 0.0 <= r[0] < 5.0]
+    assert len(inside) == 10
+    for lo, _, flux, occ in inside:
+        assert abs(flux - 1.0) < 0.01, (lo, flux)
+        assert occ == [1.0] * 5, (lo, occ)
+
+    p = state.particles
+    along, r = (np.asarray(a) for a in open_boundary.inlet_coordinates(sc.spec.open,
+                                                                        p.position))
+    kind = np.asarray(p.kind)
+    hole = (kind == Kind.FLUID) & (along >= 3.0) & (along < 3.5) & (r < sc.spec.dx)
+    cavity = state._replace(particles=p._replace(kind=jnp.asarray(
+        np.where(hole, int(Kind.PARKED), kind).astype(kind.dtype))))
+    for lo, _, _, occ in pairing.slab_table(cavity, state, *args):
+        if 0.0 <= lo < 5.0:
+            assert occ == ([0.0] + [1.0] * 4 if lo == 3.0 else [1.0] * 5), (lo, occ)
