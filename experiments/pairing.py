@@ -27,6 +27,11 @@ from sphjax import checkpoint, open_boundary, scene
 from sphjax.state import Kind
 
 
+def slab_starts(along, slab: float):
+    """Lower ends of the slabs of length ``slab`` that cover the coordinates ``along``."""
+    return np.arange(np.floor(along.min() / slab) * slab, along.max(), slab)
+
+
 def pairing_table(state, spec, rho0: float, slab: float, below: float):
     """Rows (lo, hi, n, paired fraction, fraction with rho < rho0, mean fluid rho)."""
     p = state.particles
@@ -38,7 +43,7 @@ def pairing_table(state, spec, rho0: float, slab: float, below: float):
     along = np.asarray(open_boundary.inlet_coordinates(spec.open, p.position)[0])[mobile]
     rho, fluid_m = rho[mobile], kind[mobile] == Kind.FLUID
     rows = []
-    for lo in np.arange(np.floor(along.min() / slab) * slab, along.max(), slab):
+    for lo in slab_starts(along, slab):
         m = (along >= lo) & (along < lo + slab)
         if not m.any():
             continue
@@ -73,7 +78,7 @@ def slab_table(state, initial, spec, rho0: float, u_b: float, slab: float):
     m = np.asarray(state.particles.mass)
     vn = np.asarray(state.particles.velocity) @ normal
     rows = []
-    for lo in np.arange(np.floor(along.min() / slab) * slab, along.max(), slab):
+    for lo in slab_starts(along, slab):
         s, s0 = (along >= lo) & (along < lo + slab), (along0 >= lo) & (along0 < lo + slab)
         if not (s & moving).any():
             continue

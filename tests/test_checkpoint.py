@@ -1,5 +1,6 @@
 """Checkpoint / restart: a resumed run continues bit for bit; a killed run loses nothing."""
 
+import json
 import os
 import shutil
 import signal
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import CONFIGS
 
-from sphjax import checkpoint, cli, io
+from sphjax import checkpoint, cli, io, scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -134,10 +135,6 @@ def test_a_checkpoint_from_before_a_new_key_loads_with_its_default(tmp_path):
     """A checkpoint's stored config lacks keys added to sphjax after it was written (here
     the artificial_stress section, dropped from the meta by hand): ``checkpoint.load``
     fills in their defaults, so ``scene.build(ck.config, ck.source)`` still works."""
-    import json
-
-    from sphjax import scene
-
     run = tmp_path / "run"
     assert cli.main(["run", SCENE, "--out", str(run), "--max-steps", "50", *SETS]) == 0
     path = checkpoint.path_in(run)
