@@ -135,6 +135,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                   "outlet: relaxes the outlet density to rho0 on the time "
                                   "L / (sigma c), L the inlet-to-outlet distance "
                                   "(characteristic outflow only; 0 = off)", lo=0, hi=10),
+        "inflow_density": Key(str, "prescribed", "density of the inflow particles: rho0 "
+                              "(the paper) or the mean density of the fluid within one "
+                              "kernel radius past the inlet plane (only the velocity is "
+                              "imposed)", choices=("prescribed", "extrapolated")),
         "outflow_axial": Key(bool, False, "outflow particles keep only the velocity "
                              "component along the outlet normal (stops a swirling outflow, "
                              "e.g. the Dean flow after a bend, from carrying them into the "

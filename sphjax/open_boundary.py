@@ -70,6 +70,26 @@ def impose_inflow(spec: Spec, params: Params, particles):
     return particles._replace(velocity=jnp.where(inflow, v, particles.velocity))
 
 
+def inflow_density(open_spec: OpenSpec, params: Params, particles, s_in):
+    """The density the inflow particles carry: ``rho0`` ('prescribed', the paper) or
+    ('extrapolated') the mass-weighted mean density of the fluid within
+    ``inflow_slab`` past the inlet plane (``rho0`` while that slab is empty).
+
+    With the density prescribed, both the velocity and the pressure are fixed at a
+    subsonic inlet: the fluid next to it cannot hold a pressure other than p(rho0), and a
+    pipe whose pressure falls below it is pulled away from the inflow zone (measured:
+    ``configs/pipe_straight.toml``, README "Open boundaries"). Extrapolated, only the
+    velocity is imposed and the inflow particles press on the fluid with its own
+    pressure."""
+    if open_spec.inflow_density == "prescribed":
+        return params.rho0
+    near = (particles.kind == Kind.FLUID) & (s_in >= 0) & (s_in < open_spec.inflow_slab)
+    m = jnp.where(near, particles.mass, 0.0)
+    total = jnp.sum(m)
+    mean = jnp.sum(m * particles.density) / jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, mean, params.rho0)
+
+
 def _spot_of(open_spec: OpenSpec, position):
     """Index of the parking spot a position sits on (meaningful for parked slots only)."""
     counts = jnp.asarray(open_spec.parking_counts)
@@ -151,7 +171,9 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
         out = (new_kind == Kind.OUTFLOW)[:, None]
         velocity = jnp.where(out, (velocity @ n_out)[:, None] * n_out, velocity)
         velocity_prev = jnp.where(out, (velocity_prev @ n_out)[:, None] * n_out, velocity_prev)
-    density = jnp.where(inflow | leaving, params.rho0, p.density)
+    density = jnp.where(inflow, inflow_density(o, params, p._replace(kind=new_kind),
+                                               s_in), p.density)
+    density = jnp.where(leaving, params.rho0, density)
 
     changed = (fed | leaving)[:, None]
     particles = p._replace(position=position, velocity=velocity, density=density, mass=mass,

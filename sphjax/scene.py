@@ -230,6 +230,8 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
                           or 2 * o.zone_count + 16),
         outflow_relaxation=cfg["open"]["outflow_relaxation"],
         relaxation_length=float(np.linalg.norm(np.subtract(o.outlet_point, o.inlet_point))),
+        inflow_density=cfg["open"]["inflow_density"],
+        inflow_slab=cfg["kernel"]["h_over_dx"] * layout.dx,
     )
 
 

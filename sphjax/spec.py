@@ -130,6 +130,10 @@ class OpenSpec:
     outflow_relaxation: sigma of the partially non-reflecting outlet (characteristic mode;
       0 = purely non-reflecting, see ``sphjax.physics.outflow``).
     relaxation_length: L of that relaxation (m), the inlet-to-outlet distance.
+    inflow_density: 'prescribed' (the paper: inflow particles carry rho0) or
+      'extrapolated' (they carry the mean density of the fluid within ``inflow_slab`` past
+      the inlet plane, so only the velocity is imposed; see ``sphjax.open_boundary``).
+    inflow_slab: depth of that fluid slab (m), the kernel support radius.
     """
 
     inlet_point: tuple[float, ...]
@@ -148,8 +152,13 @@ class OpenSpec:
     outflow_capacity: int = 0
     outflow_relaxation: float = 0.0
     relaxation_length: float = 1.0
+    inflow_density: str = "prescribed"
+    inflow_slab: float = 0.0
 
     def __post_init__(self):
+        if self.inflow_density not in ("prescribed", "extrapolated"):
+            raise ValueError(f"inflow_density must be 'prescribed' or 'extrapolated', "
+                             f"got {self.inflow_density!r}")
         if self.outflow not in ("convective", "characteristic"):
             raise ValueError(f"outflow must be 'convective' or 'characteristic', "
                              f"got {self.outflow!r}")

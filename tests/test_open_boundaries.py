@@ -390,14 +390,13 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured (2026-12-14, open.outflow_relaxation = 2): "
-                   "one run stopped at step 1,281 (density guard, an outflow particle at "
-                   "the outlet plane); a re-run after a round-off change went past it with "
-                   "mass rates in = out within 0.2 % over t = 4-5.2 s but the profile 9.6 % "
-                   "of U_max off (too flat) at t = 5.2 s. Particles pair up along the pipe "
-                   "(38-50 % within 0.5 dx of a neighbour at 4-5 D; experiments/pairing.py); "
-                   "the artificial_stress effect removes the pairs but the pipe then drains "
-                   "(mass out 1.91 against 1.49 in by t = 1.92 s, a cavity on the axis)")
+@pytest.mark.xfail(strict=True, reason="measured with open.inflow_density = 'extrapolated' "
+                   "(scratch driver with this test's sampling, to t = 5.8 s): mass rates in "
+                   "and out within 0.3 % over t >= 4 s, but the profile at 3.25-4.25 D is "
+                   "7.6 % of U_max off (u/U_b 1.83 1.70 1.42 1.05 0.52): developed but too "
+                   "flat, a slip of ~0.18 U_b at the wall (the same from 4 to 6 D in a 7 D "
+                   "pipe, 8.6 %). With the paper's prescribed inflow density runs stopped at "
+                   "the outlet (steps 765, 1,281) or missed by 9.6 %")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
     at the dt measured to step 1,250):
@@ -470,3 +469,37 @@ def test_slab_table_reads_flux_one_and_full_bins_on_the_initial_pipe_and_finds_a
     for lo, _, _, occ in pairing.slab_table(cavity, state, *args):
         if 0.0 <= lo < 5.0:
             assert occ == ([0.0] + [1.0] * 4 if lo == 3.0 else [1.0] * 5), (lo, occ)
+
+
+@pytest.mark.parametrize("mode", ["prescribed", "extrapolated"])
+def test_inflow_density_mode_sets_the_pressure_the_fluid_feels_at_the_inlet(mode):
+    """A channel at rest, uniformly 1 % over-dense (every mass and density x 1.01, so the
+    summed density agrees): the pressure is uniform, p = B (1.01^7 - 1) = 7.2 % of B. With
+    the paper's prescribed density the inflow particles carry rho0 (p = 0), and the fluid
+    within one kernel radius of the inlet is pushed into them: mean a_x < -0.3 p / (rho h)
+    (measured -0.46, in those units). With the density extrapolated, recycle gives the
+    inflow particles the fluid's mean density (1.01 rho0 to 1e-6) and that push is gone:
+    |mean a_x| below 1e-3 p / (rho h) (measured 6e-6: float32 round-off of a
+    uniform-pressure sum)."""
+    sc = small_channel("open.inlet_velocity=0.0", 'initial.velocity="rest"',
+                       f'open.inflow_density="{mode}"')
+    p = sc.particles
+    p = p._replace(mass=1.01 * p.mass, density=1.01 * p.density)
+    state, _ = open_boundary.recycle(sc.spec, sc.params, SimState.create(p))
+    p = state.particles
+    kind = np.asarray(p.kind)
+    s_in, _ = open_boundary.inlet_coordinates(sc.spec.open, p.position)
+    h = sc.spec.h
+    near = (kind == Kind.FLUID) & (np.asarray(s_in) < h)
+    rho_in = np.asarray(p.density)[kind == Kind.INFLOW]
+    idx = Runner(sc.spec).allocate(state).idx
+    rates = make_rates(sc.spec)(sc.params, p, idx)
+    b = float(sc.params.rho0 * sc.params.c0**2 / sc.params.gamma)
+    pressure = b * (1.01**7 - 1.0)
+    ax = float(np.mean(np.asarray(rates.acceleration)[near, 0])) / (pressure / (1.01 * h))
+    if mode == "prescribed":
+        np.testing.assert_allclose(rho_in, 1.0, rtol=1e-6)
+        assert ax < -0.3, ax
+    else:
+        np.testing.assert_allclose(rho_in, 1.01, rtol=1e-6)
+        assert abs(ax) < 1e-3, ax
