@@ -139,6 +139,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               "(the paper) or the mean density of the fluid within one "
                               "kernel radius past the inlet plane (only the velocity is "
                               "imposed)", choices=("prescribed", "extrapolated")),
+        "shift_margin": Key(float, 0.0, "with shifting: fluid within this many kernel "
+                            "radii of the inlet or outlet plane is not shifted (0 = "
+                            "shifted everywhere, the paper)", lo=0, hi=5),
         "outflow_axial": Key(bool, False, "outflow particles keep only the velocity "
                              "component along the outlet normal (stops a swirling outflow, "
                              "e.g. the Dean flow after a bend, from carrying them into the "

@@ -232,6 +232,7 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
         relaxation_length=float(np.linalg.norm(np.subtract(o.outlet_point, o.inlet_point))),
         inflow_density=cfg["open"]["inflow_density"],
         inflow_slab=cfg["kernel"]["h_over_dx"] * layout.dx,
+        shift_margin=cfg["open"]["shift_margin"] * cfg["kernel"]["h_over_dx"] * layout.dx,
     )
 
 

@@ -134,6 +134,8 @@ class OpenSpec:
       'extrapolated' (they carry the mean density of the fluid within ``inflow_slab`` past
       the inlet plane, so only the velocity is imposed; see ``sphjax.open_boundary``).
     inflow_slab: depth of that fluid slab (m), the kernel support radius.
+    shift_margin: with ``shifting``, fluid closer than this to the inlet or the outlet
+      plane is not shifted (m; 0 = shifted everywhere, the paper).
     """
 
     inlet_point: tuple[float, ...]
@@ -154,6 +156,7 @@ class OpenSpec:
     relaxation_length: float = 1.0
     inflow_density: str = "prescribed"
     inflow_slab: float = 0.0
+    shift_margin: float = 0.0
 
     def __post_init__(self):
         if self.inflow_density not in ("prescribed", "extrapolated"):

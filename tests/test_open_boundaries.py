@@ -503,3 +503,28 @@ def test_inflow_density_mode_sets_the_pressure_the_fluid_feels_at_the_inlet(mode
     else:
         np.testing.assert_allclose(rho_in, 1.01, rtol=1e-6)
         assert abs(ax) < 1e-3, ax
+
+
+def test_shift_margin_stops_the_shift_next_to_the_open_planes_only():
+    """open.shift_margin = 1: fluid within one kernel radius of the inlet or outlet plane
+    gets exactly zero shift; everywhere else the shift equals that without the margin (to
+    round-off), and it is not zero (the start is jittered)."""
+    effects = ('scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
+               '"summation_density", "shifting"]')
+    base = small_channel(effects, "initial.jitter=0.1")
+    marg = small_channel(effects, "initial.jitter=0.1", "open.shift_margin=1.0")
+    p = base.particles
+    idx = Runner(base.spec).allocate(SimState.create(p)).idx
+    full = np.asarray(make_rates(base.spec)(base.params, p, idx).shift_velocity)
+    cut = np.asarray(make_rates(marg.spec)(marg.params, p, idx).shift_velocity)
+    o, h = base.spec.open, base.spec.h
+    s_in = np.asarray(open_boundary.inlet_coordinates(o, p.position)[0])
+    d_out = np.asarray(open_boundary.outlet_distance(o, p.position))
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    near = fluid & ((s_in <= h) | (d_out >= -h))
+    away = fluid & ~near
+    assert near.sum() > 0 and away.sum() > 0
+    assert np.all(cut[near] == 0.0)
+    assert np.abs(full[near]).max() > 0
+    np.testing.assert_allclose(cut[away], full[away], rtol=0, atol=1e-6 * np.abs(full).max())
+    assert np.abs(full[away]).max() > 0

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from sphjax import eos, kernels
+from sphjax import eos, kernels, open_boundary
 from sphjax.kernels import lattice_kernel_sum
 from sphjax.neighbors import gather_pairs, make_space, pair_max, pair_sum, take_a, take_b
 from sphjax.physics import continuity, diffusion, les, outflow, pressure, shifting, viscosity, walls
@@ -307,6 +307,12 @@ def make_rates(spec: Spec):
         shift_v = out.get("shift")
         if shift_v is not None and open_:  # shifting moves fluid particles only
             shift_v = jnp.where((kind_m == Kind.FLUID)[:, None], shift_v, 0.0)
+            if spec.open.shift_margin > 0:  # static: no shift next to the open planes
+                x = particles.position[mob]
+                s_in, _ = open_boundary.inlet_coordinates(spec.open, x)
+                d_out = open_boundary.outlet_distance(spec.open, x)
+                away = (s_in > spec.open.shift_margin) & (d_out < -spec.open.shift_margin)
+                shift_v = jnp.where(away[:, None], shift_v, 0.0)
         signal = out.get("signal")
 
         if n_wall:  # walls: eq. 9 only; zero acceleration, shift and signal
