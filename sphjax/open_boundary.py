@@ -31,6 +31,13 @@ from sphjax.spec import OpenSpec, Spec
 from sphjax.state import Kind, Params, SimState, Status
 
 
+def inlet_distance(open_spec: OpenSpec, position):
+    """Signed distance past the inlet plane along the inflow direction (m)."""
+    point = jnp.asarray(open_spec.inlet_point, position.dtype)
+    normal = jnp.asarray(open_spec.inlet_normal, position.dtype)
+    return (position - point) @ normal
+
+
 def inlet_coordinates(open_spec: OpenSpec, position):
     """(s, r): signed distance past the inlet plane along the inflow direction, and the
     distance from the inlet axis (m)."""
@@ -123,7 +130,7 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
     n = p.n
     dtype = p.position.dtype
     kind = p.kind
-    s_in = (p.position - jnp.asarray(o.inlet_point, dtype)) @ jnp.asarray(o.inlet_normal, dtype)
+    s_in = inlet_distance(o, p.position)
     s_out = outlet_distance(o, p.position)
 
     # inflow particles past the inlet plane become fluid

@@ -309,7 +309,7 @@ def make_rates(spec: Spec):
             shift_v = jnp.where((kind_m == Kind.FLUID)[:, None], shift_v, 0.0)
             if spec.open.shift_margin > 0:  # static: no shift next to the open planes
                 x = particles.position[mob]
-                s_in, _ = open_boundary.inlet_coordinates(spec.open, x)
+                s_in = open_boundary.inlet_distance(spec.open, x)
                 d_out = open_boundary.outlet_distance(spec.open, x)
                 away = (s_in > spec.open.shift_margin) & (d_out < -spec.open.shift_margin)
                 shift_v = jnp.where(away[:, None], shift_v, 0.0)
