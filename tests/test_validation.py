@@ -2,6 +2,7 @@
 decay, hydrostatics."""
 
 import numpy as np
+import pytest
 from helpers import fluid, load
 
 import sphjax
@@ -81,6 +82,28 @@ def test_hagen_poiseuille_startup_in_a_periodic_pipe():
     # 5 % for a pipe at this resolution, with room for float32 differences.
     errors = pipe_startup_errors((0.25, 0.5, 3.0), "geometry.length=0.6")
     assert max(errors) < 0.03, errors
+
+
+PIPE_EFFECTS = 'scene.effects=["viscosity", "body_force", "walls", "no_slip", "periodic"%s]'
+
+
+@pytest.mark.parametrize("shifting", [False, True])
+def test_disordered_pipe_keeps_hagen_poiseuille_only_with_shifting(shifting):
+    # The periodic pipe from rest with every particle displaced by up to 0.25 dx
+    # (initial.jitter): the laminar operators on a disordered set act like an extra, non-
+    # uniform viscosity, and the start-up error grows (measured without shifting: 4.0 %,
+    # 6.4 %, 10.0 % of U_max at t = 0.25, 0.5, 1 s; at Re 50 the steady flux fell by a
+    # quarter and the profile flattened, README "Open boundaries"). Shifting (eq. 11, the
+    # paper's beta = 0.04) keeps the particles spread and the error where the ordered
+    # lattice has it: measured 2.3 %, 2.1 %, 2.3 %. Bounds: the ordered pipe's 3 % with
+    # shifting; above 6 % at t = 1 s without, so the test fails if disorder stops mattering
+    # (then this remedy is no longer what keeps the profile).
+    errors = pipe_startup_errors((0.25, 0.5, 1.0), "geometry.length=0.6", "initial.jitter=0.25",
+                                 PIPE_EFFECTS % (', "shifting"' if shifting else ""))
+    if shifting:
+        assert max(errors) < 0.03, errors
+    else:
+        assert errors[-1] > 0.06, errors
 
 
 def taylor_green_rate(*overrides):
