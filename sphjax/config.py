@@ -104,6 +104,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              "distances to the no-slip surface ('distance', exact for a "
                              "linear profile) or 2 v_wall - Shepard mean ('shepard', Adami "
                              "2012; the only one for tank)", choices=("distance", "shepard")),
+        "pressure": Key(str, "dynamic", "wall density by eq. 9 from the neighbouring fluid "
+                        "('dynamic', Crespo et al. 2007, the paper) or wall pressure as the "
+                        "kernel-weighted mean of the fluid's plus the body-force head "
+                        "('extrapolated', Adami et al. 2012; needs neighbors.format = "
+                        "'dense')", choices=("dynamic", "extrapolated")),
     },
     "diffusion": {
         "delta": Key(float, 0.1, "delta of the density_diffusion effect (Molteni & "
@@ -352,6 +357,10 @@ def _check_consistency(cfg: dict, raw: dict):
             and cfg["walls"]["extrapolation"] == "distance"):
         raise ConfigError("walls.extrapolation: a tank's walls have no single no-slip surface "
                           "for \"distance\"; set walls.extrapolation = \"shepard\"")
+    if cfg["walls"]["pressure"] == "extrapolated" and (
+            "walls" not in effects or cfg["neighbors"]["format"] != "dense"):
+        raise ConfigError("walls.pressure: \"extrapolated\" needs the \"walls\" effect and "
+                          "neighbors.format = \"dense\" (the walls' own rows)")
     if geom in ("periodic_box", "channel", "pipe_periodic") and "periodic" not in effects:
         raise ConfigError(f"scene.effects: geometry '{geom}' is periodic; add \"periodic\"")
     if geom == "tank" and "periodic" in effects:

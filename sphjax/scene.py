@@ -153,6 +153,7 @@ def build(cfg: dict, source: str = "") -> Scene:
         wall_surface=(Containment(**layout.wall_surface)
                       if "no_slip" in cfg["scene"]["effects"] and layout.wall_surface
                       and cfg["walls"]["extrapolation"] == "distance" else None),
+        wall_pressure=cfg["walls"]["pressure"],
     )
     params = Params.create(
         dim=dim,

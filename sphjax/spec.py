@@ -189,7 +189,10 @@ class Spec:
     wall_rows: the last ``wall_rows`` slots are wall particles for the whole run (the
       scene puts them there). With a dense neighbour list their rows get only what walls
       need, continuity (eq. 9) and the no-slip extrapolation, not the momentum, LES,
-      shifting or outflow sums; 0 = every row gets every term."""
+      shifting or outflow sums; 0 = every row gets every term.
+    wall_pressure: 'dynamic' (Crespo et al. 2007, the paper: wall density by eq. 9) or
+      'extrapolated' (wall pressure from the neighbouring fluid's, Adami et al. 2012;
+      needs ``wall_rows``)."""
 
     dim: int
     dx: float
@@ -203,8 +206,15 @@ class Spec:
     open: OpenSpec | None = None
     wall_rows: int = 0
     wall_surface: Containment | None = None
+    wall_pressure: str = "dynamic"
 
     def __post_init__(self):
+        if self.wall_pressure not in ("dynamic", "extrapolated"):
+            raise ValueError(f"wall_pressure must be 'dynamic' or 'extrapolated', "
+                             f"got {self.wall_pressure!r}")
+        if self.wall_pressure == "extrapolated" and not self.wall_rows:
+            raise ValueError("wall_pressure = 'extrapolated' needs wall rows (the walls "
+                             "effect and a dense neighbour list)")
         unknown = set(self.effects) - set(EFFECTS)
         if unknown:
             raise ValueError(f"unknown effects {sorted(unknown)}; accepted: {sorted(EFFECTS)}")

@@ -65,10 +65,16 @@ def make_step(spec: Spec, neighbor_fn):
             state = state._replace(
                 particles=open_boundary.impose_inflow(spec, params, state.particles))
         rates = rates_fn(params, state.particles, neighbors.idx)
-        if spec.has("summation_density"):  # the kernel sum replaces eq. 9 for fluid
+        replaced = []  # kinds whose density rates set outright instead of eq. 9
+        if spec.has("summation_density"):  # the kernel sum for fluid
+            replaced.append(Kind.FLUID)
+        if spec.wall_pressure == "extrapolated":  # the fluid's pressure for walls
+            replaced.append(Kind.WALL)
+        if replaced:
+            kind = state.particles.kind
             state = state._replace(
                 particles=state.particles._replace(density=rates.density),
-                density_prev=jnp.where(state.particles.kind == Kind.FLUID, rates.density,
+                density_prev=jnp.where(jnp.isin(kind, jnp.asarray(replaced)), rates.density,
                                        state.density_prev))
         dt_stable = integrate.time_step(spec, params, state, rates)
         dt = jnp.minimum(dt_stable, jnp.maximum(t_end - state.time, 0.0)).astype(state.time.dtype)

@@ -106,6 +106,9 @@ def test_shipped_configs_are_valid(name):
      "walls.extrapolation: a tank's walls have no single no-slip surface"),
     ("poiseuille", 'walls.extrapolation="mirror"', "walls.extrapolation: 'mirror' is not "
      "accepted"),
+    ("poiseuille", 'walls.pressure="mirror"', "walls.pressure: 'mirror' is not accepted"),
+    ("taylor_green", 'walls.pressure="extrapolated"', "walls.pressure: \"extrapolated\" "
+     "needs the \"walls\" effect"),
     ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),
     ("pipe_periodic", "geometry.length=0.55", "pipe length 0.55 is not a multiple of dx"),
     ("pipe_periodic", "geometry.length=0.5", "geometry.length: the periodic length 0.5 m "

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 from helpers import load
 
-from sphjax import geometry, kernels
+import sphjax
+from sphjax import eos, geometry, kernels
 from sphjax.neighbors import all_pairs_idx, gather_pairs, make_space, take_b
 from sphjax.physics import walls
+from sphjax.physics.rates import make_rates
 from sphjax.state import Kind
 
 
@@ -77,3 +79,55 @@ def test_pipe_section_volumes_balance_the_kernel_sum():
     mass = np.asarray(p.mass).copy()
     mass[fluid] = rho0 * np.tile(plain, int(fluid.sum()) // len(plain)) * spec.dx**3
     assert np.max(np.abs(summed(jnp.asarray(mass)) / rho0 - 1)) > 0.05
+
+
+def wall_pressures(mode, gravity, fluid_pressure):
+    """Pressure the rates give every wall particle of the periodic channel
+    (``poiseuille``, float64) with the fluid at rest carrying ``fluid_pressure(y)``
+    (density by the inverse of eq. 3) and body force (0, -gravity). Returns (wall y,
+    wall pressure, whether the wall has a fluid neighbour, the scene)."""
+    scene = load("poiseuille", f'walls.pressure="{mode}"', 'run.dtype="float64"',
+                 f"fluid.body_force=[0.0, {-gravity}]")
+    p, params = scene.particles, scene.params
+    kind = np.asarray(p.kind)
+    y = np.asarray(p.position)[:, 1]
+    fluid = kind == Kind.FLUID
+    rho = np.asarray(p.density).copy()
+    rho[fluid] = np.asarray(eos.density_from_pressure(
+        jnp.asarray(fluid_pressure(y[fluid])), params.rho0, params.c0, params.gamma))
+    p = p._replace(density=jnp.asarray(rho))
+    idx = sphjax.Runner(scene.spec).allocate(scene.initial_state()).idx
+    rates = make_rates(scene.spec)(params, p, idx)
+    wall = kind == Kind.WALL
+    x = np.asarray(p.position)
+    near = np.array([np.any(np.linalg.norm(x[fluid] - xw, axis=1) < scene.spec.h)
+                     for xw in x[wall]])
+    return y[wall], np.asarray(rates.pressure)[wall], near, scene
+
+
+def test_extrapolated_wall_pressure_continues_the_hydrostatic_field_into_the_wall():
+    # walls.pressure = "extrapolated" (Adami et al. 2012): with p_f = p_ref - rho0 g y in
+    # the fluid, each term p_f + rho_f g . (x_w - x_f) is p_ref - rho0 g y_w up to
+    # (rho_f - rho0) g dy, |dy| < h: every wall particle next to fluid must carry the
+    # fluid's hydrostatic pressure continued to its own height within max |rho_f - rho0|
+    # g h, whatever the kernel weights. Measured: the bound itself (to 1e-13), on the
+    # outermost wall row, which touches only the last fluid row, a kernel radius away;
+    # it is 1.5 % of the head g h across the kernel.
+    g, p_ref = 2.0, 1.0
+
+    def hydrostatic(y):
+        return p_ref - g * y  # rho0 = 1
+
+    y_w, p_w, near, scene = wall_pressures("extrapolated", g, hydrostatic)
+    assert near.sum() > 0
+    rho_f = np.asarray(eos.density_from_pressure(
+        jnp.asarray(hydrostatic(np.asarray(scene.particles.position)[:, 1])),
+        scene.params.rho0, scene.params.c0, scene.params.gamma))
+    fluid = np.asarray(scene.particles.kind) == Kind.FLUID
+    bound = np.abs(rho_f[fluid] - 1.0).max() * g * scene.spec.h
+    err = np.abs(p_w[near] - hydrostatic(y_w[near]))
+    assert err.max() <= bound * (1 + 1e-9), (err.max(), bound)
+    assert np.all(p_w[~near] == 0.0)  # no fluid in reach: the wall keeps its own (rho0)
+    # the paper's dynamic walls carry only what eq. 9 has integrated: here still p(rho0)
+    _, p_dyn, _, _ = wall_pressures("dynamic", g, hydrostatic)
+    assert np.all(p_dyn == 0.0)

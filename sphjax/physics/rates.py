@@ -69,9 +69,9 @@ class NeighbourValues(NamedTuple):
 
 def needs_kind(spec: Spec) -> bool:
     """Whether any term reads the neighbour's kind (walls' no-slip average, density
-    diffusion, the open boundaries' masks and outflow sums)."""
+    diffusion, the open boundaries' masks and outflow sums, extrapolated wall pressure)."""
     return (spec.has("open_boundaries") or spec.has("no_slip")
-            or spec.has("density_diffusion"))
+            or spec.has("density_diffusion") or spec.wall_pressure == "extrapolated")
 
 
 def neighbour_values(pairs, particles: Particles, with_kind: bool = True) -> NeighbourValues:
@@ -155,6 +155,7 @@ def make_rates(spec: Spec):
     open_ = spec.has("open_boundaries")
     out_cap = spec.open.outflow_capacity if (open_ and dense) else 0
     with_kind = needs_kind(spec)  # static: a scene without such terms never gathers kinds
+    extrapolated_walls = n_wall > 0 and spec.wall_pressure == "extrapolated"
 
     def rates(params: Params, particles: Particles, idx) -> Rates:
         n = particles.n
@@ -212,11 +213,21 @@ def make_rates(spec: Spec):
                     out["v_visc"] = walls.viscous_velocity(
                         particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows,
                         spec.wall_surface, spec.dx)
+                if extrapolated_walls:
+                    out["p_wall"] = walls.extrapolated_pressure(
+                        particles, pairs, nb.kind, p, rho, params, spec.h, spec.dim)
                 return out
 
             with jax.named_scope("walls"):
                 wall_out = stage("wall", wall_terms)
             drho_wall = wall_out["drho"]
+            if extrapolated_walls:  # the walls' pressure follows the fluid's, no memory
+                p_fluid, seen = wall_out["p_wall"]
+                p_wall = jnp.where(seen, p_fluid, p[m:])
+                p = p.at[m:].set(p_wall)
+                rho = rho.at[m:].set(eos.density_from_pressure(
+                    p_wall - params.background_pressure, params.rho0, params.c0, params.gamma))
+                drho_wall = jnp.zeros_like(drho_wall)
             if spec.has("no_slip"):
                 v_visc = particles.velocity.at[m:].set(wall_out["v_visc"])
         elif spec.has("no_slip"):

@@ -28,6 +28,16 @@ w:
   Shepard's (an error of 2.5 G dx against 2.7 G dx for u = G d at t = 0).
 * ``"shepard"`` (Adami et al. 2012 as printed; tanks, which have no single surface):
   v_w* = 2 v_wall - v~_w.
+
+``walls.pressure = "extrapolated"`` (Adami et al. 2012, eq. 27, fixed walls) replaces the
+walls' eq. 9 density by the pressure of the fluid next to them:
+
+    p_w = sum_f W_wf [p_f + rho_f g . (x_w - x_f)] / sum_f W_wf,
+
+the body-force term giving the hydrostatic head across the wall, and the density by the
+inverse of eq. 3. A dynamic wall particle's density integrates the flow towards and away
+from it since the start, so a transient leaves it offset for good (measured in the Re 50
+open pipe: the first wall ring near -8 Pa while the fluid next to it was at -1 Pa).
 """
 
 from __future__ import annotations
@@ -35,7 +45,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from sphjax import kernels
-from sphjax.neighbors import Pairs, pair_sum, take_a
+from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 from sphjax.state import Kind
 
 
@@ -66,3 +76,19 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
         mean_d = pair_sum(weight * surface.depth(x_b), pairs, n) / safe_total
         ratio = (-surface.depth(x_a) / jnp.maximum(mean_d, 0.5 * dx))[:, None]
     return jnp.where(wall[:, None], velocity - ratio * (mean_v - velocity), velocity)
+
+
+def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: float,
+                          dim: int):
+    """Wall pressure from the neighbouring fluid (the ``walls.pressure = "extrapolated"``
+    form above) on the rows of ``pairs``, and whether the row has a fluid neighbour (a
+    wall without one keeps its own pressure). ``p``, ``rho``: per-particle, shape (N,)."""
+    n = particles.n
+    flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
+    weight = jnp.where(flowing & pairs.mask, kernels.w(pairs.r, h, dim), 0.0)
+    p_b, rho_b = take_b(pairs, p, rho)
+    head = rho_b * jnp.sum(pairs.x_ab * params.body_force, axis=-1)  # g . (x_w - x_f)
+    total = pair_sum(weight, pairs, n)
+    summed = pair_sum(weight * (p_b + head), pairs, n)
+    seen = total > 0
+    return summed / jnp.where(seen, total, 1.0), seen
