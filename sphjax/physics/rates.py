@@ -201,33 +201,36 @@ def make_rates(spec: Spec):
         v_visc, drho_wall = None, None
         if n_wall:
             def wall_terms(pairs, nb, rows):
-                v_ab = take_a(pairs, particles.velocity) - nb.velocity
-                wctx = PairContext(  # what continuity needs, nothing else
-                    mask=pairs.mask, within=None, x_ab=pairs.x_ab, r=pairs.r,
-                    grad_f=kernels.grad_factor(pairs.r, spec.h, spec.dim), m_b=nb.mass,
-                    rho_a=None, rho_b=None, p_a=None, p_b=None, v_ab=v_ab, v_ab_viscous=v_ab,
-                    kind_a=None, kind_b=nb.kind, h_smooth=spec.smoothing_length,
-                    eps_factor=spec.eps_factor)
-                out = {"drho": pair_sum(continuity.density_rate(wctx, params), pairs, n)}
+                out = {}
+                if extrapolated_walls:  # the fluid's pressure instead of eq. 9
+                    out["p_wall"] = walls.extrapolated_pressure(
+                        particles, pairs, nb.kind, p, rho, params, spec.h, spec.dim)
+                else:
+                    v_ab = take_a(pairs, particles.velocity) - nb.velocity
+                    wctx = PairContext(  # what continuity needs, nothing else
+                        mask=pairs.mask, within=None, x_ab=pairs.x_ab, r=pairs.r,
+                        grad_f=kernels.grad_factor(pairs.r, spec.h, spec.dim), m_b=nb.mass,
+                        rho_a=None, rho_b=None, p_a=None, p_b=None, v_ab=v_ab,
+                        v_ab_viscous=v_ab, kind_a=None, kind_b=nb.kind,
+                        h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor)
+                    out["drho"] = pair_sum(continuity.density_rate(wctx, params), pairs, n)
                 if spec.has("no_slip"):
                     out["v_visc"] = walls.viscous_velocity(
                         particles, pairs, nb.kind, nb.velocity, spec.h, spec.dim, rows,
                         spec.wall_surface, spec.dx)
-                if extrapolated_walls:
-                    out["p_wall"] = walls.extrapolated_pressure(
-                        particles, pairs, nb.kind, p, rho, params, spec.h, spec.dim)
                 return out
 
             with jax.named_scope("walls"):
                 wall_out = stage("wall", wall_terms)
-            drho_wall = wall_out["drho"]
             if extrapolated_walls:  # the walls' pressure follows the fluid's, no memory
                 p_fluid, seen = wall_out["p_wall"]
                 p_wall = jnp.where(seen, p_fluid, p[m:])
                 p = p.at[m:].set(p_wall)
                 rho = rho.at[m:].set(eos.density_from_pressure(
                     p_wall - params.background_pressure, params.rho0, params.c0, params.gamma))
-                drho_wall = jnp.zeros_like(drho_wall)
+                drho_wall = jnp.zeros(n_wall, dtype)
+            else:
+                drho_wall = wall_out["drho"]
             if spec.has("no_slip"):
                 v_visc = particles.velocity.at[m:].set(wall_out["v_visc"])
         elif spec.has("no_slip"):
