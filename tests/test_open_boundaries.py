@@ -390,13 +390,12 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured with open.inflow_density = 'extrapolated' "
-                   "(scratch driver with this test's sampling, to t = 5.8 s): mass rates in "
-                   "and out within 0.3 % over t >= 4 s, but the profile at 3.25-4.25 D is "
-                   "7.6 % of U_max off (u/U_b 1.83 1.70 1.42 1.05 0.52): developed but too "
-                   "flat, a slip of ~0.18 U_b at the wall (the same from 4 to 6 D in a 7 D "
-                   "pipe, 8.6 %). With the paper's prescribed inflow density runs stopped at "
-                   "the outlet (steps 765, 1,281) or missed by 9.6 %")
+@pytest.mark.xfail(strict=False, reason="not yet run to its end with the scene's current "
+                   "settings (shifting beta = 0.04 with open.shift_margin = 1, extrapolated "
+                   "wall pressure): a scratch driver with this test's sampling measured to "
+                   "t = 5.8 s 3.6 % of U_max over t = 5.0-5.8 s and rates in and out within "
+                   "1.2 %, while the bulk speed in the slab swings by +-5 %. Every earlier "
+                   "setting missed (7.6-9.6 %) or stopped")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
     at the dt measured to step 1,250):
