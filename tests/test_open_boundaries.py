@@ -390,12 +390,13 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="not yet run to its end with the scene's current "
-                   "settings (shifting beta = 0.04 with open.shift_margin = 1, extrapolated "
-                   "wall pressure): a scratch driver with this test's sampling measured to "
-                   "t = 5.8 s 3.6 % of U_max over t = 5.0-5.8 s and rates in and out within "
-                   "1.2 %, while the bulk speed in the slab swings by +-5 %. Every earlier "
-                   "setting missed (7.6-9.6 %) or stopped")
+@pytest.mark.xfail(strict=True, reason="measured with the scene's current settings (shifting "
+                   "beta = 0.04, open.shift_margin = 1, extrapolated wall pressure): this test "
+                   "stopped with THROUGH_WALL at step 3,175 (t = 5.93 s), a slow fluid "
+                   "particle next to the wall just before the outlet plane. Until then (scratch "
+                   "driver with this test's sampling, to t = 5.8 s) the profile over t = "
+                   "5.0-5.8 s was 3.6 % of U_max and the rates in and out within 1.2 %. Every "
+                   "earlier setting missed (7.6-9.6 %) or stopped")
 def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
     at the dt measured to step 1,250):
