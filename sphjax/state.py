@@ -26,6 +26,11 @@ class Kind(enum.IntEnum):
     PARKED = 4  # reservoir slot: at rest on a parking spot, contributes nothing
 
 
+def flowing(kind):
+    """Slots that carry fluid: fluid, inflow and outflow particles (not walls or parked)."""
+    return (kind == Kind.FLUID) | (kind == Kind.INFLOW) | (kind == Kind.OUTFLOW)
+
+
 class Status(enum.IntFlag):
     """Guard flags raised inside the scanned step and checked on the host."""
 

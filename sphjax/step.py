@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from sphjax import integrate, open_boundary
 from sphjax.physics.rates import fluid_mask, make_rates
 from sphjax.spec import Spec
-from sphjax.state import Kind, Params, SimState, Status
+from sphjax.state import Kind, Params, SimState, Status, flowing
 
 
 def guard_flags(spec: Spec, params: Params, new: SimState, dt):
@@ -37,8 +37,7 @@ def guard_flags(spec: Spec, params: Params, new: SimState, dt):
     through_wall = jnp.zeros_like(escaped)
     if spec.has("open_boundaries"):
         escaped = escaped & (p.kind != Kind.PARKED)
-        flowing = (p.kind == Kind.FLUID) | (p.kind == Kind.INFLOW) | (p.kind == Kind.OUTFLOW)
-        through_wall = flowing & ~open_boundary.contained(spec, p.position)
+        through_wall = flowing(p.kind) & ~open_boundary.contained(spec, p.position)
     outflow_full = False
     if spec.has("open_boundaries") and spec.open.outflow_capacity:
         outflow_full = jnp.sum(p.kind == Kind.OUTFLOW) > spec.open.outflow_capacity

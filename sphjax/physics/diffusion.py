@@ -20,12 +20,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from sphjax.physics.context import PairContext
-from sphjax.state import Kind
-
-
-def flowing(kind):
-    """Particles whose density takes part in the diffusion (fluid, inflow, outflow)."""
-    return (kind == Kind.FLUID) | (kind == Kind.INFLOW) | (kind == Kind.OUTFLOW)
+from sphjax.state import flowing
 
 
 def density_rate(ctx: PairContext, params, kind_a, kind_b):

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
-from sphjax.state import Kind
+from sphjax.state import Kind, flowing
 
 
 def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim: int,
@@ -60,8 +60,7 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
     if surface is not None and not dx > 0:
         raise ValueError("viscous_velocity: the distance form needs dx > 0")
     n = particles.n
-    flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
-    fluid_b = flowing & pairs.mask
+    fluid_b = flowing(kind_b) & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
     safe_total = jnp.where(total > 0, total, 1.0)
@@ -84,8 +83,7 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
     form above) on the rows of ``pairs``, and whether the row has a fluid neighbour (a
     wall without one keeps its own pressure). ``p``, ``rho``: per-particle, shape (N,)."""
     n = particles.n
-    flowing = (kind_b == Kind.FLUID) | (kind_b == Kind.INFLOW) | (kind_b == Kind.OUTFLOW)
-    weight = jnp.where(flowing & pairs.mask, kernels.w(pairs.r, h, dim), 0.0)
+    weight = jnp.where(flowing(kind_b) & pairs.mask, kernels.w(pairs.r, h, dim), 0.0)
     p_b, rho_b = take_b(pairs, p, rho)
     head = rho_b * jnp.sum(pairs.x_ab * params.body_force, axis=-1)  # g . (x_w - x_f)
     total = pair_sum(weight, pairs, n)
