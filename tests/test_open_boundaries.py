@@ -390,19 +390,13 @@ def developed_pipe(*overrides):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured with the scene's current settings (shifting "
-                   "beta = 0.04, open.shift_margin = 1, extrapolated wall pressure): this test "
-                   "stopped with THROUGH_WALL at step 3,175 (t = 5.93 s), a slow fluid "
-                   "particle next to the wall just before the outlet plane. Until then (scratch "
-                   "driver with this test's sampling, to t = 5.8 s) the profile over t = "
-                   "5.0-5.8 s was 3.6 % of U_max and the rates in and out within 1.2 %. Every "
-                   "earlier setting missed (7.6-9.6 %) or stopped")
 def test_straight_pipe_develops_hagen_poiseuille():
-    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (about 4,400 steps
-    at the dt measured to step 1,250):
+    """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (3,667 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
     every radial bin of width dx, and the mass rates in and out agree within 2 % over
-    t = 4 .. 7 s. Counts are kept and nothing goes non-finite."""
+    t = 4 .. 7 s. Counts are kept and nothing goes non-finite. Measured (39 min alone on
+    the 2-core CPU): 4.6 % (u/U_b 1.89 1.73 1.43 1.00 0.41), rates within 0.3 %. Without
+    the scene's background pressure this run stopped with THROUGH_WALL at t = 5.93 s."""
     sc, state, log, r, u = developed_pipe()
     assert all(log["finite"])
     counts = np.array(log["counts"])
