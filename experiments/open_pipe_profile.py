@@ -12,7 +12,8 @@ of the cumulative crossings) and the fluid count and mean density at the start a
         --set open.outflow_relaxation=2
 
 (Re 10, entrance length ~0.9 D: 17 min on this project's 2-core CPU.) Writes
-experiments/results/open_pipe_profile.md.
+experiments/results/open_pipe_profile.md, and with ``--figure PNG`` a plot of the
+time-averaged profile per slab against the parabola.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="K=V",
                     help="config override (repeatable)")
     ap.add_argument("--out", default=str(ROOT / "experiments/results/open_pipe_profile.md"))
+    ap.add_argument("--figure", default=None, metavar="PNG",
+                    help="also plot u_x(r) per slab against Hagen-Poiseuille")
     args = ap.parse_args(argv)
 
     sc = sphjax.load(ROOT / "configs/pipe_straight.toml", args.set)
@@ -109,10 +112,41 @@ def main(argv=None):
             f"| {edges[a] / o.diameter:.1f}–{edges[a + 1] / o.diameter:.1f} | "
             f"{' '.join(f'{v:.3f}' for v in u / u_b)} | {' '.join(f'{v:.3f}' for v in frac)} | "
             f"{np.abs(u - exact).max() / (2 * u_b):.3f} | {f:.3f} |")
+    if args.figure:
+        lines += ["", f"Figure: `{args.figure}`."]
+        plot_profiles(args.figure, edges / o.diameter, r / radius, vel / np.maximum(cnt, 1) / u_b,
+                      int(state.step), args.average_from, args.end)
     text = "\n".join(lines) + "\n"
     print(text)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
+
+
+def plot_profiles(path, edges_d, r_over_r, u, steps, t_from, t_end):
+    """u_x / U_b against r / R for every second slab (edges in D), with the parabola."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    rr = np.linspace(0.0, 1.0, 101)
+    ax.plot(rr, 2 * (1 - rr**2), "k-", lw=1.5, label="Hagen–Poiseuille")
+    slabs = range(1, len(edges_d) - 1, 2)
+    colours = plt.cm.viridis(np.linspace(0.0, 0.9, len(slabs)))
+    for c, a in zip(colours, slabs, strict=True):
+        ax.plot(r_over_r, u[a], "o--", color=c, ms=4,
+                label=f"{edges_d[a]:.1f}–{edges_d[a + 1]:.1f} D")
+    ax.set_xlabel("r / R (radial bins of width dx)")
+    ax.set_ylabel("u_x / U_b")
+    ax.set_title(f"open pipe, time mean over t = {t_from:g}–{t_end:g} s ({steps} steps)",
+                 fontsize=9)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 2.2)
+    ax.legend(fontsize=8, title="slab past the inlet", title_fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
