@@ -394,8 +394,9 @@ def test_straight_pipe_develops_hagen_poiseuille():
     """3D pipe, plug inflow at Re = 50, 10 particles across D, t = 7 s (3,667 steps):
     the developed profile matches u = 2 U_b (1 - r^2 / R^2) within 5 % of U_max = 2 U_b in
     every radial bin of width dx, and the mass rates in and out agree within 2 % over
-    t = 4 .. 7 s. Counts are kept and nothing goes non-finite. Measured (39 min alone on
-    the 2-core CPU): 4.6 % (u/U_b 1.89 1.73 1.43 1.00 0.41), rates within 0.3 %. Without
+    t = 4 .. 7 s. Counts are kept and nothing goes non-finite. Passes in 39 min alone on
+    the 2-core CPU; a scratch driver of the same run printed 4.6 % (u/U_b 1.89 1.73 1.43
+    1.00 0.41) and rates within 0.3 %. Without
     the scene's background pressure this run stopped with THROUGH_WALL at t = 5.93 s."""
     sc, state, log, r, u = developed_pipe()
     assert all(log["finite"])
