@@ -8,7 +8,7 @@ from sphjax import eos
 from sphjax.neighbors import make_space
 from sphjax.physics.rates import Rates, fluid_mask
 from sphjax.spec import Spec
-from sphjax.state import Params, SimState
+from sphjax.state import Kind, Params, SimState
 
 
 def particle_time_steps(spec: Spec, params: Params, state: SimState, rates: Rates):
@@ -70,6 +70,21 @@ def advance(spec: Spec, params: Params, state: SimState, rates: Rates, dt) -> Si
     fluid = fluid_mask(spec, p)[:, None]
     displacement = jnp.where(fluid, displacement, dt * p.velocity)
     return _next_state(state, _move(spec, p, velocity, density, displacement, fluid), dt)
+
+
+def floor_wall_density(params: Params, state: SimState) -> SimState:
+    """The ``wall_density_floor`` remedy: wall density at least rho0 after each step.
+
+    A dynamic boundary particle takes its density from eq. 9, which reads fluid moving
+    away from it (the upstream end of a wall beside an inflow zone, fluid leaving a wall
+    after an impact) as an expansion: its pressure turns negative and the wall pulls the
+    fluid in. With the floor a wall only ever pushes. (DualSPHysics bounds its boundary
+    density the same way.) Fluid density is left alone.
+    """
+    p = state.particles
+    wall = p.kind == Kind.WALL
+    floored = jnp.where(wall, jnp.maximum(p.density, params.rho0), p.density)
+    return state._replace(particles=p._replace(density=floored))
 
 
 def _next_state(state: SimState, particles, dt) -> SimState:

@@ -181,8 +181,10 @@ def build(cfg: dict, source: str = "") -> Scene:
     stations = None
     if cfg["scene"]["geometry"] == "pipe_bend":
         d = cfg["diagnostics"]
+        radius = h if d["sample_radius"] is None else d["sample_radius"] * dx
         stations = diagnostics.StationSpec.for_bend(
-            layout.open.containment["bend"], d["grid"], h, dx, d["spinup"], d["sample_every"])
+            layout.open.containment["bend"], d["grid"], radius, dx, d["spinup"],
+            d["sample_every"])
     return Scene(cfg, spec, params, particles, layout, source, stations)
 
 

@@ -29,6 +29,8 @@ EFFECTS = {
                            "exact for linear velocity fields (remedy)",
     "artificial_stress": "repulsion between close pairs under tension (Monaghan 2000; "
                          "remedy for the tensile instability)",
+    "wall_density_floor": "dynamic boundary particles never below rho0, so a wall never "
+                          "pulls fluid towards it (remedy)",
 }
 
 

@@ -83,6 +83,9 @@ def make_step(spec: Spec, neighbor_fn):
                 lambda particles: rates_fn(params, particles, neighbors.idx))
         else:
             new = integrate.advance(spec, params, state, rates, dt)
+        if spec.has("wall_density_floor"):
+            with jax.named_scope("wall_density_floor"):
+                new = integrate.floor_wall_density(params, new)
         open_status = 0
         if spec.has("open_boundaries"):
             new, open_status = open_boundary.recycle(spec, params, new)

@@ -148,6 +148,47 @@ def test_station_profiles_reproduce_known_fields(res8):
     np.testing.assert_allclose(vert[interior], U, rtol=5e-3)
 
 
+def _skewed_peak(res: int, radius_over_dx: float, skew: float = 0.5):
+    """Sampled peak of v = U (1 - r^2/R^2)(1 + skew u/R) on the horizontal diameter at S2
+    (u towards the outer wall): the vertex of the parabola through the largest node and
+    its neighbours, in D, and the sampled peak value over the exact one."""
+    lay, b = _layout(res)
+    R = D / 2
+
+    def field(x):
+        u, w = -(x[:, 1] - b.start[1]), x[:, 2] - b.start[2]
+        s2 = (u**2 + w**2) / R**2
+        v = np.where(s2 < 1, (1 - s2) * (1 + skew * u / R), 0.0)
+        return np.stack([v, 0 * v, 0 * v], 1)
+
+    keep = lay.kind != Kind.PARKED
+    st = diagnostics.StationSpec.for_bend(b, res + 1, radius_over_dx * lay.dx, lay.dx, 0.0, 1)
+    particles = Particles(jnp.asarray(lay.position), jnp.asarray(field(lay.position)),
+                          jnp.full(lay.n, 1000.0), jnp.asarray(lay.volume * 1e3),
+                          jnp.asarray(np.where(keep, lay.kind, Kind.PARKED)))
+    v, _, _ = diagnostics.sample(st, load("bend_re500_cpu").params, particles)
+    prof = np.asarray(v)[st.index("S2"), 0, :, st.grid // 2]
+    i, g = int(np.argmax(prof)), st.nodes[1] - st.nodes[0]
+    y0, y1, y2 = prof[i - 1:i + 2]
+    vertex = st.nodes[i] + 0.5 * g * (y0 - y2) / (y0 - 2 * y1 + y2)
+    s_true = (-2 + math.sqrt(4 + 12 * skew**2)) / (6 * skew)  # d/ds (1 - s^2)(1 + k s) = 0
+    exact = (1 - s_true**2) * (1 + skew * s_true)
+    return vertex, s_true * R / D, prof.max() / exact
+
+
+def test_wide_station_sampling_moves_a_skewed_peak_inward():
+    """A profile skewed to the outer wall (true peak at +0.108 D), sampled at 6 across D:
+    with the SPH kernel's support (3 dx = D/2) the parabola vertex sits 0.027 D further
+    in (measured +0.081 D) and the peak is 16 % low; with diagnostics.sample_radius = 1.5
+    the vertex is within 0.006 D of the truth (measured +0.102 D) and 6 % low."""
+    wide, true, wide_amp = _skewed_peak(6, 3.0)
+    narrow, _, narrow_amp = _skewed_peak(6, 1.5)
+    assert true == pytest.approx(0.108, abs=1e-3)
+    assert true - wide > 0.02
+    assert abs(narrow - true) < 0.01
+    assert wide_amp < 0.86 and 0.92 < narrow_amp < 1.0
+
+
 def test_station_frame_turns_with_the_bend(res8):
     """A rigid swirl-free field along the local pipe axis, v = U t(x), sampled at every
     station, is streamwise U with no in-plane components, in the bend and after it."""
@@ -313,17 +354,18 @@ def test_re43000_bend_coarse_dualsphysics_filter_stays_stable_for_5000_steps():
     assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"'))
 
 
-DEAN = ("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
+DEAN = ("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.24",
         "geometry.downstream=0.288", "fluid.v_max=0.015", "fluid.c0=0.15",
         "time.end_time=60.0", "diagnostics.spinup=40.0")
 
 
 @pytest.fixture(scope="module")
 def dean_run():
-    """The Re = 500 bend at 6 across D, pipe shortened to 1 D upstream and 6 D downstream
-    (9,056 particles), c0 = 10 v_max with v_max = 0.015 m/s (the core peaks at 1.15 v_B =
-    0.012 m/s), to t = 60 s (2,340 steps, 48 min on this 2-core CPU, shared), statistics
-    over t = 40-60 s: past one flow-through of the shortened pipe (about 52 s at v_B)."""
+    """The Re = 500 bend at 6 across D with the paper's 5 D upstream and the downstream
+    shortened to 6 D (11,744 particles), c0 = 10 v_max with v_max = 0.015 m/s (the core
+    peaks at 1.2 v_B = 0.013 m/s), to t = 60 s (2,359 steps, 29 min on this 2-core CPU,
+    shared), statistics over t = 40-60 s: the fluid at S3 left the inlet about 10 D / v_B
+    = 46 s earlier, the core's sooner."""
     sc = load(*DEAN)
     st = sc.stations
     runner = Runner(sc.spec, chunk_steps=50, observe=diagnostics.make_observer(st),
@@ -337,8 +379,8 @@ def dean_run():
 def test_re500_bend_secondary_flow_points_to_the_outer_wall(dean_run):
     """The Dean vortex pair's outward flow on the plane of symmetry: at theta = 75 deg and S3
     the in-plane velocity at the centre points to the outer wall. Measured (scratch copy of
-    this fixture): +0.075 v_B at theta = 75 deg, +0.025 v_B at S3 (+0.027, +0.068 at 30 and
-    60 deg; -0.012 upstream at S2)."""
+    this fixture): +0.091 v_B at theta = 75 deg, +0.035 v_B at S3 (+0.022, +0.057, +0.078
+    at 15, 30 and 60 deg; -0.013 upstream at S2)."""
     st, s = dean_run
     c = st.grid // 2
     for name in ("theta75", "S3"):
@@ -346,11 +388,12 @@ def test_re500_bend_secondary_flow_points_to_the_outer_wall(dean_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured at 6 across D (nodes 0.143 D apart): the "
-                   "peak on the horizontal diameter moves outward along the bend, r/D = "
-                   "-0.43 at 15 deg, -0.29 at 30, -0.14 at 60, 0.00 at 75 (v/v_B 1.130 at "
-                   "-0.14, 1.136 at 0, 1.088 at +0.14: a parabola through them peaks at "
-                   "-0.06 D, inner side) and +0.14 at S3 and S4. theta = 75 deg misses")
+@pytest.mark.xfail(strict=True, reason="measured at 6 across D (nodes 0.143 D apart), 5 D "
+                   "upstream: the peak on the horizontal diameter moves outward along the "
+                   "bend, r/D = -0.14 at 15 and 30 deg, 0.00 at 60 and 75 deg, +0.14 at S3 "
+                   "and S4. At 75 deg v/v_B is 1.148, 1.161, 1.120 at -0.14, 0, +0.14 D: a "
+                   "parabola through them peaks at -0.04 D, inner side; sampled with a "
+                   "1.5 dx support instead of 3 dx, -0.03 D. theta = 75 deg misses")
 def test_re500_bend_streamwise_peak_sits_on_the_outer_side(dean_run):
     """At theta = 75 deg and S3 the streamwise peak on the horizontal diameter sits on the
     outer-wall side of the centreline (the core carried outward by the Dean flow)."""

@@ -109,6 +109,10 @@ def test_shipped_configs_are_valid(name):
     ("poiseuille", 'walls.pressure="mirror"', "walls.pressure: 'mirror' is not accepted"),
     ("taylor_green", 'walls.pressure="extrapolated"', "walls.pressure: \"extrapolated\" "
      "needs the \"walls\" effect"),
+    ("bend_re500_cpu", "diagnostics.sample_radius=0.5", "diagnostics.sample_radius: must be "
+     ">= 1"),
+    ("taylor_green", 'scene.effects=["periodic", "wall_density_floor"]',
+     "scene.effects: \"wall_density_floor\" needs \"walls\""),
     ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),
     ("pipe_periodic", "geometry.length=0.55", "pipe length 0.55 is not a multiple of dx"),
     ("pipe_periodic", "geometry.length=0.5", "geometry.length: the periodic length 0.5 m "

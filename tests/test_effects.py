@@ -75,3 +75,15 @@ def test_artificial_stress_is_traced_only_when_named():
     assert "/artificial_stress/" in text_with
     assert "/artificial_stress/" not in text_without
     assert n_without < n_with
+
+
+def test_wall_density_floor_is_traced_only_when_named():
+    base = '"viscosity", "walls", "no_slip", "open_boundaries", "density_diffusion"'
+    with_it = load("impulsive_start", f'scene.effects=[{base}, "wall_density_floor"]',
+                   "geometry.resolution=8")
+    without = load("impulsive_start", f"scene.effects=[{base}]", "geometry.resolution=8")
+    text_with, n_with = lowered_text(with_it)
+    text_without, n_without = lowered_text(without)
+    assert "/wall_density_floor/" in text_with
+    assert "/wall_density_floor/" not in text_without
+    assert n_without < n_with

@@ -149,13 +149,17 @@ def assert_density(rec: Record):
 # --- 1. impulsive start ------------------------------------------------------------------
 
 IMPULSIVE = ("impulsive_start", "geometry.resolution=8")
-IMPULSIVE_STEPS = 300  # t = 0.58 s: the start-up wave has crossed the channel ~6 times
+# t = 0.57 s at c0 = 150 U: the start-up wave has crossed the channel ~28 times. Chunks of
+# 10 steps, so that the criterion also sees the wave's peak (step 60, t = 0.03 s).
+IMPULSIVE_STEPS = 1200
+IMPULSIVE_CHUNK = 10
+IMPULSIVE_EFFECTS = '"viscosity", "walls", "no_slip", "open_boundaries"'
 
 
 @pytest.fixture(scope="module")
 def impulsive():
     scene = load(*IMPULSIVE)
-    return scene, *run_case(scene, IMPULSIVE_STEPS)
+    return scene, *run_case(scene, IMPULSIVE_STEPS, chunk=IMPULSIVE_CHUNK)
 
 
 def test_impulsive_start_is_stable(impulsive):
@@ -165,24 +169,77 @@ def test_impulsive_start_is_stable(impulsive):
     assert_stable(rec, IMPULSIVE_STEPS, closed=False)
 
 
-@pytest.mark.xfail(strict=True, reason="weak compressibility: the piston-like start sends a "
-                   "compression wave of ~U/c0 = 3.3 % (measured at d/8: 0 % of the fluid "
-                   "within 1 % at step 100, max |rho/rho0 - 1| 9.3 %; 100 % within only "
-                   "after ~800 steps, t = 1.6 s)")
 def test_impulsive_start_density_within_one_percent(impulsive):
+    """With the scene's remedies (c0 = 150 U; eq. 9 with density_diffusion;
+    wall_density_floor; extrapolated inflow density with outlet relaxation): the
+    piston-like start sends a compression wave of about U/c0 = 0.67 % (measured peak
+    0.69 % at step 50), below the 1 % bound; measured 100 % of the fluid within 1 % after
+    every chunk of 10 steps to step 1,200, and below 0.1 % from step 160 on."""
     _, _, rec, _ = impulsive
     assert_density(rec)
+    assert max(rec.density_dev) < 0.01, max(rec.density_dev)
+
+
+def test_impulsive_start_density_needs_a_stiffer_fluid():
+    """At c0 = 30 U (10 v_max x 3) the wave alone is U/c0 = 3.3 %: the criterion fails
+    (measured with the other remedies on: 8 % of the fluid within 1 % at step 50, max
+    3.1 %; 0 % at step 100)."""
+    _, rec, err = run_case(load(*IMPULSIVE, "fluid.c0=30"), 100)
+    assert err is None, err.report
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+
+
+def test_impulsive_start_with_the_kernel_sum_needs_the_floor_too():
+    """summation_density instead of eq. 9 + density_diffusion, at c0 = 150 U and without
+    wall_density_floor: the criterion fails once the wall ends beside the inflow zone have
+    thinned (measured: within 1 % to step 630, then 97.9 % at step 640 and 71 % at step
+    710, max 3.9 %). With the floor added the kernel sum passes too, with less margin
+    (measured to step 1,200: max 0.98 % at step 40, against 0.69 % with eq. 9)."""
+    scene = load(*IMPULSIVE, f'scene.effects=[{IMPULSIVE_EFFECTS}, "summation_density"]')
+    _, rec, err = run_case(scene, 800, chunk=IMPULSIVE_CHUNK)
+    assert err is None, err.report
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+
+
+def test_impulsive_start_needs_the_wall_density_floor(impulsive):
+    """Without wall_density_floor eq. 9 reads the upstream wall ends beside the inflow
+    zone, whose particles move away from them, as expanding: their density falls below
+    zero (measured -0.22 rho0 at step 3,000), a wall pressure far below the fluid's that
+    pulls fluid towards the wall. (With a prescribed inflow density instead, the same
+    run stopped with THROUGH_WALL at step 2,199.) With the floor no wall is below rho0."""
+    scene = load(*IMPULSIVE, f'scene.effects=[{IMPULSIVE_EFFECTS}, "density_diffusion"]')
+    state, _, err = run_case(scene, 3000)
+    assert err is None, err.report
+    p = state.particles
+    wall = np.asarray(p.kind) == Kind.WALL
+    rho0 = float(scene.params.rho0)
+    assert np.asarray(p.density)[wall].min() < 0.5 * rho0
+    p = impulsive[1].particles  # the scene as shipped, floor on
+    assert np.asarray(p.density)[np.asarray(p.kind) == Kind.WALL].min() >= rho0
 
 
 @pytest.mark.slow
 def test_impulsive_start_long():
-    """The shipped scene (d/16) to t = 6 s, about 5,000 steps."""
+    """The shipped scene (d/16) to t = 6 s: the density criterion after every chunk of the
+    whole run, the start-up included (measured: 24,600 steps, 100 % of the fluid within
+    1 % after every chunk, max 0.69 % at step 100, 0.11 % at the end; 4 min)."""
     scene = load("impulsive_start")
     state, rec, err = run_case(scene, 100000, chunk=100)
     assert err is None, err.report
-    assert_stable(rec, 5000, closed=False)
-    late = rec.arrays("time") >= 3.0  # the start-up wave has long left
-    assert min(np.asarray(rec.density_ok)[late]) >= DENSITY_FRACTION, density_summary(rec)
+    assert_stable(rec, 10000, closed=False)
+    assert float(state.time) == pytest.approx(6.0)
+    assert_density(rec)
+
+
+@pytest.mark.slow
+def test_impulsive_start_long_needs_the_extrapolated_inflow_density():
+    """At d/16 with a prescribed inflow density rho0 and no outlet relaxation, fluid
+    pressed back into the inflow zone, the fluid count grew (768 -> 922 by t = 1.4 s) and
+    the reservoir ran dry: measured RESERVOIR_EMPTY at step 6,029 (t = 1.41 s)."""
+    scene = load("impulsive_start", 'open.inflow_density="prescribed"',
+                 "open.outflow_relaxation=0.0")
+    _, _, err = run_case(scene, 8000, chunk=100)
+    assert err is not None and Status(int(err.state.status)) & Status.RESERVOIR_EMPTY
 
 
 # --- 2. dam break ------------------------------------------------------------------------
@@ -250,7 +307,9 @@ def test_dam_break_surge_speed_near_the_ideal_and_hits_the_far_wall(dam_break):
                    "water hammer of ~U/c0 = 3.5 % in a weakly compressible fluid. Measured "
                    "(with density_diffusion): 1 of 256 fluid particles at +1.1 % at t "
                    "sqrt(g/H) = 2.6 (H/16, 99.6 % within 1 %); 99.3 % at H/24 (max 3.4 %), "
-                   "99.0 % at H/32; c0 = 30 v_max at H/16: 99.2 %. At H/8 it passes only "
+                   "99.0 % at H/32; c0 = 30 v_max at H/16: 99.2 %, c0 = 75 v_max: 97.7 % "
+                   "(max 3.0 %, so not an acoustic wave but single particles in the "
+                   "splash); with wall_density_floor too: 99.2 %. At H/8 it passes only "
                    "because the front never reaches the wall")
 def test_dam_break_density_within_one_percent(dam_break):
     _, _, rec, _ = dam_break
@@ -431,7 +490,10 @@ def test_outlet_backflow_copes_or_fails_clearly(backflow):
 
 @pytest.mark.xfail(strict=True, reason="restoring the inflow at full speed is an impulsive "
                    "start again (measured: 6 % of the fluid within 1 % at step 400, max "
-                   "|rho/rho0 - 1| 11 %)")
+                   "|rho/rho0 - 1| 11 %). The impulsive start's remedies do not carry over: "
+                   "at c0 = 150 U with eq. 9, density_diffusion and wall_density_floor "
+                   "(phases 500/1,000/1,000 steps, the same times) 54 % within at step "
+                   "1,550 and a particle left the domain at step 2,213")
 def test_outlet_backflow_density_within_one_percent(backflow):
     _, _, rec, _ = backflow
     assert_density(rec)

@@ -131,3 +131,21 @@ def test_extrapolated_wall_pressure_continues_the_hydrostatic_field_into_the_wal
     # the paper's dynamic walls carry only what eq. 9 has integrated: here still p(rho0)
     _, p_dyn, _, _ = wall_pressures("dynamic", g, hydrostatic)
     assert np.all(p_dyn == 0.0)
+
+
+def test_wall_density_floor_lifts_only_walls_below_rho0():
+    """The wall_density_floor remedy: walls below rho0 are set to rho0, walls above it and
+    every other kind are left exactly as they were."""
+    from sphjax import integrate
+
+    scene = load("impulsive_start", "geometry.resolution=8")
+    state = scene.initial_state()
+    p = state.particles
+    rho0 = float(scene.params.rho0)
+    rho = rho0 * (1.0 + 0.3 * jnp.sin(jnp.arange(p.density.shape[0], dtype=p.density.dtype)))
+    state = state._replace(particles=p._replace(density=rho))
+    out = np.asarray(integrate.floor_wall_density(scene.params, state).particles.density)
+    wall = np.asarray(p.kind) == Kind.WALL
+    rho = np.asarray(rho)
+    assert (wall & (rho < rho0)).any() and (wall & (rho > rho0)).any()
+    np.testing.assert_array_equal(out, np.where(wall, np.maximum(rho, rho0), rho))
