@@ -420,7 +420,9 @@ def test_disordered_start_settles_without_clumping(disordered_box):
 
 @pytest.mark.xfail(strict=True, reason="the kernel sum over a dx/4-jittered lattice is off "
                    "by several % (measured at 16^2 with the background pressure: 27.5 % of "
-                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %)")
+                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %); it stays short after "
+                   "the velocities settle: 97.9-99.6 % within at steps 600-1,000 (t = 2-3.4 "
+                   "s), max 1.1-1.4 %, the residual disorder's kernel sum")
 def test_disordered_start_density_within_one_percent(disordered_box):
     _, _, rec, _ = disordered_box
     assert_density(rec)
