@@ -196,9 +196,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "grid": Key(int, None, "pipe_bend: nodes across D of the station grids (odd); "
                     "default resolution + 1", lo=3, hi=401),
         "sample_radius": Key(float, None, "pipe_bend: support radius of the station "
-                             "sampling kernel, in dx; default kernel.h_over_dx (the SPH "
-                             "kernel's). A wide one smooths a skewed profile and moves its "
-                             "peak towards the gentle side (tests/test_bend.py)", lo=1.0),
+                             "sampling kernel (velocity grids and wall-pressure taps), in "
+                             "dx; default kernel.h_over_dx (the SPH kernel's). A wide one "
+                             "smooths a skewed profile and moves its peak towards the "
+                             "gentle side (tests/test_bend.py)", lo=1.0),
     },
     "run": {
         "dtype": Key(str, "float32", "floating-point precision", choices=("float32", "float64")),
@@ -357,6 +358,10 @@ def _check_consistency(cfg: dict, raw: dict):
         raise ConfigError(f"scene.effects: geometry '{geom}' has walls; add \"walls\"")
     if "wall_density_floor" in effects and "walls" not in effects:
         raise ConfigError("scene.effects: \"wall_density_floor\" needs \"walls\"")
+    if "wall_density_floor" in effects and cfg["walls"]["pressure"] == "extrapolated":
+        raise ConfigError("scene.effects: \"wall_density_floor\" acts on the wall density "
+                          "of eq. 9, which walls.pressure = \"extrapolated\" replaces; use "
+                          "one or the other")
     if "no_slip" in effects and ("walls" not in effects or "viscosity" not in effects):
         raise ConfigError("scene.effects: \"no_slip\" needs \"walls\" and \"viscosity\"")
     if ("no_slip" in effects and geom == "tank"

@@ -79,11 +79,12 @@ def floor_wall_density(params: Params, state: SimState) -> SimState:
     away from it (the upstream end of a wall beside an inflow zone, fluid leaving a wall
     after an impact) as an expansion: its pressure turns negative and the wall pulls the
     fluid in. With the floor a wall only ever pushes. (DualSPHysics bounds its boundary
-    density the same way.) Fluid density is left alone.
+    density the same way.) Fluid density is left alone. Applied to the end of each step:
+    the symplectic scheme's predictor (half a step) is not floored.
     """
     p = state.particles
-    wall = p.kind == Kind.WALL
-    floored = jnp.where(wall, jnp.maximum(p.density, params.rho0), p.density)
+    lifted = (p.kind == Kind.WALL) & (p.density < params.rho0)
+    floored = jnp.where(lifted, params.rho0, p.density)  # no gradient split at the tie
     return state._replace(particles=p._replace(density=floored))
 
 

@@ -181,6 +181,8 @@ def test_wide_station_sampling_moves_a_skewed_peak_inward():
     with the SPH kernel's support (3 dx = D/2) the parabola vertex sits 0.027 D further
     in (measured +0.081 D) and the peak is 16 % low; with diagnostics.sample_radius = 1.5
     the vertex is within 0.006 D of the truth (measured +0.102 D) and 6 % low."""
+    sc = load("bend_re500_cpu", "geometry.resolution=6", "diagnostics.sample_radius=1.5")
+    assert sc.stations.h == pytest.approx(1.5 * sc.spec.dx)  # the key reaches the stations
     wide, true, wide_amp = _skewed_peak(6, 3.0)
     narrow, _, narrow_amp = _skewed_peak(6, 1.5)
     assert true == pytest.approx(0.108, abs=1e-3)

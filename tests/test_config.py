@@ -111,6 +111,8 @@ def test_shipped_configs_are_valid(name):
      "needs the \"walls\" effect"),
     ("bend_re500_cpu", "diagnostics.sample_radius=0.5", "diagnostics.sample_radius: must be "
      ">= 1"),
+    ("pipe_straight", 'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
+     '"shifting", "wall_density_floor"]', "walls.pressure = \"extrapolated\" replaces"),
     ("taylor_green", 'scene.effects=["periodic", "wall_density_floor"]',
      "scene.effects: \"wall_density_floor\" needs \"walls\""),
     ("pipe_periodic", "geometry.resolution=11", "resolution (particles across D) must be even"),

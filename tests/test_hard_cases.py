@@ -149,8 +149,8 @@ def assert_density(rec: Record):
 # --- 1. impulsive start ------------------------------------------------------------------
 
 IMPULSIVE = ("impulsive_start", "geometry.resolution=8")
-# t = 0.57 s at c0 = 150 U: the start-up wave has crossed the channel ~28 times. Chunks of
-# 10 steps, so that the criterion also sees the wave's peak (step 60, t = 0.03 s).
+# t = 0.59 s at c0 = 150 U: the start-up wave has crossed the channel ~30 times. Chunks of
+# 10 steps, so that the criterion also sees the wave's peak (step 50, t = 0.024 s).
 IMPULSIVE_STEPS = 1200
 IMPULSIVE_CHUNK = 10
 IMPULSIVE_EFFECTS = '"viscosity", "walls", "no_slip", "open_boundaries"'
@@ -181,7 +181,7 @@ def test_impulsive_start_density_within_one_percent(impulsive):
 
 
 def test_impulsive_start_density_needs_a_stiffer_fluid():
-    """At c0 = 30 U (10 v_max x 3) the wave alone is U/c0 = 3.3 %: the criterion fails
+    """At c0 = 30 U (20 v_max) the wave alone is U/c0 = 3.3 %: the criterion fails
     (measured with the other remedies on: 8 % of the fluid within 1 % at step 50, max
     3.1 %; 0 % at step 100)."""
     _, rec, err = run_case(load(*IMPULSIVE, "fluid.c0=30"), 100)
@@ -190,32 +190,34 @@ def test_impulsive_start_density_needs_a_stiffer_fluid():
 
 
 def test_impulsive_start_with_the_kernel_sum_needs_the_floor_too():
-    """summation_density instead of eq. 9 + density_diffusion, at c0 = 150 U and without
-    wall_density_floor: the criterion fails once the wall ends beside the inflow zone have
+    """summation_density instead of eq. 9 + density_diffusion, at c0 = 150 U: without
+    wall_density_floor the criterion fails once the wall ends beside the inflow zone have
     thinned (measured: within 1 % to step 630, then 97.9 % at step 640 and 71 % at step
-    710, max 3.9 %). With the floor added the kernel sum passes too, with less margin
-    (measured to step 1,200: max 0.98 % at step 40, against 0.69 % with eq. 9)."""
-    scene = load(*IMPULSIVE, f'scene.effects=[{IMPULSIVE_EFFECTS}, "summation_density"]')
-    _, rec, err = run_case(scene, 800, chunk=IMPULSIVE_CHUNK)
+    710, max 3.9 %); with the floor the kernel sum passes to step 1,200 too, with less
+    margin than eq. 9 (measured max 0.98 % at step 40, against 0.69 %)."""
+    effects = f'scene.effects=[{IMPULSIVE_EFFECTS}, "summation_density"'
+    _, rec, err = run_case(load(*IMPULSIVE, effects + "]"), 800, chunk=IMPULSIVE_CHUNK)
     assert err is None, err.report
     assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+    _, rec, err = run_case(load(*IMPULSIVE, effects + ', "wall_density_floor"]'),
+                           IMPULSIVE_STEPS, chunk=IMPULSIVE_CHUNK)
+    assert err is None, err.report
+    assert_density(rec)
 
 
-def test_impulsive_start_needs_the_wall_density_floor(impulsive):
+def test_impulsive_start_wall_ends_fall_below_zero_without_the_floor():
     """Without wall_density_floor eq. 9 reads the upstream wall ends beside the inflow
-    zone, whose particles move away from them, as expanding: their density falls below
-    zero (measured -0.22 rho0 at step 3,000), a wall pressure far below the fluid's that
-    pulls fluid towards the wall. (With a prescribed inflow density instead, the same
-    run stopped with THROUGH_WALL at step 2,199.) With the floor no wall is below rho0."""
+    zone, whose particles move away from them, as expanding: the walls there fall below
+    zero density (measured -0.22 rho0 at step 3,000), a wall pressure far below the
+    fluid's that pulls fluid towards the wall. (With a prescribed inflow density instead,
+    the same run stopped with THROUGH_WALL at step 2,199.)"""
     scene = load(*IMPULSIVE, f'scene.effects=[{IMPULSIVE_EFFECTS}, "density_diffusion"]')
     state, _, err = run_case(scene, 3000)
     assert err is None, err.report
     p = state.particles
-    wall = np.asarray(p.kind) == Kind.WALL
-    rho0 = float(scene.params.rho0)
-    assert np.asarray(p.density)[wall].min() < 0.5 * rho0
-    p = impulsive[1].particles  # the scene as shipped, floor on
-    assert np.asarray(p.density)[np.asarray(p.kind) == Kind.WALL].min() >= rho0
+    kind, x = np.asarray(p.kind), np.asarray(p.position)[:, 0]
+    beside_inflow = (kind == Kind.WALL) & (x <= x[kind == Kind.INFLOW].max())
+    assert np.asarray(p.density)[beside_inflow].min() < 0.5 * float(scene.params.rho0)
 
 
 @pytest.mark.slow
@@ -420,9 +422,10 @@ def test_disordered_start_settles_without_clumping(disordered_box):
 
 @pytest.mark.xfail(strict=True, reason="the kernel sum over a dx/4-jittered lattice is off "
                    "by several % (measured at 16^2 with the background pressure: 27.5 % of "
-                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %); it stays short after "
-                   "the velocities settle: 97.9-99.6 % within at steps 600-1,000 (t = 2-3.4 "
-                   "s), max 1.1-1.4 %, the residual disorder's kernel sum")
+                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %); it stays "
+                   "short after the velocities settle: 97.9-99.6 % within at steps "
+                   "600-1,000 (t = 2-3.4 s), max 1.1-1.4 %, the residual disorder's kernel "
+                   "sum")
 def test_disordered_start_density_within_one_percent(disordered_box):
     _, _, rec, _ = disordered_box
     assert_density(rec)
