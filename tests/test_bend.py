@@ -109,11 +109,11 @@ def test_paper_particle_count_resolution():
     assert lay.n == pytest.approx(1_080_924, rel=0.15)
 
 
-def _station_sample(lay, b, velocity_fn, res, grid=9):
+def _station_sample(lay, b, velocity_fn, res, grid=9, radius_over_dx=3.0):
     keep = lay.kind != Kind.PARKED
     pos = jnp.asarray(lay.position)
     vel = jnp.asarray(velocity_fn(lay.position))
-    st = diagnostics.StationSpec.for_bend(b, grid, 3 * lay.dx, lay.dx, 0.0, 1)
+    st = diagnostics.StationSpec.for_bend(b, grid, radius_over_dx * lay.dx, lay.dx, 0.0, 1)
     particles = Particles(pos, vel, jnp.full(lay.n, 1000.0), jnp.asarray(lay.volume * 1e3),
                           jnp.asarray(np.where(keep, lay.kind, Kind.PARKED)))
     params = load("bend_re500_cpu").params
@@ -161,13 +161,9 @@ def _skewed_peak(res: int, radius_over_dx: float, skew: float = 0.5):
         v = np.where(s2 < 1, (1 - s2) * (1 + skew * u / R), 0.0)
         return np.stack([v, 0 * v, 0 * v], 1)
 
-    keep = lay.kind != Kind.PARKED
-    st = diagnostics.StationSpec.for_bend(b, res + 1, radius_over_dx * lay.dx, lay.dx, 0.0, 1)
-    particles = Particles(jnp.asarray(lay.position), jnp.asarray(field(lay.position)),
-                          jnp.full(lay.n, 1000.0), jnp.asarray(lay.volume * 1e3),
-                          jnp.asarray(np.where(keep, lay.kind, Kind.PARKED)))
-    v, _, _ = diagnostics.sample(st, load("bend_re500_cpu").params, particles)
-    prof = np.asarray(v)[st.index("S2"), 0, :, st.grid // 2]
+    st, v, _ = _station_sample(lay, b, field, res, grid=res + 1,
+                               radius_over_dx=radius_over_dx)
+    prof = v[st.index("S2"), 0, :, st.grid // 2]
     i, g = int(np.argmax(prof)), st.nodes[1] - st.nodes[0]
     y0, y1, y2 = prof[i - 1:i + 2]
     vertex = st.nodes[i] + 0.5 * g * (y0 - y2) / (y0 - 2 * y1 + y2)
