@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import load
@@ -38,6 +37,7 @@ class Record:
     through_wall: list = dataclasses.field(default_factory=list)  # fluid beyond a wall
     fluid_mass: list = dataclasses.field(default_factory=list)  # kg, FLUID kind only
     booked: list = dataclasses.field(default_factory=list)  # M0 + mass_in - mass_out
+    mass_out: list = dataclasses.field(default_factory=list)  # net kg out of the outlet
     extra: list = dataclasses.field(default_factory=list)  # the test's own probe
 
     def arrays(self, name):
@@ -86,6 +86,7 @@ def measure(scene, state, rec: Record, m0: float, probe=None):
     rec.through_wall.append(outside_walls(scene, state))
     rec.fluid_mass.append(float(np.sum(m[fluid])))
     rec.booked.append(m0 + float(state.mass_in) - float(state.mass_out))
+    rec.mass_out.append(float(state.mass_out))
     if probe is not None:
         rec.extra.append(probe(scene, state))
 
@@ -456,51 +457,136 @@ def test_disordered_start_stays_apart_with_artificial_stress_instead():
 
 # --- 5. backflow at the outlet -----------------------------------------------------------
 
-BACKFLOW_PHASES = (100, 200, 200)  # normal, reversed (0.5 s), restored
+# Steps at d/8 and c0 = 90 (dt ~ 7.5e-4 s; twice as many at d/16): normal 0.22 s; inlet
+# slowed to a stop while the reversed body force is ramped in, 0.25 s in 11 increments;
+# held 0.22 s; ramped back; normal 0.45 s.
+BACKFLOW_NORMAL, BACKFLOW_RAMP, BACKFLOW_HOLD, BACKFLOW_AFTER = 300, 330, 300, 600
+BACKFLOW_INCREMENTS = 11
+BACKFLOW_STEPS = BACKFLOW_NORMAL + 2 * BACKFLOW_RAMP + BACKFLOW_HOLD + BACKFLOW_AFTER
 BACKFLOW_FORCE = -5.0  # m/s^2 along x while the inlet is stopped
+
+
+def backflow_phases(normal, ramped: bool = True, k: float = 1.0):
+    """[(steps, params)] of the backflow run, steps x ``k``: ``reversal(f)`` has the inlet
+    at (1 - f) U and the body force f G; ramped, f goes 0 -> 1 -> 0 in BACKFLOW_INCREMENTS
+    equal steps over BACKFLOW_RAMP steps each way; otherwise it jumps at the ramps'
+    midpoints (the same reversed impulse, switched on and off at once)."""
+
+    def reversal(f):
+        return normal._replace(inlet_velocity=normal.inlet_velocity * (1.0 - f),
+                               body_force=normal.body_force.at[0].set(BACKFLOW_FORCE * f))
+
+    m = BACKFLOW_INCREMENTS
+    n = round(k * BACKFLOW_RAMP / m)
+    normal_steps, hold, after = (round(k * x) for x in (BACKFLOW_NORMAL, BACKFLOW_HOLD,
+                                                        BACKFLOW_AFTER))
+    if not ramped:
+        half = n * ((m + 1) // 2)
+        return [(normal_steps + half, normal), (m * n + hold, reversal(1.0)),
+                (m * n - half + after, normal)]
+    up = [(n, reversal((i + 1) / (m + 1))) for i in range(m)]
+    down = [(n, reversal(1.0 - (i + 1) / (m + 1))) for i in range(m)]
+    return [(normal_steps, normal), *up, (hold, reversal(1.0)), *down, (after, normal)]
+
+
+def run_backflow(ramped: bool = True, resolution: int = 8, *overrides):
+    """The backflow run at d/``resolution``; returns (scene, state, rec, err, k). The
+    phases keep their times: steps x k with k = (resolution / 8) (c0 / 90), as dt ~ dx / c0."""
+    scene = load("outlet_backflow", f"geometry.resolution={resolution}", *overrides)
+    k = resolution / 8 * scene.config["fluid"]["c0"] / 90.0
+    phases = backflow_phases(scene.params, ramped, k)
+    result = run_case(scene, sum(n for n, _ in phases),
+                      chunk=round(k * BACKFLOW_RAMP / BACKFLOW_INCREMENTS), phases=phases)
+    return scene, *result, k
 
 
 @pytest.fixture(scope="module")
 def backflow():
-    scene = load("outlet_backflow")
-    normal = scene.params
-    reversed_ = normal._replace(inlet_velocity=jnp.zeros_like(normal.inlet_velocity),
-                                body_force=normal.body_force.at[0].set(BACKFLOW_FORCE))
-    phases = list(zip(BACKFLOW_PHASES, (normal, reversed_, normal), strict=True))
-    return scene, *run_case(scene, sum(BACKFLOW_PHASES), phases=phases)
+    """Ramped, at d/16: at d/8 one returning particle is 0.5 % of the channel's fluid
+    mass, so with the inlet stopped backflow and the 1 % bound barely fit together
+    (measured at d/8: no particle came back; at d/16, 8)."""
+    return run_backflow(True, 16)
 
 
-def test_outlet_backflow_copes_or_fails_clearly(backflow):
-    """Inlet stopped and a reversed body force for 200 steps: fluid flows back in through
-    the outlet plane (the net outflow booking falls), then the inflow is restored. The run
-    either completes with the criteria of a stable run or stops with a SimulationError
-    that names its guard; it never produces NaN."""
-    scene, state, rec, err = backflow
+@pytest.fixture(scope="module")
+def backflow_sudden():
+    return run_backflow(False, 8)
+
+
+def assert_backflow_copes(backflow):
+    """The run either completes with the criteria of a stable run, fluid having come back
+    in through the outlet plane, or stops with a SimulationError that names its guard; it
+    never produces NaN."""
+    scene, state, rec, err, k = backflow
     assert all(rec.finite), "NaN/inf"
-    mass_out = rec.arrays("booked")  # M0 + in - out: rises when fluid comes back in
-    steps = rec.arrays("step")
-    reversed_phase = (steps > BACKFLOW_PHASES[0]) & (steps <= sum(BACKFLOW_PHASES[:2]))
     if err is not None:
         flags = Status(int(err.state.status))
         assert not flags & Status.NONFINITE
         assert err.report.startswith("simulation stopped: ") and "particle" in err.report
         pytest.fail(f"stopped cleanly, but stopped: {err.report}")
-    assert_stable(rec, sum(BACKFLOW_PHASES), closed=False)
-    # backflow did happen: fluid came back in through the outlet plane (the booking
-    # M0 + in - out rose; measured +0.031 kg, 2 particles: with the inlet stopped the
-    # channel can only take back what its compressibility allows, and nothing feeds the
-    # outflow zone from outside)
-    assert np.max(np.diff(mass_out[reversed_phase])) > 0
+    assert_stable(rec, round(k * BACKFLOW_STEPS), closed=False)
+    # backflow did happen: the net outlet booking fell while the force was reversed, i.e.
+    # outflow particles turned back into fluid across the outlet plane (with the inlet
+    # stopped the channel takes back only what its compressibility allows)
+    out, steps = rec.arrays("mass_out"), rec.arrays("step")
+    start = k * BACKFLOW_NORMAL
+    reversed_phase = (steps > start) & (steps <= start + k * (2 * BACKFLOW_RAMP
+                                                              + BACKFLOW_HOLD))
+    assert np.min(np.diff(out)[reversed_phase[1:]]) < 0
 
 
-@pytest.mark.xfail(strict=True, reason="restoring the inflow at full speed is an impulsive "
-                   "start again (measured: 6 % of the fluid within 1 % at step 400, max "
-                   "|rho/rho0 - 1| 11 %). The impulsive start's remedies do not carry over: "
-                   "at c0 = 150 U with eq. 9, density_diffusion and wall_density_floor "
-                   "(phases 500/1,000/1,000 steps, the same times) 54 % within at step "
-                   "1,550 and a particle left the domain at step 2,213")
+def test_outlet_backflow_copes(backflow):
+    """Inlet slowed to a stop under a reversed body force ramped in over 0.25 s, held
+    0.22 s, ramped back (3,720 steps, d/16): the criteria of a stable run, and fluid comes
+    back in through the outlet plane (measured: 8 particles, 0.031 kg)."""
+    assert_backflow_copes(backflow)
+
+
 def test_outlet_backflow_density_within_one_percent(backflow):
-    _, _, rec, _ = backflow
+    """The 1 % bound through the whole backflow run with the scene's remedies (c0 = 60
+    v_max, eq. 9 with density_diffusion, wall_density_floor, extrapolated inflow density
+    with the outflow relaxation; what each does is measured in the scene's TOML).
+    Measured at d/16: 100 % of the fluid within 1 % after every chunk of 60 steps, max
+    0.74 % (d/8: max 0.51 %, but no fluid came back)."""
+    _, _, rec, _, _ = backflow
+    assert_density(rec)
+
+
+@pytest.mark.slow
+def test_outlet_backflow_density_needs_the_stiffer_fluid():
+    """The remedy c0 = 60 v_max is needed: at 40 v_max, with the phases at the same times
+    (2/3 of the steps), the 1 % bound fails as the inflow is restored (measured at d/16:
+    38 % of the fluid within 1 % at step 1,360, max 1.7 %)."""
+    _, _, rec, err, _ = run_backflow(True, 16, "fluid.c0=60")
+    assert err is None, err.report
+    assert min(rec.density_ok) < 0.9, density_summary(rec)
+
+
+@pytest.mark.slow
+def test_outlet_backflow_density_needs_eq9_with_diffusion():
+    """With the kernel sum for the density (the first scene's choice; inflow density
+    prescribed, no relaxation) the 1 % bound fails (measured at d/16: 96 % within at step
+    2,640, max 3.1 %)."""
+    _, _, rec, err, _ = run_backflow(True, 16, 'scene.effects=["viscosity", "body_force", '
+                                  '"walls", "no_slip", "open_boundaries", '
+                                  '"summation_density"]', 'open.inflow_density="prescribed"',
+                                  "open.outflow_relaxation=0.0")
+    assert err is None, err.report
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+
+
+def test_outlet_backflow_switched_at_once_copes_or_fails_clearly(backflow_sudden):
+    """The same reversal switched on and off at once (inlet stopped and restarted in one
+    step), d/8, 1,890 steps: copes, or stops with a clear report; never NaN (measured:
+    copes, 2 particles came back in)."""
+    assert_backflow_copes(backflow_sudden)
+
+
+@pytest.mark.xfail(strict=True, reason="restarting the inflow at once is an impulsive start "
+                   "at c0 = 90 U (hard case 2 needs 150 U): measured 67 % of the fluid "
+                   "within 1 % at step 1,170, max 1.3 %")
+def test_outlet_backflow_switched_at_once_density_within_one_percent(backflow_sudden):
+    _, _, rec, _, _ = backflow_sudden
     assert_density(rec)
 
 
