@@ -426,7 +426,10 @@ def test_disordered_start_settles_without_clumping(disordered_box):
                    "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %); it stays "
                    "short after the velocities settle: 97.9-99.6 % within at steps "
                    "600-1,000 (t = 2-3.4 s), max 1.1-1.4 %, the residual disorder's kernel "
-                   "sum")
+                   "sum. With the shifting effect added the lattice reorders (minimum pair "
+                   "distance 0.9 dx) but 65 % are within at step 50, 98.8-100 % from step "
+                   "100 (max 1.0-1.3 %, 1-2 dx from a wall) and the kinetic energy no "
+                   "longer settles below 2 % of its peak (2.8 % at t = 2 s)")
 def test_disordered_start_density_within_one_percent(disordered_box):
     _, _, rec, _ = disordered_box
     assert_density(rec)
