@@ -345,25 +345,36 @@ def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
 @pytest.mark.xfail(reason="measured to step 1,000 only (then stopped for time): 100 % of the "
                           "fluid within 1 % to step 500, 98.9 % at step 750, 94.8 % at step "
                           "1,000 (max 3.1 %), mean density 0.9985 rho0; without LES 100 % "
-                          "at step 450", strict=False)
+                          "at step 450. With the backflow scene's remedies too (eq. 9 with "
+                          "density_diffusion, wall_density_floor, extrapolated inflow "
+                          "density, outflow relaxation 2; scratch run to step 1,000): 100 % "
+                          "to step 550, 99.5 % at 650, 98.9 % at 1,000 (max 1.4 %), the "
+                          "mean density rising (+0.48 %)", strict=False)
 def test_re43000_bend_coarse_dualsphysics_filter_stays_stable_for_5000_steps():
     """Hard case 1 of issue 7 with the LES named in the scene as les.model = "dualsphysics"
     (Delta = dx / sqrt 3, 27 x smaller nu_t at h = 3 dx): the same criteria."""
     assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"'))
 
 
+# The laminar bend without the sub-particle stress: at 6 across D the paper's Delta = h
+# gives nu_t = 6 nu on a Poiseuille profile (0.22 nu with DualSPHysics' Delta = dx/sqrt 3;
+# experiments/les_eddy_viscosity.py), and with either the peak at 75 deg stays on the
+# centre node (measured, README). Stations sampled with a 1.5 dx support: the SPH kernel's
+# 3 dx = D/2 moves a skewed peak inward (test_wide_station_sampling_moves_a_skewed_peak_inward).
 DEAN = ("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.24",
         "geometry.downstream=0.288", "fluid.v_max=0.015", "fluid.c0=0.15",
-        "time.end_time=60.0", "diagnostics.spinup=40.0")
+        "time.end_time=60.0", "diagnostics.spinup=40.0", "diagnostics.sample_radius=1.5",
+        'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
+        '"summation_density"]')
 
 
 @pytest.fixture(scope="module")
 def dean_run():
-    """The Re = 500 bend at 6 across D with the paper's 5 D upstream and the downstream
-    shortened to 6 D (11,744 particles), c0 = 10 v_max with v_max = 0.015 m/s (the core
-    peaks at 1.2 v_B = 0.013 m/s), to t = 60 s (2,359 steps, 29 min on this 2-core CPU,
-    shared), statistics over t = 40-60 s: the fluid at S3 left the inlet about 10 D / v_B
-    = 46 s earlier, the core's sooner."""
+    """The Re = 500 bend, laminar (no LES), at 6 across D with the paper's 5 D upstream and
+    the downstream shortened to 6 D (11,744 particles), c0 = 10 v_max with v_max = 0.015
+    m/s (the core peaks at 1.26 v_B = 0.013 m/s), to t = 60 s (2,274 steps, 28 min on this
+    2-core CPU, shared), statistics over t = 40-60 s: the fluid at S3 left the inlet about
+    10 D / v_B = 46 s earlier, the core's sooner."""
     sc = load(*DEAN)
     st = sc.stations
     runner = Runner(sc.spec, chunk_steps=50, observe=diagnostics.make_observer(st),
@@ -373,12 +384,29 @@ def dean_run():
                                       float(sc.params.rho0))
 
 
+def parabola_vertex(r, v) -> float:
+    """r of the vertex of the parabola through the largest node of v and its neighbours
+    (the peak between nodes; the largest node itself if it is at the end of the line)."""
+    i = int(np.nanargmax(v))
+    if i == 0 or i == len(v) - 1:
+        return float(r[i])
+    a, b, c = v[i - 1], v[i], v[i + 1]
+    return float(r[i] + 0.5 * (r[i + 1] - r[i]) * (c - a) / (2 * b - a - c))
+
+
+def test_parabola_vertex_finds_a_peak_between_nodes():
+    r = np.linspace(-3, 3, 7) / 7
+    v = 1.0 - (r - 0.05) ** 2
+    assert parabola_vertex(r, v) == pytest.approx(0.05, abs=1e-12)
+    assert parabola_vertex(r, r) == pytest.approx(r[-1])
+
+
 @pytest.mark.slow
 def test_re500_bend_secondary_flow_points_to_the_outer_wall(dean_run):
     """The Dean vortex pair's outward flow on the plane of symmetry: at theta = 75 deg and S3
     the in-plane velocity at the centre points to the outer wall. Measured (scratch copy of
-    this fixture): +0.091 v_B at theta = 75 deg, +0.035 v_B at S3 (+0.022, +0.057, +0.078
-    at 15, 30 and 60 deg; -0.013 upstream at S2)."""
+    this fixture): +0.113 v_B at theta = 75 deg, +0.023 v_B at S3 (+0.086, +0.108, +0.130
+    at 15, 30 and 60 deg; -0.011 upstream at S2)."""
     st, s = dean_run
     c = st.grid // 2
     for name in ("theta75", "S3"):
@@ -386,16 +414,14 @@ def test_re500_bend_secondary_flow_points_to_the_outer_wall(dean_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured at 6 across D (nodes 0.143 D apart), 5 D "
-                   "upstream: the peak on the horizontal diameter moves outward along the "
-                   "bend, r/D = -0.14 at 15 and 30 deg, 0.00 at 60 and 75 deg, +0.14 at S3 "
-                   "and S4. At 75 deg v/v_B is 1.148, 1.161, 1.120 at -0.14, 0, +0.14 D: a "
-                   "parabola through them peaks at -0.04 D, inner side; sampled with a "
-                   "1.5 dx support instead of 3 dx, -0.03 D. theta = 75 deg misses")
 def test_re500_bend_streamwise_peak_sits_on_the_outer_side(dean_run):
     """At theta = 75 deg and S3 the streamwise peak on the horizontal diameter sits on the
-    outer-wall side of the centreline (the core carried outward by the Dean flow)."""
+    outer-wall side of the centreline (the core carried outward by the Dean flow): the
+    largest node and the parabola vertex through it and its neighbours. Measured (scratch
+    copy of this fixture, nodes 0.143 D apart): at 75 deg v/v_B = 1.086, 1.129, 1.151,
+    1.071 at -0.14, 0, +0.14, +0.29 D, vertex +0.10 D; at S3 the largest node +0.29 D."""
     st, s = dean_run
     for name in ("theta75", "S3"):
         r, v, _ = s.profile(name, "horizontal")
         assert r[int(np.nanargmax(v))] > 0, name
+        assert parabola_vertex(r, v) > 0, name

@@ -284,7 +284,7 @@ def dam_break():
 
 
 def test_dam_break_is_stable_and_the_surge_advances(dam_break):
-    """Collapse and surge along the floor to t sqrt(g/H) = 4 at H/16 (4,461 steps): finite,
+    """Collapse and surge along the floor to t sqrt(g/H) = 4 at H/16 (4,429 steps): finite,
     nobody through a wall, count kept, and the surge front advances past 2 H."""
     scene, state, rec, err = dam_break
     assert err is None, err.report
@@ -295,28 +295,35 @@ def test_dam_break_is_stable_and_the_surge_advances(dam_break):
 
 
 def test_dam_break_surge_speed_near_the_ideal_and_hits_the_far_wall(dam_break):
-    """Front speed between 2 H and 3.5 H in 1.2-2.2 sqrt(g H) (measured 1.40 at H/16, see
-    DAM), and the front reaches the far wall: within 2 dx of it (dynamic boundary particles
-    hold fluid off a wall by about 1.5 dx). Measured 3.89 H against 4 H - 2 dx = 3.875 H, a
-    margin of 0.24 dx: the surge does reach the wall at H/16, but only just by this
-    measure (at H/24 3.93 H against 3.92 H; at H/8 it stops at 3.77 H, 1.8 dx short)."""
+    """Front speed between 2 H and 3.5 H in 1.2-2.2 sqrt(g H) (measured 1.52 at H/16, see
+    DAM), and the front reaches the far wall: within 2 dx of it (boundary particles hold
+    fluid off a wall by about a particle spacing). Measured 3.97 H against 4 H - 2 dx =
+    3.875 H (H/8: 3.95 H, H/24 3.98 H, H/32 3.99 H; with the dynamic walls 3.89 H at H/16
+    and 3.77 H at H/8, 1.8 dx short)."""
     scene, _, rec, _ = dam_break
     speed = front_speed(scene, rec)
     assert 1.2 <= speed <= 2.2, speed
     assert max(rec.extra) >= 4.0 * scene.config["geometry"]["depth"] - 2 * scene.spec.dx
 
 
-@pytest.mark.xfail(strict=False, reason="the surge hits the far wall at ~1.4 sqrt(g H): a "
-                   "water hammer of ~U/c0 = 3.5 % in a weakly compressible fluid. Measured "
-                   "(with density_diffusion): 1 of 256 fluid particles at +1.1 % at t "
-                   "sqrt(g/H) = 2.6 (H/16, 99.6 % within 1 %); 99.3 % at H/24 (max 3.4 %), "
-                   "99.0 % at H/32; c0 = 30 v_max at H/16: 99.2 %, c0 = 75 v_max: 97.7 % "
-                   "(max 3.0 %, so not an acoustic wave but single particles in the "
-                   "splash); with wall_density_floor too: 99.2 %. At H/8 it passes only "
-                   "because the front never reaches the wall")
 def test_dam_break_density_within_one_percent(dam_break):
+    """With the scene's remedies (density_diffusion, walls.pressure = "extrapolated"): 100 %
+    of the fluid within 1 % after every chunk to t sqrt(g/H) = 4 at H/16, max 0.96 % (the
+    splash on the far wall). Finer, it fails on 1-3 splash particles late in the run-up
+    (H/24 99.0 %, H/32 99.4 %; scene TOML)."""
     _, _, rec, _ = dam_break
     assert_density(rec)
+
+
+def test_dam_break_density_needs_the_extrapolated_wall_pressure():
+    """With the dynamic boundary's eq. 9 wall density (the paper's walls) the splash on the
+    far wall compresses single particles past 1 %: measured at H/16 1 of 256 at +1.1 % at
+    t sqrt(g/H) = 2.6, 99.6 % within (c0 = 30 v_max: 99.2 %; 75 v_max: 97.7 %, max 3.0 %;
+    with wall_density_floor too: 99.2 %)."""
+    scene = load(*DAM, 'walls.pressure="dynamic"')
+    _, rec, err = run_case(scene, 100000, chunk=50)
+    assert err is None, err.report
+    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
 
 
 # --- 3. Taylor-Green at Re = 10,000 --------------------------------------------------------
@@ -642,7 +649,7 @@ def test_long_channel_20000_steps_mass_drift():
 def test_dam_break_density_needs_the_diffusion_remedy():
     """The same dam break without ``density_diffusion``: the continuity density gets noisy
     and the 1 % criterion fails long before the impact (measured at H/16 to t sqrt(g/H) =
-    1.5: 63 % of the fluid within 1 %; with the remedy 100 % until the impact)."""
+    1.5: 45 % of the fluid within 1 %, 63 % with the dynamic walls; with the remedy 100 %)."""
     scene = load(*DAM, 'scene.effects=["viscosity", "body_force", "walls"]',
                  "time.end_time=0.15")
     _, rec, err = run_case(scene, 100000)
