@@ -406,7 +406,8 @@ def min_pair_distance(scene, state) -> float:
 
 
 BOX = ("disordered_box", "geometry.resolution=16", "time.end_time=2.0")
-BOX_STEPS = 500
+BOX_STEPS = 600  # t = 1.96 s
+BOX_SETTLED = 1.4  # s: 14 acoustic crossings of the box (c0 = 10 m/s, 1 m)
 
 
 @pytest.fixture(scope="module")
@@ -417,8 +418,9 @@ def disordered_box():
 
 def test_disordered_start_settles_without_clumping(disordered_box):
     """Jitter dx/4 at rest in a closed box: kinetic energy at the end below 2 % of its
-    peak, minimum pair distance above 0.3 dx after every chunk (measured at 16^2 over 500
-    steps: 0.28 % of the peak; minimum pair distance 0.546 dx, the initial one)."""
+    peak, minimum pair distance above 0.3 dx after every chunk (measured at 16^2 over 600
+    steps: 0.29 % of the peak; minimum pair distance 0.546 dx, the initial one, and 0.66 dx
+    or more after every chunk)."""
     _, _, rec, err = disordered_box
     assert err is None, err.report
     assert_stable(rec, BOX_STEPS)
@@ -429,17 +431,38 @@ def test_disordered_start_settles_without_clumping(disordered_box):
 
 
 @pytest.mark.xfail(strict=True, reason="the kernel sum over a dx/4-jittered lattice is off "
-                   "by several % (measured at 16^2 with the background pressure: 27.5 % of "
-                   "the fluid within 1 % at step 50, max |rho/rho0 - 1| 9.1 %); it stays "
-                   "short after the velocities settle: 97.9-99.6 % within at steps "
-                   "600-1,000 (t = 2-3.4 s), max 1.1-1.4 %, the residual disorder's kernel "
-                   "sum. With the shifting effect added the lattice reorders (minimum pair "
-                   "distance 0.9 dx) but 65 % are within at step 50, 98.8-100 % from step "
-                   "100 (max 1.0-1.3 %, 1-2 dx from a wall) and the kinetic energy no "
-                   "longer settles below 2 % of its peak (2.8 % at t = 2 s)")
+                   "by up to 10 % right after the start (measured at 16^2: 20.8 % of the "
+                   "fluid within 1 % at step 50, max |rho/rho0 - 1| 9.9 %): the disorder "
+                   "itself, which the run then settles (next test). Tried: the shifting "
+                   "effect added, 65 % within at step 50")
 def test_disordered_start_density_within_one_percent(disordered_box):
     _, _, rec, _ = disordered_box
     assert_density(rec)
+
+
+def settled(rec: Record) -> np.ndarray:
+    """Fraction within 1 % after the chunks at t >= BOX_SETTLED."""
+    late = rec.arrays("time") >= BOX_SETTLED
+    assert late.sum() >= 3, "the run ended before the disorder settled"
+    return rec.arrays("density_ok")[late]
+
+
+def test_disordered_start_density_within_one_percent_once_settled(disordered_box):
+    """Once the disorder has settled (t >= 1.4 s, 14 acoustic crossings; 600 steps to
+    t = 1.96 s), 99.9 % of the fluid within 1 % after every chunk. Measured at 16^2 with
+    the scene's walls.pressure = "extrapolated": 100 %, max 0.76 %."""
+    _, _, rec, _ = disordered_box
+    assert settled(rec).min() >= DENSITY_FRACTION, density_summary(rec)
+
+
+def test_disordered_start_settled_density_needs_the_extrapolated_wall_pressure():
+    """With the dynamic boundary's eq. 9 wall density the particles next to a wall stay
+    off by more than 1 % after settling (measured at 16^2: 97.1 % within at t >= 1.4 s,
+    max 1.8 %; before the remedy, to t = 3.4 s: 97.9-99.6 %)."""
+    scene = load(*BOX, 'walls.pressure="dynamic"')
+    _, rec, err = run_case(scene, BOX_STEPS)
+    assert err is None, err.report
+    assert settled(rec).min() < DENSITY_FRACTION
 
 
 @pytest.mark.slow
@@ -456,7 +479,7 @@ def test_disordered_start_stays_apart_with_artificial_stress_instead():
     """The other remedy for the same clumping, local to close pairs: without the
     background pressure, the artificial_stress effect keeps the minimum pair distance
     above 0.3 dx over 300 steps (measured at 16^2: 0.546 dx, the initial lattice's, and
-    0.67-0.81 dx after every chunk; 0.21 dx with neither remedy)."""
+    0.57 dx or more after every chunk; 0.21 dx with neither remedy)."""
     scene = load(*BOX, "fluid.background_pressure=0.0", 'scene.effects=["viscosity", '
                  '"walls", "summation_density", "artificial_stress"]')
     _, rec, err = run_case(scene, 300, probe=min_pair_distance)
