@@ -105,8 +105,9 @@ class Bend:
         rho = jnp.sqrt(p**2 + q**2)
         on_arc = (phi >= 0) & (phi <= a)
         arc = jnp.where(on_arc, (rho - rc) ** 2, jnp.inf)
-        end = np.array([math.sin(a), math.cos(a)]) * rc  # in (p, q)
-        t_end = np.array([math.cos(a), -math.sin(a)])
+        # Python floats (weakly typed): numpy scalars would promote float32 to float64
+        end = (math.sin(a) * rc, math.cos(a) * rc)  # in (p, q)
+        t_end = (math.cos(a), -math.sin(a))
         dp, dq = p - end[0], q - end[1]
         along = jnp.maximum(dp * t_end[0] + dq * t_end[1], 0.0)
         down = (dp - along * t_end[0]) ** 2 + (dq - along * t_end[1]) ** 2

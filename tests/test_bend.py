@@ -318,13 +318,22 @@ def assert_re43000_stable(sc, state, worst, steps=5000):
     assert r.max() < D / 2 + 0.5 * sc.spec.dx
 
 
+# Hard case 1's remedies, named here as overrides of the paper's scene: eq. 9 with
+# density_diffusion instead of the kernel sum, the wall pressure extrapolated from the
+# fluid (Adami et al. 2012) instead of the dynamic boundary's eq. 9 wall density, and an
+# extrapolated inflow density with the outflow relaxation; the LES as DualSPHysics' form.
+RE43000_REMEDIES = ('les.model="dualsphysics"',
+                    'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
+                    '"density_diffusion", "les"]', 'walls.pressure="extrapolated"',
+                    'open.inflow_density="extrapolated"', "open.outflow_relaxation=2.0")
+
+
 def test_re43000_bend_coarse_short_version():
     """Hard case 1 of issue 7, short version for the default suite: 200 steps of the
-    turbulent bend with les.model = "dualsphysics" (the slow tests run 5,000). Finite,
-    density within 1 % for 99.9 % of the fluid after every chunk (measured: 100 % to
-    step 500), no fluid outside the pipe, count kept."""
-    assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"', steps=200),
-                          steps=200)
+    turbulent bend with RE43000_REMEDIES (the slow tests run 5,000). Finite, density
+    within 1 % for 99.9 % of the fluid after every chunk (measured: 100 % to step 750,
+    max 0.4 %), no fluid outside the pipe, count kept."""
+    assert_re43000_stable(*run_re43000_coarse(*RE43000_REMEDIES, steps=200), steps=200)
 
 
 @pytest.mark.slow
@@ -342,18 +351,15 @@ def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured to step 1,000 only (then stopped for time): 100 % of the "
-                          "fluid within 1 % to step 500, 98.9 % at step 750, 94.8 % at step "
-                          "1,000 (max 3.1 %), mean density 0.9985 rho0; without LES 100 % "
-                          "at step 450. With the backflow scene's remedies too (eq. 9 with "
-                          "density_diffusion, wall_density_floor, extrapolated inflow "
-                          "density, outflow relaxation 2; scratch run to step 1,000): 100 % "
-                          "to step 550, 99.5 % at 650, 98.9 % at 1,000 (max 1.4 %), the "
-                          "mean density rising (+0.48 %)", strict=False)
-def test_re43000_bend_coarse_dualsphysics_filter_stays_stable_for_5000_steps():
-    """Hard case 1 of issue 7 with the LES named in the scene as les.model = "dualsphysics"
-    (Delta = dx / sqrt 3, 27 x smaller nu_t at h = 3 dx): the same criteria."""
-    assert_re43000_stable(*run_re43000_coarse('les.model="dualsphysics"'))
+def test_re43000_bend_coarse_with_remedies_stays_stable_for_5000_steps():
+    """Hard case 1 of issue 7 with RE43000_REMEDIES: finite, density within 1 % for 99.9 %
+    of the fluid after every chunk, no fluid outside the pipe, count kept, 5,000 steps.
+    Measured before (DualSPHysics' LES, scratch runs to step 1,000): with the kernel sum
+    and dynamic walls 94.8 % within at step 1,000 (max 3.1 %); with eq. 9, diffusion,
+    wall_density_floor and the extrapolated inflow density 98.9 % (max 1.4 %, mean
+    rising +0.48 %); with the wall pressure extrapolated instead of the floor 100 % to
+    step 750, max 0.4 %, mean +0.13 %."""
+    assert_re43000_stable(*run_re43000_coarse(*RE43000_REMEDIES))
 
 
 # The laminar bend without the sub-particle stress: at 6 across D the paper's Delta = h
