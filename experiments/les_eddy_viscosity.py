@@ -7,8 +7,9 @@ over and turn the laminar Re = 500 bend into a much more viscous flow. This scri
 number on it: it lays out the bend (layout only, no simulation), imposes a laminar
 profile on the fluid of the straight pipe upstream (developed Poiseuille, and a blunt
 developing one with the same mean), computes the SPH velocity gradient of
-``sphjax.physics.les`` (fluid and wall neighbours, walls at rest) on a slab 4 dx thick
-at the S1 station, and prints nu_t / nu for both LES models.
+``sphjax.physics.les.velocity_gradient`` (re-implemented here in NumPy, float64, by brute
+force: fluid and wall neighbours, walls at rest) on a slab 4 dx thick at the S1 station,
+and prints nu_t / nu for both LES models.
 
     python experiments/les_eddy_viscosity.py     # writes experiments/results/les_eddy_viscosity.md
 """

@@ -392,9 +392,10 @@ def dean_run():
 
 def parabola_vertex(r, v) -> float:
     """r of the vertex of the parabola through the largest node of v and its neighbours
-    (the peak between nodes; the largest node itself if it is at the end of the line)."""
+    (the peak between nodes; the largest node itself if it is at the end of the line or
+    next to a node without data)."""
     i = int(np.nanargmax(v))
-    if i == 0 or i == len(v) - 1:
+    if i == 0 or i == len(v) - 1 or not np.isfinite(v[i - 1] + v[i + 1]):
         return float(r[i])
     a, b, c = v[i - 1], v[i], v[i + 1]
     return float(r[i] + 0.5 * (r[i + 1] - r[i]) * (c - a) / (2 * b - a - c))
@@ -405,6 +406,7 @@ def test_parabola_vertex_finds_a_peak_between_nodes():
     v = 1.0 - (r - 0.05) ** 2
     assert parabola_vertex(r, v) == pytest.approx(0.05, abs=1e-12)
     assert parabola_vertex(r, r) == pytest.approx(r[-1])
+    assert parabola_vertex(r, np.where(r < 0, np.nan, 1.0 - r)) == pytest.approx(0.0)
 
 
 @pytest.mark.slow
@@ -425,7 +427,8 @@ def test_re500_bend_streamwise_peak_sits_on_the_outer_side(dean_run):
     outer-wall side of the centreline (the core carried outward by the Dean flow): the
     largest node and the parabola vertex through it and its neighbours. Measured (scratch
     copy of this fixture, nodes 0.143 D apart): at 75 deg v/v_B = 1.086, 1.129, 1.151,
-    1.071 at -0.14, 0, +0.14, +0.29 D, vertex +0.10 D; at S3 the largest node +0.29 D."""
+    1.071 at -0.14, 0, +0.14, +0.29 D, vertex +0.10 D; at S3 the largest node +0.29 D
+    (1.220, 1.231, 1.200 at +0.14, +0.29, +0.43 D), vertex +0.25 D."""
     st, s = dean_run
     for name in ("theta75", "S3"):
         r, v, _ = s.profile(name, "horizontal")

@@ -247,16 +247,17 @@ def test_impulsive_start_long_needs_the_extrapolated_inflow_density():
 
 # --- 2. dam break ------------------------------------------------------------------------
 
-# H/16: at H/8 (h = 3 dx = 0.38 H) the front crawls at 0.72 sqrt(g H) and never reaches the
-# far wall. Measured front speed between 2 H and 3.5 H: 0.72 (H/8), 1.40 (H/16), 1.55
-# (H/24), 1.57 (H/32) sqrt(g H); experiments (Martin & Moyce 1952) give ~1.5-2.
+# H/16. Measured front speed between 2 H and 3.5 H with the scene's extrapolated wall
+# pressure: 1.58 (H/8), 1.52 (H/16), 1.52 (H/24), 1.51 (H/32) sqrt(g H) (with the dynamic
+# walls 0.72, 1.40, 1.55, 1.57, and at H/8 the front never reached the far wall);
+# experiments (Martin & Moyce 1952) give ~1.5-2.
 DAM = ("dam_break", "geometry.resolution=16", "time.end_time=0.4")
 
 
 def surge_front(scene, state) -> float:
     """Leading edge of the surge (m from the left wall): the largest x of the fluid in
-    the lower half of the initial depth H. (Not "on the floor": dynamic boundary
-    particles hold the moving fluid about a kernel radius above the wall.)"""
+    the lower half of the initial depth H. (Not "on the floor": boundary particles hold
+    the moving fluid off the wall, by up to a kernel radius with the dynamic walls.)"""
     p = state.particles
     fluid = np.asarray(p.kind) == Kind.FLUID
     x = np.asarray(p.position)[fluid]
@@ -309,7 +310,7 @@ def test_dam_break_surge_speed_near_the_ideal_and_hits_the_far_wall(dam_break):
 def test_dam_break_density_within_one_percent(dam_break):
     """With the scene's remedies (density_diffusion, walls.pressure = "extrapolated"): 100 %
     of the fluid within 1 % after every chunk to t sqrt(g/H) = 4 at H/16, max 0.96 % (the
-    splash on the far wall). Finer, it fails on 1-3 splash particles late in the run-up
+    splash on the far wall). Finer, it fails on up to 6 splash particles late in the run-up
     (H/24 99.0 %, H/32 99.4 %; scene TOML)."""
     _, _, rec, _ = dam_break
     assert_density(rec)
@@ -319,8 +320,8 @@ def test_dam_break_density_needs_the_extrapolated_wall_pressure():
     """With the dynamic boundary's eq. 9 wall density (the paper's walls) the splash on the
     far wall compresses single particles past 1 %: measured at H/16 1 of 256 at +1.1 % at
     t sqrt(g/H) = 2.6, 99.6 % within (c0 = 30 v_max: 99.2 %; 75 v_max: 97.7 %, max 3.0 %;
-    with wall_density_floor too: 99.2 %)."""
-    scene = load(*DAM, 'walls.pressure="dynamic"')
+    with wall_density_floor too: 99.2 %). Run to t sqrt(g/H) = 3, past that moment."""
+    scene = load(*DAM[:-1], "time.end_time=0.3", 'walls.pressure="dynamic"')
     _, rec, err = run_case(scene, 100000, chunk=50)
     assert err is None, err.report
     assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
@@ -451,7 +452,8 @@ def test_disordered_start_density_within_one_percent_once_settled(disordered_box
     """Once the disorder has settled (t >= 1.4 s, 14 acoustic crossings; 600 steps to
     t = 1.96 s), 99.9 % of the fluid within 1 % after every chunk. Measured at 16^2 with
     the scene's walls.pressure = "extrapolated": 100 %, max 0.76 %."""
-    _, _, rec, _ = disordered_box
+    _, _, rec, err = disordered_box
+    assert err is None, err.report
     assert settled(rec).min() >= DENSITY_FRACTION, density_summary(rec)
 
 
@@ -500,37 +502,50 @@ BACKFLOW_FORCE = -5.0  # m/s^2 along x while the inlet is stopped
 
 
 def backflow_phases(normal, ramped: bool = True, k: float = 1.0):
-    """[(steps, params)] of the backflow run, steps x ``k``: ``reversal(f)`` has the inlet
+    """The backflow run's phases at ``k`` x the steps above: ``reversal(f)`` has the inlet
     at (1 - f) U and the body force f G; ramped, f goes 0 -> 1 -> 0 in BACKFLOW_INCREMENTS
-    equal steps over BACKFLOW_RAMP steps each way; otherwise it jumps at the ramps'
-    midpoints (the same reversed impulse, switched on and off at once)."""
+    equal steps over BACKFLOW_RAMP steps each way; otherwise it jumps within half an
+    increment of the ramps' midpoints (the same reversed impulse, switched on and off at
+    once). Returns ([(steps, params)], chunk, (first, last)): every phase is a whole number
+    of chunks of one increment, and steps first..last have the force reversed (f > 0)."""
 
     def reversal(f):
         return normal._replace(inlet_velocity=normal.inlet_velocity * (1.0 - f),
                                body_force=normal.body_force.at[0].set(BACKFLOW_FORCE * f))
 
     m = BACKFLOW_INCREMENTS
-    n = round(k * BACKFLOW_RAMP / m)
-    normal_steps, hold, after = (round(k * x) for x in (BACKFLOW_NORMAL, BACKFLOW_HOLD,
-                                                        BACKFLOW_AFTER))
+    n = max(1, round(k * BACKFLOW_RAMP / m))
+    before, hold, after = (n * max(1, round(k * x / n))
+                           for x in (BACKFLOW_NORMAL, BACKFLOW_HOLD, BACKFLOW_AFTER))
     if not ramped:
         half = n * ((m + 1) // 2)
-        return [(normal_steps + half, normal), (m * n + hold, reversal(1.0)),
-                (m * n - half + after, normal)]
+        phases = [(before + half, normal), (m * n + hold, reversal(1.0)),
+                  (m * n - half + after, normal)]
+        return phases, n, (before + half, before + half + m * n + hold)
     up = [(n, reversal((i + 1) / (m + 1))) for i in range(m)]
     down = [(n, reversal(1.0 - (i + 1) / (m + 1))) for i in range(m)]
-    return [(normal_steps, normal), *up, (hold, reversal(1.0)), *down, (after, normal)]
+    phases = [(before, normal), *up, (hold, reversal(1.0)), *down, (after, normal)]
+    return phases, n, (before, before + 2 * m * n + hold)
 
 
-def run_backflow(ramped: bool = True, resolution: int = 8, *overrides):
-    """The backflow run at d/``resolution``; returns (scene, state, rec, err, k). The
-    phases keep their times: steps x k with k = (resolution / 8) (c0 / 90), as dt ~ dx / c0."""
+@dataclasses.dataclass
+class Backflow:
+    scene: sphjax.Scene
+    rec: Record
+    err: sphjax.SimulationError | None
+    steps: int  # of the whole run
+    window: tuple[int, int]  # first and last step with the force reversed
+
+
+def run_backflow(ramped: bool = True, resolution: int = 8, *overrides) -> Backflow:
+    """The backflow run at d/``resolution``. The phases keep their times: steps x k with
+    k = (resolution / 8) (c0 / 90), as dt ~ dx / c0."""
     scene = load("outlet_backflow", f"geometry.resolution={resolution}", *overrides)
     k = resolution / 8 * scene.config["fluid"]["c0"] / 90.0
-    phases = backflow_phases(scene.params, ramped, k)
-    result = run_case(scene, sum(n for n, _ in phases),
-                      chunk=round(k * BACKFLOW_RAMP / BACKFLOW_INCREMENTS), phases=phases)
-    return scene, *result, k
+    phases, chunk, window = backflow_phases(scene.params, ramped, k)
+    steps = sum(n for n, _ in phases)
+    _, rec, err = run_case(scene, steps, chunk=chunk, phases=phases)
+    return Backflow(scene, rec, err, steps, window)
 
 
 @pytest.fixture(scope="module")
@@ -546,26 +561,26 @@ def backflow_sudden():
     return run_backflow(False, 8)
 
 
-def assert_backflow_copes(backflow):
+def assert_backflow_copes(run: Backflow):
     """The run either completes with the criteria of a stable run, fluid having come back
     in through the outlet plane, or stops with a SimulationError that names its guard; it
     never produces NaN."""
-    scene, state, rec, err, k = backflow
+    rec, err = run.rec, run.err
     assert all(rec.finite), "NaN/inf"
     if err is not None:
         flags = Status(int(err.state.status))
         assert not flags & Status.NONFINITE
         assert err.report.startswith("simulation stopped: ") and "particle" in err.report
         pytest.fail(f"stopped cleanly, but stopped: {err.report}")
-    assert_stable(rec, round(k * BACKFLOW_STEPS), closed=False)
+    assert_stable(rec, run.steps, closed=False)
     # backflow did happen: the net outlet booking fell while the force was reversed, i.e.
     # outflow particles turned back into fluid across the outlet plane (with the inlet
     # stopped the channel takes back only what its compressibility allows)
     out, steps = rec.arrays("mass_out"), rec.arrays("step")
-    start = k * BACKFLOW_NORMAL
-    reversed_phase = (steps > start) & (steps <= start + k * (2 * BACKFLOW_RAMP
-                                                              + BACKFLOW_HOLD))
-    assert np.min(np.diff(out)[reversed_phase[1:]]) < 0
+    first, last = run.window
+    reversed_chunks = (steps[1:] > first) & (steps[1:] <= last)
+    assert reversed_chunks.sum() >= 3
+    assert np.min(np.diff(out)[reversed_chunks]) < 0
 
 
 def test_outlet_backflow_copes(backflow):
@@ -581,8 +596,7 @@ def test_outlet_backflow_density_within_one_percent(backflow):
     with the outflow relaxation; what each does is measured in the scene's TOML).
     Measured at d/16: 100 % of the fluid within 1 % after every chunk of 60 steps, max
     0.74 % (d/8: max 0.51 %, but no fluid came back)."""
-    _, _, rec, _, _ = backflow
-    assert_density(rec)
+    assert_density(backflow.rec)
 
 
 @pytest.mark.slow
@@ -590,28 +604,27 @@ def test_outlet_backflow_density_needs_the_stiffer_fluid():
     """The remedy c0 = 60 v_max is needed: at 40 v_max, with the phases at the same times
     (2/3 of the steps), the 1 % bound fails as the inflow is restored (measured at d/16:
     38 % of the fluid within 1 % at step 1,360, max 1.7 %)."""
-    _, _, rec, err, _ = run_backflow(True, 16, "fluid.c0=60")
-    assert err is None, err.report
-    assert min(rec.density_ok) < 0.9, density_summary(rec)
+    run = run_backflow(True, 16, "fluid.c0=60")
+    assert run.err is None, run.err.report
+    assert min(run.rec.density_ok) < 0.9, density_summary(run.rec)
 
 
 @pytest.mark.slow
 def test_outlet_backflow_density_needs_eq9_with_diffusion():
-    """With the kernel sum for the density (the first scene's choice; inflow density
-    prescribed, no relaxation) the 1 % bound fails (measured at d/16: 96 % within at step
-    2,640, max 3.1 %)."""
-    _, _, rec, err, _ = run_backflow(True, 16, 'scene.effects=["viscosity", "body_force", '
-                                  '"walls", "no_slip", "open_boundaries", '
-                                  '"summation_density"]', 'open.inflow_density="prescribed"',
-                                  "open.outflow_relaxation=0.0")
-    assert err is None, err.report
-    assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
+    """With the kernel sum for the density instead of eq. 9 + density_diffusion (the rest
+    of the scene kept) the 1 % bound fails (measured at d/16:
+    95 % within at step 2,220, max 4.3 %; eq. 9 without the diffusion 99.5 %, max 1.1 %)."""
+    run = run_backflow(True, 16, 'scene.effects=["viscosity", "body_force", "walls", '
+                       '"no_slip", "open_boundaries", "summation_density", '
+                       '"wall_density_floor"]')
+    assert run.err is None, run.err.report
+    assert min(run.rec.density_ok) < DENSITY_FRACTION, density_summary(run.rec)
 
 
 def test_outlet_backflow_switched_at_once_copes_or_fails_clearly(backflow_sudden):
     """The same reversal switched on and off at once (inlet stopped and restarted in one
-    step), d/8, 1,890 steps: copes, or stops with a clear report; never NaN (measured:
-    copes, 2 particles came back in)."""
+    step), d/8, 1,860 steps: copes, or stops with a clear report; never NaN (measured:
+    copes, 4 particles came back in)."""
     assert_backflow_copes(backflow_sudden)
 
 
@@ -619,8 +632,7 @@ def test_outlet_backflow_switched_at_once_copes_or_fails_clearly(backflow_sudden
                    "at c0 = 90 U (hard case 2 needs 150 U): measured 67 % of the fluid "
                    "within 1 % at step 1,170, max 1.3 %")
 def test_outlet_backflow_switched_at_once_density_within_one_percent(backflow_sudden):
-    _, _, rec, _, _ = backflow_sudden
-    assert_density(rec)
+    assert_density(backflow_sudden.rec)
 
 
 # --- 6. long laminar run -----------------------------------------------------------------
