@@ -7,8 +7,8 @@ over and turn the laminar Re = 500 bend into a much more viscous flow. This scri
 number on it: it lays out the bend (layout only, no simulation), imposes a laminar
 profile on the fluid of the straight pipe upstream (developed Poiseuille, and a blunt
 developing one with the same mean), computes the SPH velocity gradient of
-``sphjax.physics.les.velocity_gradient`` (re-implemented here in NumPy, float64, by brute
-force: fluid and wall neighbours, walls at rest) on a slab 4 dx thick at the S1 station,
+``sphjax.physics.les.velocity_gradient`` (the same sum over ``kernels.grad_factor``, by brute
+force in NumPy: fluid and wall neighbours, walls at rest) on a slab 4 dx thick at the S1 station,
 and prints nu_t / nu for both LES models.
 
     python experiments/les_eddy_viscosity.py     # writes experiments/results/les_eddy_viscosity.md
@@ -46,7 +46,6 @@ def eddy_viscosity(res: int) -> dict:
     slab = np.flatnonzero(moving & (np.abs(x[:, 0] - centre_x) < 2.0 * dx))
     pool = np.flatnonzero(near & (np.abs(x[:, 0] - centre_x) < 2.0 * dx + h))
     volume = dx**3
-    alpha = kernels.normalisation(h, 3)
     out = {}
     for pname, shape in PROFILES.items():
         v = np.zeros_like(x)
@@ -56,8 +55,7 @@ def eddy_viscosity(res: int) -> dict:
             rel = x[a] - x[pool]
             r = np.linalg.norm(rel, axis=1)
             keep = (r > 0) & (r < h)
-            q = r[keep] / h  # grad_a W_ab = F x_ab, F = -20 alpha (1 - q)^3 / h^2
-            grad_w = (-20.0 * alpha * (1.0 - q) ** 3 / h**2)[:, None] * rel[keep]
+            grad_w = np.asarray(kernels.grad_factor(r[keep], h, 3))[:, None] * rel[keep]
             dv = v[pool[keep]] - v[a]
             g = volume * dv.T @ grad_w  # [i, j] = d v_i / d x_j
             strain = 0.5 * (g + g.T)

@@ -148,6 +148,17 @@ def test_station_profiles_reproduce_known_fields(res8):
     np.testing.assert_allclose(vert[interior], U, rtol=5e-3)
 
 
+def parabola_vertex(r, v) -> float:
+    """r of the vertex of the parabola through the largest node of v and its neighbours
+    (the peak between nodes; the largest node itself if it is at the end of the line or
+    next to a node without data)."""
+    i = int(np.nanargmax(v))
+    if i == 0 or i == len(v) - 1 or not np.isfinite(v[i - 1] + v[i + 1]):
+        return float(r[i])
+    a, b, c = v[i - 1], v[i], v[i + 1]
+    return float(r[i] + 0.5 * (r[i + 1] - r[i]) * (c - a) / (2 * b - a - c))
+
+
 def _skewed_peak(res: int, radius_over_dx: float, skew: float = 0.5):
     """Sampled peak of v = U (1 - r^2/R^2)(1 + skew u/R) on the horizontal diameter at S2
     (u towards the outer wall): the vertex of the parabola through the largest node and
@@ -164,9 +175,7 @@ def _skewed_peak(res: int, radius_over_dx: float, skew: float = 0.5):
     st, v, _ = _station_sample(lay, b, field, res, grid=res + 1,
                                radius_over_dx=radius_over_dx)
     prof = v[st.index("S2"), 0, :, st.grid // 2]
-    i, g = int(np.argmax(prof)), st.nodes[1] - st.nodes[0]
-    y0, y1, y2 = prof[i - 1:i + 2]
-    vertex = st.nodes[i] + 0.5 * g * (y0 - y2) / (y0 - 2 * y1 + y2)
+    vertex = parabola_vertex(st.nodes, prof)
     s_true = (-2 + math.sqrt(4 + 12 * skew**2)) / (6 * skew)  # d/ds (1 - s^2)(1 + k s) = 0
     exact = (1 - s_true**2) * (1 + skew * s_true)
     return vertex, s_true * R / D, prof.max() / exact
@@ -394,17 +403,6 @@ def dean_run():
     runner.run(sc.params, sc.initial_state(), sc.end_time)
     return st, diagnostics.statistics(st, runner.acc, float(sc.params.inlet_velocity),
                                       float(sc.params.rho0))
-
-
-def parabola_vertex(r, v) -> float:
-    """r of the vertex of the parabola through the largest node of v and its neighbours
-    (the peak between nodes; the largest node itself if it is at the end of the line or
-    next to a node without data)."""
-    i = int(np.nanargmax(v))
-    if i == 0 or i == len(v) - 1 or not np.isfinite(v[i - 1] + v[i + 1]):
-        return float(r[i])
-    a, b, c = v[i - 1], v[i], v[i + 1]
-    return float(r[i] + 0.5 * (r[i + 1] - r[i]) * (c - a) / (2 * b - a - c))
 
 
 def test_parabola_vertex_finds_a_peak_between_nodes():

@@ -497,7 +497,6 @@ def test_disordered_start_stays_apart_with_artificial_stress_instead():
 # held 0.22 s; ramped back; normal 0.45 s.
 BACKFLOW_NORMAL, BACKFLOW_RAMP, BACKFLOW_HOLD, BACKFLOW_AFTER = 300, 330, 300, 600
 BACKFLOW_INCREMENTS = 11
-BACKFLOW_STEPS = BACKFLOW_NORMAL + 2 * BACKFLOW_RAMP + BACKFLOW_HOLD + BACKFLOW_AFTER
 BACKFLOW_FORCE = -5.0  # m/s^2 along x while the inlet is stopped
 
 
@@ -530,7 +529,6 @@ def backflow_phases(normal, ramped: bool = True, k: float = 1.0):
 
 @dataclasses.dataclass
 class Backflow:
-    scene: sphjax.Scene
     rec: Record
     err: sphjax.SimulationError | None
     steps: int  # of the whole run
@@ -545,7 +543,7 @@ def run_backflow(ramped: bool = True, resolution: int = 8, *overrides) -> Backfl
     phases, chunk, window = backflow_phases(scene.params, ramped, k)
     steps = sum(n for n, _ in phases)
     _, rec, err = run_case(scene, steps, chunk=chunk, phases=phases)
-    return Backflow(scene, rec, err, steps, window)
+    return Backflow(rec, err, steps, window)
 
 
 @pytest.fixture(scope="module")
