@@ -295,13 +295,20 @@ def test_plot_writes_figures_profiles_and_rmse(tmp_path):
     assert cli.main(["plot", str(tmp_path / "run"), "--data", str(data)]) == 1
 
 
-def run_re43000_coarse(*overrides, steps: int = 5000):
-    """The turbulent bend (v_B = 0.92 m/s, LES on) at 6 particles across D, 1 D upstream
-    and 6 D downstream, for ``steps`` steps (5,000 is about 1.5 flow-through times).
-    Returns (scene, final state, worst fraction of fluid within 1 % of rho0 over the
-    chunks)."""
-    sc = load("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
-              "geometry.downstream=0.288", "diagnostics.spinup=0.0", *overrides)
+# Hard case 1 of issue 7 at 6 particles across D, 1 D upstream and 6 D downstream: the
+# paper's scheme (bend_re43000_cpu.toml with these overrides) and the same scene with its
+# remedies named in configs/bend_re43000_hard.toml (they resolve to the same config but
+# for the remedies).
+RE43000_COARSE = ("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
+                  "geometry.downstream=0.288", "diagnostics.spinup=0.0")
+RE43000_HARD = ("bend_re43000_hard",)
+
+
+def run_re43000_coarse(scene: tuple, *overrides, steps: int = 5000):
+    """The turbulent bend (v_B = 0.92 m/s, LES on) of ``scene`` (a scene name and its
+    overrides) for ``steps`` steps (5,000 is about 1.5 flow-through times). Returns
+    (scene, final state, worst fraction of fluid within 1 % of rho0 over the chunks)."""
+    sc = load(*scene, *overrides)
     rho0 = float(sc.params.rho0)
     worst = [1.0]
 
@@ -327,22 +334,27 @@ def assert_re43000_stable(sc, state, worst, steps=5000):
     assert r.max() < D / 2 + 0.5 * sc.spec.dx
 
 
-# Hard case 1's remedies, named here as overrides of the paper's scene: eq. 9 with
-# density_diffusion instead of the kernel sum, the wall pressure extrapolated from the
-# fluid (Adami et al. 2012) instead of the dynamic boundary's eq. 9 wall density, and an
-# extrapolated inflow density with the outflow relaxation; the LES as DualSPHysics' form.
-RE43000_REMEDIES = ('les.model="dualsphysics"',
-                    'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
-                    '"density_diffusion", "les"]', 'walls.pressure="extrapolated"',
-                    'open.inflow_density="extrapolated"', "open.outflow_relaxation=2.0")
+def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
+    """bend_re43000_hard.toml differs from the coarse paper scene only in its remedies."""
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
+
+    paper, hard = dict(flat(load(*RE43000_COARSE).config)), dict(flat(load(*RE43000_HARD).config))
+    differ = {k for k in paper if paper[k] != hard[k]}
+    assert differ == {"scene.name", "scene.effects", "fluid.background_pressure",
+                      "walls.pressure", "open.inflow_density", "open.outflow_relaxation",
+                      "les.model"}, differ
+    assert set(hard["scene.effects"]) ^ set(paper["scene.effects"]) == {
+        "summation_density", "density_diffusion"}
 
 
 def test_re43000_bend_coarse_short_version():
     """Hard case 1 of issue 7, short version for the default suite: 200 steps of the
-    turbulent bend with RE43000_REMEDIES (the slow tests run 5,000). Finite, density
-    within 1 % for 99.9 % of the fluid after every chunk (measured: 100 % to step 750,
-    max 0.4 %), no fluid outside the pipe, count kept."""
-    assert_re43000_stable(*run_re43000_coarse(*RE43000_REMEDIES, steps=200), steps=200)
+    turbulent bend with its remedies (bend_re43000_hard.toml; the slow tests run 5,000).
+    Finite, density within 1 % for 99.9 % of the fluid after every chunk (measured: 100 %,
+    max 0.23 %), no fluid outside the pipe, count kept."""
+    assert_re43000_stable(*run_re43000_coarse(RE43000_HARD, steps=200), steps=200)
 
 
 @pytest.mark.slow
@@ -356,7 +368,18 @@ def test_re43000_bend_coarse_short_version():
 def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
     """Hard case 1 of issue 7 with the paper's LES (Delta = h): finite, density within
     1 % for 99.9 % of the fluid after every chunk, no fluid outside the pipe, count kept."""
-    assert_re43000_stable(*run_re43000_coarse())
+    assert_re43000_stable(*run_re43000_coarse(RE43000_COARSE))
+
+
+@pytest.mark.slow
+def test_re43000_bend_coarse_with_remedies_stays_stable_for_5000_steps():
+    """Hard case 1 of issue 7 with its remedies (bend_re43000_hard.toml): finite, density
+    within 1 % for 99.9 % of the fluid after every chunk, no fluid outside the pipe, count
+    kept, 5,000 steps (measured, 46 min here with the CPU shared: 100 % within after every
+    chunk, max 0.37 %; the farthest fluid particle at most 0.19 dx past the wall surface,
+    bound 0.5 dx). Without the background pressure the density held the same way but a
+    fluid particle ended 0.8 dx past the wall (test below)."""
+    assert_re43000_stable(*run_re43000_coarse(RE43000_HARD))
 
 
 @pytest.mark.slow
@@ -364,17 +387,14 @@ def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
                    "finite, 100 % of the fluid within 1 % after every chunk, count kept, "
                    "but at the end a fluid particle sits 30.4 mm from the centreline, "
                    "6.4 mm (0.8 dx) past the wall surface: the extrapolated wall pressure "
-                   "pulls where the fluid's pressure is negative (README, walls.pressure); "
-                   "a small fluid.background_pressure, the README's remedy, not yet tried")
-def test_re43000_bend_coarse_with_remedies_stays_stable_for_5000_steps():
-    """Hard case 1 of issue 7 with RE43000_REMEDIES: finite, density within 1 % for 99.9 %
-    of the fluid after every chunk, no fluid outside the pipe, count kept, 5,000 steps.
-    Measured before (DualSPHysics' LES, scratch runs to step 1,000): with the kernel sum
-    and dynamic walls 94.8 % within at step 1,000 (max 3.1 %); with eq. 9, diffusion,
-    wall_density_floor and the extrapolated inflow density 98.9 % (max 1.4 %, mean
-    rising +0.48 %); with the wall pressure extrapolated instead of the floor 100 % to
-    step 750 (scratch), max 0.4 %, mean +0.13 %."""
-    assert_re43000_stable(*run_re43000_coarse(*RE43000_REMEDIES))
+                   "pulls where the fluid's pressure is negative (README, walls.pressure)")
+def test_re43000_bend_coarse_needs_the_background_pressure():
+    """The remedies without fluid.background_pressure: containment fails (one run
+    measured; where one particle ends is chaotic, so the xfail is not strict). Measured before
+    (DualSPHysics' LES, scratch runs to step 1,000): with the kernel sum and dynamic walls
+    94.8 % within at step 1,000 (max 3.1 %); with eq. 9, diffusion, wall_density_floor and
+    the extrapolated inflow density 98.9 % (max 1.4 %, mean rising +0.48 %)."""
+    assert_re43000_stable(*run_re43000_coarse(RE43000_HARD, "fluid.background_pressure=0.0"))
 
 
 # The laminar bend without the sub-particle stress: at 6 across D the paper's Delta = h

@@ -17,7 +17,7 @@ from helpers import load
 
 import sphjax
 from sphjax import open_boundary
-from sphjax.state import Kind, Status
+from sphjax.state import Kind, Status, flowing
 
 DENSITY_TOL = 0.01  # |rho - rho0| / rho0
 DENSITY_FRACTION = 0.999  # of the fluid particles
@@ -636,47 +636,81 @@ def test_outlet_backflow_switched_at_once_density_within_one_percent(backflow_su
 # --- 6. long laminar run -----------------------------------------------------------------
 
 
-def mass_drift(rec: Record, skip: float = 0.1) -> float:
-    """Relative drift of the fluid mass between the inlet and outlet planes over the run:
-    the least-squares trend of M(t) over the run after the first ``skip`` of it, times its
-    duration, over the mean. (M itself jumps by whole columns of particles as they cross
-    the planes; the trend is what accumulates.)"""
-    t, m = rec.arrays("time"), rec.arrays("fluid_mass")
+def window_mass(scene, state, width: float = 2.0) -> float:
+    """Fluid mass between the inlet and outlet planes, each particle weighted by a smooth
+    step that rises from 0 to 1 over ``width`` dx inside either plane: a particle crossing
+    a plane enters the sum gradually. (The plain fluid mass jumps by whole particles as
+    they cross, +-1.2 % at d/8, which hides a drift of 0.1 %.)"""
+    planes = scene.layout.wall_plane
+    p = state.particles
+    x = np.asarray(p.position)[:, 0]
+    ramp = width * scene.spec.dx
+
+    def step(s):
+        s = np.clip(s / ramp, 0.0, 1.0)
+        return s * s * (3.0 - 2.0 * s)
+
+    weight = step(x - planes["inlet"]) * step(planes["outlet"] - x)
+    weight = np.where(np.asarray(flowing(p.kind)), weight, 0.0)
+    return float(np.sum(np.asarray(p.mass) * weight))
+
+
+def mass_drift(rec: Record, skip: float = 0.1, per: float | None = None) -> float:
+    """Relative drift of the windowed fluid mass (``window_mass``, the run's probe): the
+    least-squares slope of M(t) after the first ``skip`` of the run, over the mean, times
+    the fitted duration, or times ``per`` seconds if given."""
+    t, m = rec.arrays("time"), rec.arrays("extra")
     keep = t >= t[0] + skip * (t[-1] - t[0])
     slope = np.polyfit(t[keep], m[keep], 1)[0]
-    return float(abs(slope) * (t[keep][-1] - t[keep][0]) / m[keep].mean())
+    span = t[keep][-1] - t[keep][0] if per is None else per
+    return float(abs(slope) * span / m[keep].mean())
 
 
 LONG_SHORT_STEPS = 1000
 LONG_STEPS = 20000
+LONG_RUN_STEPS = 100000  # 5 x LONG_STEPS, t = 220 s
 
 
-@pytest.mark.xfail(strict=False, reason="measured at d/8 with open.outflow_relaxation = 5: "
-                   "fluid-mass trend 0.015 % over 1,000 steps (bound 0.005 %; 0.17 % with "
-                   "sigma = 2, 0.048 % with 10). At this horizon the trend is set by the "
-                   "+-1.2 % fluctuation of the mass between the planes (whole particles "
-                   "crossing them), not by a drift: over 20,000 steps it passes (slow test)")
-def test_long_channel_short_version_mass_drift():
-    """1,000 steps (t = 2.2 s) at d/8: fluid mass drift below 0.1 % x 1,000 / 20,000 =
-    0.005 % (the long run's bound in proportion to its length)."""
+@pytest.fixture(scope="module")
+def long_short():
     scene = load("long_channel")
-    _, rec, err = run_case(scene, LONG_SHORT_STEPS, chunk=20)
+    return scene, *run_case(scene, LONG_SHORT_STEPS, chunk=20, probe=window_mass)
+
+
+def test_long_channel_short_version_is_stable(long_short):
+    """1,000 steps (t = 2.2 s) at d/8: finite, contained, counts kept, and the fluid mass
+    equals the start plus the inlet minus the outlet bookings after every chunk."""
+    _, _, rec, err = long_short
     assert err is None, err.report
     assert_stable(rec, LONG_SHORT_STEPS, closed=False)
+
+
+@pytest.mark.xfail(strict=True, reason="measured at d/8: the windowed fluid mass still "
+                   "settles over the first 1,000 steps (-0.9 % trend; 0.7 % below its "
+                   "start at t = 1.6 s), against a bound of 0.005 %")
+def test_long_channel_short_version_mass_drift(long_short):
+    """The long run's bound in proportion to this run's length: drift below 0.1 % x
+    1,000 / 20,000 = 0.005 %."""
+    _, _, rec, _ = long_short
     drift = mass_drift(rec)
     assert drift < 1e-3 * LONG_SHORT_STEPS / LONG_STEPS, drift
 
 
-@pytest.mark.slow  # 20,000 steps, t = 44 s, about 3 min on 2 CPU cores
-def test_long_channel_20000_steps_mass_drift():
-    """Measured at d/8: fluid-mass trend 0.044 % with the scene's open.outflow_relaxation
-    = 5 (0.32 % without it, 0.13 % with 2, 0.005 % with 10; 0.38 % at d/16 with 2). The
-    mass itself fluctuates by 1.4 % (std): whole particles crossing the planes."""
-    scene = load("long_channel")
-    _, rec, err = run_case(scene, LONG_STEPS, chunk=20)
+@pytest.mark.slow  # 100,000 steps, t = 220 s, about 6 min on 2 CPU cores
+def test_long_channel_mass_drift_per_20000_steps():
+    """The fluid mass drifts by less than 0.1 % per 20,000 steps (t = 44 s), the slope
+    measured over 100,000 steps. A single 20,000-step run cannot resolve 0.1 %: its
+    windowed fluid mass wanders by +-0.15 % (5-s means) and the fitted trend of four runs
+    that differ only by round-off (the inlet velocity 1 + 1e-4, or a reordered product in
+    the kernel) ranged over 0.02-0.20 % (the plain fluid mass: 0.04-0.31 %). Measured
+    over 100,000 steps: 0.024 % and 0.030 % per 20,000 steps (two such runs); over the
+    fitted 90 % of the run 0.11 % and 0.13 %."""
+    scene = load("long_channel", "time.end_time=250.0")
+    _, rec, err = run_case(scene, LONG_RUN_STEPS, chunk=20, probe=window_mass)
     assert err is None, err.report
-    assert_stable(rec, LONG_STEPS, closed=False)
-    assert mass_drift(rec) < 1e-3, mass_drift(rec)
+    assert_stable(rec, LONG_RUN_STEPS, closed=False)
+    drift = mass_drift(rec, per=LONG_STEPS / LONG_RUN_STEPS * (rec.time[-1] - rec.time[0]))
+    assert drift < 1e-3, drift
 
 
 def test_dam_break_density_needs_the_diffusion_remedy():
