@@ -700,11 +700,14 @@ def test_long_channel_short_version_mass_drift(long_short):
 def test_long_channel_mass_drift_per_20000_steps():
     """The fluid mass drifts by less than 0.1 % per 20,000 steps (t = 44 s), the slope
     measured over 100,000 steps. A single 20,000-step run cannot resolve 0.1 %: its
-    windowed fluid mass wanders by +-0.15 % (5-s means) and the fitted trend of four runs
-    that differ only by round-off (the inlet velocity 1 + 1e-4, or a reordered product in
-    the kernel) ranged over 0.02-0.20 % (the plain fluid mass: 0.04-0.31 %). Measured
+    windowed fluid mass wanders by +-0.15 % (5-s means) and the fitted trends of four runs
+    (sigma = 5 and 10, each also with the inlet velocity changed by 1e-4) ranged over
+    0.02-0.20 % (the plain fluid mass: 0.04-0.31 %; 0.044 % and 0.31 % at sigma = 5 before
+    and after a reordered product in the kernel). Measured
     over 100,000 steps: 0.024 % and 0.030 % per 20,000 steps (two such runs); over the
-    fitted 90 % of the run 0.11 % and 0.13 %."""
+    fitted 90 % of the run 0.11 % and 0.13 %. Without the scene's open.outflow_relaxation:
+    0.089 % per 20,000 steps (0.40 % over the run; the mass wanders by 1.3 %, std, against
+    0.37 % with it)."""
     scene = load("long_channel", "time.end_time=250.0")
     _, rec, err = run_case(scene, LONG_RUN_STEPS, chunk=20, probe=window_mass)
     assert err is None, err.report
