@@ -300,38 +300,60 @@ def test_plot_writes_figures_profiles_and_rmse(tmp_path):
 # remedies named in configs/bend_re43000_hard.toml (they resolve to the same config but
 # for the remedies).
 RE43000_COARSE = ("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
-                  "geometry.downstream=0.288", "diagnostics.spinup=0.0")
+                  "geometry.downstream=0.288", "diagnostics.spinup=0.0", "time.end_time=2.0")
 RE43000_HARD = ("bend_re43000_hard",)
 
 
 def run_re43000_coarse(scene: tuple, *overrides, steps: int = 5000):
     """The turbulent bend (v_B = 0.92 m/s, LES on) of ``scene`` (a scene name and its
-    overrides) for ``steps`` steps (5,000 is about 1.5 flow-through times). Returns
-    (scene, final state, worst fraction of fluid within 1 % of rho0 over the chunks)."""
+    overrides) for ``steps`` steps (5,000 steps reach t = 1.87 s with the remedies, about
+    3 flow-through times of the 0.55 m pipe), measured after every chunk. Returns (scene,
+    final state, record): the worst fraction of fluid within 1 % of rho0, the largest
+    distance of a fluid particle from the centreline, whether every leaf stayed finite,
+    the particle count of each kind, and the fluid mass with its booking (start + inlet -
+    outlet), one entry per chunk."""
     sc = load(*scene, *overrides)
     rho0 = float(sc.params.rho0)
-    worst = [1.0]
+    distance = sc.spec.open.containment.bend.distance
+    start = sc.initial_state()
+    kind0 = np.asarray(start.particles.kind)
+    m0 = float(np.sum(np.asarray(start.particles.mass)[kind0 == Kind.FLUID]))
+    rec = dict(worst=1.0, r_max=0.0, finite=True, counts=[], mass=[], booked=[])
 
     def on_chunk(s):
         p = s.particles
-        fluid = np.asarray(p.kind) == Kind.FLUID
+        kind = np.asarray(p.kind)
+        fluid = kind == Kind.FLUID
         err = np.abs(np.asarray(p.density)[fluid] / rho0 - 1)
-        worst[0] = min(worst[0], float(np.mean(err < 0.01)))
+        rec["worst"] = min(rec["worst"], float(np.mean(err < 0.01)))
+        rec["r_max"] = max(rec["r_max"], float(np.asarray(distance(p.position))[fluid].max()))
+        rec["finite"] &= all(bool(np.isfinite(np.asarray(a)).all())
+                             for a in jax.tree.leaves(s))
+        rec["counts"].append(np.bincount(kind, minlength=len(Kind)))
+        rec["mass"].append(float(np.sum(np.asarray(p.mass)[fluid])))
+        rec["booked"].append(m0 + float(s.mass_in) - float(s.mass_out))
 
-    state = Runner(sc.spec, chunk_steps=50).run(sc.params, sc.initial_state(), 1e9,
-                                                max_steps=steps, on_chunk=on_chunk)
-    return sc, state, worst[0]
+    state = Runner(sc.spec, chunk_steps=50).run(sc.params, start, 1e9, max_steps=steps,
+                                                on_chunk=on_chunk)
+    return sc, state, rec
 
 
-def assert_re43000_stable(sc, state, worst, steps=5000):
-    p = state.particles
-    assert int(state.step) == steps and p.n == sc.particles.n
-    for leaf in jax.tree.leaves(state):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    assert worst >= 0.999, worst
-    fluid = np.asarray(p.kind) == Kind.FLUID
-    r = np.asarray(sc.spec.open.containment.bend.distance(p.position))[fluid]
-    assert r.max() < D / 2 + 0.5 * sc.spec.dx
+def assert_re43000_stable(sc, state, rec, steps=5000):
+    """The hard-case criteria after every chunk: finite; 99.9 % of the fluid within 1 % of
+    rho0; no fluid particle more than 0.5 dx past the wall surface; walls and the inflow
+    zone keep their counts, fluid + outflow + parked slots stay constant, and the fluid
+    mass equals its booking."""
+    assert int(state.step) == steps
+    assert rec["finite"], "NaN/inf"
+    assert rec["worst"] >= 0.999, rec["worst"]
+    assert rec["r_max"] < D / 2 + 0.5 * sc.spec.dx, (rec["r_max"] - D / 2) / sc.spec.dx
+    counts = np.asarray(rec["counts"])
+    kind0 = np.bincount(np.asarray(sc.particles.kind), minlength=len(Kind))
+    for k in (Kind.WALL, Kind.INFLOW):
+        assert np.all(counts[:, k] == kind0[k]), Kind(k).name
+    moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
+    assert np.all(moving == kind0[Kind.FLUID] + kind0[Kind.OUTFLOW] + kind0[Kind.PARKED])
+    np.testing.assert_allclose(rec["mass"], rec["booked"], rtol=1e-5)
 
 
 def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
@@ -341,7 +363,7 @@ def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
             yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
 
     paper, hard = dict(flat(load(*RE43000_COARSE).config)), dict(flat(load(*RE43000_HARD).config))
-    differ = {k for k in paper if paper[k] != hard[k]}
+    differ = {k for k in paper.keys() | hard.keys() if paper.get(k) != hard.get(k)}
     assert differ == {"scene.name", "scene.effects", "fluid.background_pressure",
                       "walls.pressure", "open.inflow_density", "open.outflow_relaxation",
                       "les.model"}, differ
@@ -384,16 +406,13 @@ def test_re43000_bend_coarse_with_remedies_stays_stable_for_5000_steps():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason="measured (51:45 here, CPU shared): 5,000 steps, "
-                   "finite, 100 % of the fluid within 1 % after every chunk, count kept, "
+                   "finite, 100 % of the fluid within 1 % after every chunk, "
                    "but at the end a fluid particle sits 30.4 mm from the centreline, "
                    "6.4 mm (0.8 dx) past the wall surface: the extrapolated wall pressure "
                    "pulls where the fluid's pressure is negative (README, walls.pressure)")
-def test_re43000_bend_coarse_needs_the_background_pressure():
-    """The remedies without fluid.background_pressure: containment fails (one run
-    measured; where one particle ends is chaotic, so the xfail is not strict). Measured before
-    (DualSPHysics' LES, scratch runs to step 1,000): with the kernel sum and dynamic walls
-    94.8 % within at step 1,000 (max 3.1 %); with eq. 9, diffusion, wall_density_floor and
-    the extrapolated inflow density 98.9 % (max 1.4 %, mean rising +0.48 %)."""
+def test_re43000_bend_coarse_without_background_pressure_stays_contained():
+    """The remedies without fluid.background_pressure (one run measured; where a single
+    particle ends is chaotic, so the xfail is not strict)."""
     assert_re43000_stable(*run_re43000_coarse(RE43000_HARD, "fluid.background_pressure=0.0"))
 
 

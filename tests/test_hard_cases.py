@@ -48,11 +48,10 @@ def outside_walls(scene, state) -> int:
     """Fluid particles beyond a wall plane: the tank's walls (left, right, bottom, lid) or
     the region the open boundaries allow; 0 for periodic boxes, which have no walls."""
     p = state.particles
-    kind = np.asarray(p.kind)
-    flowing = (kind == Kind.FLUID) | (kind == Kind.INFLOW) | (kind == Kind.OUTFLOW)
+    moving = np.asarray(flowing(p.kind))
     if scene.spec.open is not None:
         inside = np.asarray(open_boundary.contained(scene.spec, p.position))
-        return int(np.sum(flowing & ~inside))
+        return int(np.sum(moving & ~inside))
     planes = scene.layout.wall_plane
     x = np.asarray(p.position)
     if "left" in planes:
@@ -60,10 +59,10 @@ def outside_walls(scene, state) -> int:
         beyond |= x[:, 1] <= planes["bottom"]
         if "top" in planes:
             beyond |= x[:, 1] >= planes["top"]
-        return int(np.sum(flowing & beyond))
+        return int(np.sum(moving & beyond))
     if "bottom" in planes:  # periodic channel
-        return int(np.sum(flowing & ((x[:, 1] <= planes["bottom"])
-                                     | (x[:, 1] >= planes["top"]))))
+        return int(np.sum(moving & ((x[:, 1] <= planes["bottom"])
+                                    | (x[:, 1] >= planes["top"]))))
     return 0
 
 
@@ -655,11 +654,11 @@ def window_mass(scene, state, width: float = 2.0) -> float:
     return float(np.sum(np.asarray(p.mass) * weight))
 
 
-def mass_drift(rec: Record, skip: float = 0.1, per: float | None = None) -> float:
-    """Relative drift of the windowed fluid mass (``window_mass``, the run's probe): the
-    least-squares slope of M(t) after the first ``skip`` of the run, over the mean, times
-    the fitted duration, or times ``per`` seconds if given."""
-    t, m = rec.arrays("time"), rec.arrays("extra")
+def mass_drift(t, m, skip: float = 0.1, per: float | None = None) -> float:
+    """Relative drift of a mass series m(t) (``window_mass`` after every chunk): the
+    least-squares slope after the first ``skip`` of the run, over the mean, times the
+    fitted duration, or times ``per`` seconds if given."""
+    t, m = np.asarray(t), np.asarray(m)
     keep = t >= t[0] + skip * (t[-1] - t[0])
     slope = np.polyfit(t[keep], m[keep], 1)[0]
     span = t[keep][-1] - t[keep][0] if per is None else per
@@ -686,17 +685,17 @@ def test_long_channel_short_version_is_stable(long_short):
 
 
 @pytest.mark.xfail(strict=True, reason="measured at d/8: the windowed fluid mass still "
-                   "settles over the first 1,000 steps (-0.9 % trend; 0.7 % below its "
+                   "settles over the first 1,000 steps (trend -1.0 % over them; 0.7 % below its "
                    "start at t = 1.6 s), against a bound of 0.005 %")
 def test_long_channel_short_version_mass_drift(long_short):
     """The long run's bound in proportion to this run's length: drift below 0.1 % x
     1,000 / 20,000 = 0.005 %."""
     _, _, rec, _ = long_short
-    drift = mass_drift(rec)
+    drift = mass_drift(rec.time, rec.extra, per=rec.time[-1] - rec.time[0])
     assert drift < 1e-3 * LONG_SHORT_STEPS / LONG_STEPS, drift
 
 
-@pytest.mark.slow  # 100,000 steps, t = 220 s, about 6 min on 2 CPU cores
+@pytest.mark.slow  # 100,000 steps, t = 220 s, about 6 min on 2 CPU cores (shared)
 def test_long_channel_mass_drift_per_20000_steps():
     """The fluid mass drifts by less than 0.1 % per 20,000 steps (t = 44 s), the slope
     measured over 100,000 steps. A single 20,000-step run cannot resolve 0.1 %: its
@@ -708,11 +707,12 @@ def test_long_channel_mass_drift_per_20000_steps():
     fitted 90 % of the run 0.11 % and 0.13 %. Without the scene's open.outflow_relaxation:
     0.089 % per 20,000 steps (0.40 % over the run; the mass wanders by 1.3 %, std, against
     0.37 % with it)."""
-    scene = load("long_channel", "time.end_time=250.0")
+    scene = load("long_channel", "time.end_time=1000.0")  # the step count ends it
     _, rec, err = run_case(scene, LONG_RUN_STEPS, chunk=20, probe=window_mass)
     assert err is None, err.report
     assert_stable(rec, LONG_RUN_STEPS, closed=False)
-    drift = mass_drift(rec, per=LONG_STEPS / LONG_RUN_STEPS * (rec.time[-1] - rec.time[0]))
+    drift = mass_drift(rec.time, rec.extra,
+                       per=LONG_STEPS / LONG_RUN_STEPS * (rec.time[-1] - rec.time[0]))
     assert drift < 1e-3, drift
 
 
