@@ -353,7 +353,13 @@ def assert_re43000_stable(sc, state, rec, steps=5000):
         assert np.all(counts[:, k] == kind0[k]), Kind(k).name
     moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
     assert np.all(moving == kind0[Kind.FLUID] + kind0[Kind.OUTFLOW] + kind0[Kind.PARKED])
-    np.testing.assert_allclose(rec["mass"], rec["booked"], rtol=1e-5)
+    # Masses come in whole particles (4.4e-4 kg or more here), so a mismatch below half the
+    # smallest shows that none went missing from the bookings; the float32 accumulators
+    # of the inlet and outlet flows (3.5 kg each after 5,000 steps) round off by
+    # ~1e-7 kg per step (measured: at most 2.7e-5 kg, 0.06 of a particle).
+    fluid_masses = np.asarray(sc.particles.mass)[np.asarray(sc.particles.kind) != Kind.WALL]
+    np.testing.assert_allclose(rec["mass"], rec["booked"], rtol=0,
+                               atol=0.5 * float(fluid_masses.min()))
 
 
 def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
@@ -397,10 +403,11 @@ def test_re43000_bend_coarse_paper_filter_stays_stable_for_5000_steps():
 def test_re43000_bend_coarse_with_remedies_stays_stable_for_5000_steps():
     """Hard case 1 of issue 7 with its remedies (bend_re43000_hard.toml): finite, density
     within 1 % for 99.9 % of the fluid after every chunk, no fluid outside the pipe, count
-    kept, 5,000 steps (measured, 46 min here with the CPU shared: 100 % within after every
-    chunk, max 0.37 %; the farthest fluid particle at most 0.19 dx past the wall surface,
-    bound 0.5 dx). Without the background pressure the density held the same way but a
-    fluid particle ended 0.8 dx past the wall (test below)."""
+    kept, 5,000 steps (measured, 34 min here: 100 % within after every chunk, max 0.37 %;
+    the farthest fluid particle at most 0.19 dx past the wall surface, bound 0.5 dx; the
+    fluid mass equal to its booking within 2.7e-5 kg; 3.517 kg in, 3.522 kg out). Without
+    the background pressure the density held the same way but a fluid particle ended
+    0.8 dx past the wall (test below)."""
     assert_re43000_stable(*run_re43000_coarse(RE43000_HARD))
 
 
