@@ -29,3 +29,14 @@ def fluid(state):
     p = state.particles
     f = np.asarray(p.kind) == Kind.FLUID
     return {k: np.asarray(getattr(p, k))[f] for k in ("position", "velocity", "density", "mass")}
+
+
+def assert_open_counts(counts):
+    """Particle counts of an open scene, one row per measurement (``np.bincount`` of the
+    kinds, the start first): walls and the inflow zone keep theirs, and fluid + outflow +
+    parked slots stay constant (the reservoir only moves particles between them)."""
+    counts = np.asarray(counts)
+    for k in (Kind.WALL, Kind.INFLOW):
+        assert np.all(counts[:, k] == counts[0, k]), Kind(k).name
+    moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
+    assert np.all(moving == moving[0])

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load
+from helpers import assert_open_counts, load
 from scipy.spatial import cKDTree
 
 from sphjax import bend, diagnostics, kernels
@@ -311,13 +311,13 @@ def run_re43000_coarse(scene: tuple, *overrides, steps: int = 5000):
     final state, record): the worst fraction of fluid within 1 % of rho0, the largest
     distance of a fluid particle from the centreline, whether every leaf stayed finite,
     the particle count of each kind, and the fluid mass with its booking (start + inlet -
-    outlet), one entry per chunk."""
+    outlet), one entry for the start and one per chunk."""
     sc = load(*scene, *overrides)
     rho0 = float(sc.params.rho0)
     distance = sc.spec.open.containment.bend.distance
     start = sc.initial_state()
-    kind0 = np.asarray(start.particles.kind)
-    m0 = float(np.sum(np.asarray(start.particles.mass)[kind0 == Kind.FLUID]))
+    fluid0 = np.asarray(start.particles.kind) == Kind.FLUID
+    m0 = float(np.sum(np.asarray(start.particles.mass)[fluid0]))
     rec = dict(worst=1.0, r_max=0.0, finite=True, counts=[], mass=[], booked=[])
 
     def on_chunk(s):
@@ -333,6 +333,7 @@ def run_re43000_coarse(scene: tuple, *overrides, steps: int = 5000):
         rec["mass"].append(float(np.sum(np.asarray(p.mass)[fluid])))
         rec["booked"].append(m0 + float(s.mass_in) - float(s.mass_out))
 
+    on_chunk(start)
     state = Runner(sc.spec, chunk_steps=50).run(sc.params, start, 1e9, max_steps=steps,
                                                 on_chunk=on_chunk)
     return sc, state, rec
@@ -347,12 +348,7 @@ def assert_re43000_stable(sc, state, rec, steps=5000):
     assert rec["finite"], "NaN/inf"
     assert rec["worst"] >= 0.999, rec["worst"]
     assert rec["r_max"] < D / 2 + 0.5 * sc.spec.dx, (rec["r_max"] - D / 2) / sc.spec.dx
-    counts = np.asarray(rec["counts"])
-    kind0 = np.bincount(np.asarray(sc.particles.kind), minlength=len(Kind))
-    for k in (Kind.WALL, Kind.INFLOW):
-        assert np.all(counts[:, k] == kind0[k]), Kind(k).name
-    moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
-    assert np.all(moving == kind0[Kind.FLUID] + kind0[Kind.OUTFLOW] + kind0[Kind.PARKED])
+    assert_open_counts(rec["counts"])
     # Masses come in whole particles (4.4e-4 kg or more here), so a mismatch below half the
     # smallest shows that none went missing from the bookings; the float32 accumulators
     # of the inlet and outlet flows (3.5 kg each after 5,000 steps) round off by
@@ -364,11 +360,10 @@ def assert_re43000_stable(sc, state, rec, steps=5000):
 
 def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
     """bend_re43000_hard.toml differs from the coarse paper scene only in its remedies."""
-    def flat(d, prefix=""):
-        for k, v in d.items():
-            yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
+    def flat(cfg):
+        return {f"{section}.{key}": v for section, keys in cfg.items() for key, v in keys.items()}
 
-    paper, hard = dict(flat(load(*RE43000_COARSE).config)), dict(flat(load(*RE43000_HARD).config))
+    paper, hard = flat(load(*RE43000_COARSE).config), flat(load(*RE43000_HARD).config)
     differ = {k for k in paper.keys() | hard.keys() if paper.get(k) != hard.get(k)}
     assert differ == {"scene.name", "scene.effects", "fluid.background_pressure",
                       "walls.pressure", "open.inflow_density", "open.outflow_relaxation",

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from helpers import load
+from helpers import assert_open_counts, load
 
 import sphjax
 from sphjax import open_boundary
@@ -128,10 +128,7 @@ def assert_stable(rec: Record, steps: int, closed: bool = True):
     if closed:
         assert np.all(counts[:, Kind.FLUID] == counts[0, Kind.FLUID])
     else:
-        for k in (Kind.WALL, Kind.INFLOW):
-            assert np.all(counts[:, k] == counts[0, k]), Kind(k).name
-        moving = counts[:, Kind.FLUID] + counts[:, Kind.OUTFLOW] + counts[:, Kind.PARKED]
-        assert np.all(moving == moving[0])
+        assert_open_counts(counts)
         np.testing.assert_allclose(rec.fluid_mass, rec.booked, rtol=1e-5)
     assert rec.step[-1] >= steps, f"ran {rec.step[-1]} of {steps} steps"
 
@@ -702,11 +699,10 @@ def test_long_channel_mass_drift_per_20000_steps():
     windowed fluid mass wanders by +-0.15 % (5-s means) and the fitted trends of four runs
     (sigma = 5 and 10, each also with the inlet velocity changed by 1e-4) ranged over
     0.02-0.20 % (the plain fluid mass: 0.04-0.31 %; 0.044 % and 0.31 % at sigma = 5 before
-    and after a reordered product in the kernel). Measured
-    over 100,000 steps: 0.024 % and 0.030 % per 20,000 steps (two such runs); over the
-    fitted 90 % of the run 0.11 % and 0.13 %. Without the scene's open.outflow_relaxation:
-    0.089 % per 20,000 steps (0.40 % over the run; the mass wanders by 1.3 %, std, against
-    0.37 % with it)."""
+    and after a reordered product in the kernel). Measured over 100,000 steps: 0.024 %
+    and 0.030 % per 20,000 steps (two such runs); over the fitted 90 % of the run 0.11 %
+    and 0.13 %. Without the scene's open.outflow_relaxation: 0.089 % per 20,000 steps
+    (0.40 % over the run; the mass wanders by 1.3 %, std, against 0.37 % with it)."""
     scene = load("long_channel", "time.end_time=1000.0")  # the step count ends it
     _, rec, err = run_case(scene, LONG_RUN_STEPS, chunk=20, probe=window_mass)
     assert err is None, err.report
