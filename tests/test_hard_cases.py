@@ -463,6 +463,23 @@ def test_disordered_start_settled_density_needs_the_extrapolated_wall_pressure()
     assert settled(rec).min() < DENSITY_FRACTION
 
 
+def test_disordered_start_is_an_equilibrium_of_the_papers_continuity():
+    """Why the scene uses the kernel sum: with the paper's eq. 9 and no background pressure
+    the jittered lattice at rest feels no force, so every criterion holds from t = 0 and
+    nothing moves (measured at 16^2 to t = 2 s, 548 steps, the time step larger without
+    forces: kinetic energy 0, every density rho0, minimum pair distance the initial
+    0.546 dx). A spurious wall force or a density bias at rest would break it."""
+    scene = load(*BOX, 'scene.effects=["viscosity", "walls"]', "fluid.background_pressure=0.0")
+    _, rec, err = run_case(scene, BOX_STEPS, probe=min_pair_distance)
+    assert err is None, err.report
+    assert rec.time[-1] == pytest.approx(scene.end_time)
+    assert_stable(rec, 500)
+    assert_density(rec)
+    assert max(rec.density_dev) < 1e-6  # float32 round-off of rho0 = 1
+    assert max(rec.kinetic) == 0.0
+    assert np.ptp(rec.extra) == 0.0
+
+
 @pytest.mark.slow
 def test_disordered_start_clumps_without_background_pressure():
     """The remedy is needed: without fluid.background_pressure the minimum pair distance
