@@ -143,7 +143,7 @@ def assert_density(rec: Record):
     assert min(rec.density_ok) >= DENSITY_FRACTION, density_summary(rec)
 
 
-# --- 1. impulsive start ------------------------------------------------------------------
+# --- 2. impulsive start ------------------------------------------------------------------
 
 IMPULSIVE = ("impulsive_start", "geometry.resolution=8")
 # t = 0.59 s at c0 = 150 U: the start-up wave has crossed the channel ~30 times. Chunks of
@@ -241,7 +241,7 @@ def test_impulsive_start_long_needs_the_extrapolated_inflow_density():
     assert err is not None and Status(int(err.state.status)) & Status.RESERVOIR_EMPTY
 
 
-# --- 2. dam break ------------------------------------------------------------------------
+# --- 3. dam break ------------------------------------------------------------------------
 
 # H/16. Measured front speed between 2 H and 3.5 H with the scene's extrapolated wall
 # pressure: 1.58 (H/8), 1.52 (H/16), 1.52 (H/24), 1.51 (H/32) sqrt(g H) (with the dynamic
@@ -323,7 +323,7 @@ def test_dam_break_density_needs_the_extrapolated_wall_pressure():
     assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
 
 
-# --- 3. Taylor-Green at Re = 10,000 --------------------------------------------------------
+# --- 4. Taylor-Green at Re = 10,000 --------------------------------------------------------
 
 TG = ("taylor_green_re10k", "geometry.resolution=24")
 TG_STEPS = 300
@@ -346,8 +346,8 @@ def test_taylor_green_re10k_kinetic_energy_never_grows(taylor_green):
 
 def test_taylor_green_re10k_density_within_one_percent(taylor_green):
     """With the scene's remedies (gradient_correction + density_diffusion) and its exact
-    initial pressure: measured 100 % of the fluid within 1 % after every chunk of 300
-    steps, max |rho/rho0 - 1| 0.86 %."""
+    initial pressure: measured 100 % of the fluid within 1 % after every chunk (50 steps)
+    over 300 steps, max |rho/rho0 - 1| 0.86 %."""
     _, _, rec, _ = taylor_green
     assert_density(rec)
 
@@ -389,7 +389,7 @@ def test_taylor_green_re10k_long():
     assert ke.max() <= 1.01 * ke[0], ke.max() / ke[0]
 
 
-# --- 4. disordered start in a closed box ---------------------------------------------------
+# --- 5. disordered start in a closed box ---------------------------------------------------
 
 
 def min_pair_distance(scene, state) -> float:
@@ -503,7 +503,7 @@ def test_disordered_start_stays_apart_with_artificial_stress_instead():
     assert min(rec.extra) > 0.3, min(rec.extra)
 
 
-# --- 5. backflow at the outlet -----------------------------------------------------------
+# --- 6. backflow at the outlet -----------------------------------------------------------
 
 # Steps at d/8 and c0 = 90 (dt ~ 7.5e-4 s; twice as many at d/16): normal 0.22 s; inlet
 # slowed to a stop while the reversed body force is ramped in, 0.25 s in 11 increments;
@@ -646,7 +646,7 @@ def test_outlet_backflow_switched_at_once_density_within_one_percent(backflow_su
     assert_density(backflow_sudden.rec)
 
 
-# --- 6. long laminar run -----------------------------------------------------------------
+# --- 7. long laminar run -----------------------------------------------------------------
 
 
 def window_mass(scene, state, width: float = 2.0) -> float:

@@ -51,7 +51,7 @@ def test_couette_startup_within_one_percent():
 
 def test_plain_dynamic_boundary_bias_is_measured():
     # Without the no-slip extrapolation the zero-velocity wall block sits the no-slip
-    # plane inside the wall: the steady profile is too fast by ~2-3 % of u_max.
+    # plane inside the wall: the profile at tau = 0.5 is off by 1.56 % of u_max (measured).
     errors = channel_errors("poiseuille", (0.5,),
                             'scene.effects=["viscosity", "body_force", "walls", "periodic"]')
     assert 0.01 < errors[0] < 0.05, errors
