@@ -641,7 +641,9 @@ def test_outlet_backflow_switched_at_once_copes_or_fails_clearly(backflow_sudden
 
 @pytest.mark.xfail(strict=True, reason="restarting the inflow at once is an impulsive start "
                    "at c0 = 90 U (hard case 2 needs 150 U): measured 67 % of the fluid "
-                   "within 1 % at step 1,170, max 1.3 %")
+                   "within 1 % at step 1,170, max 1.3 %. Tried c0 = 150 U (3,100 steps): "
+                   "the restart then stays within 0.45 %, but pulses next to the inflow "
+                   "zone reach 2.9 % at step 3,000 (94 % within)")
 def test_outlet_backflow_switched_at_once_density_within_one_percent(backflow_sudden):
     assert_density(backflow_sudden.rec)
 
