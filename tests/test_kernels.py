@@ -18,9 +18,10 @@ def test_integral_is_one(dim):
 # Lattice sums sum_b V_b W_ab converge to 1 as h/dx grows. Measured here: 2D 5.1e-3 at
 # h = 3 dx, 1.2e-3 at 4 dx; 3D 3.1e-3 at 3 dx, 5.5e-4 at 4 dx. The 1e-3 holds in
 # 3D from h = 3.75 dx and in 2D from 4.25 dx (scan in steps of dx/8; not met at our
-# default 3 dx: we assert the measured bounds). The summed density (summation_density) divides by this node-centred
-# sum; at off-node points of the lattice the sum at 3 dx ranges over -3.0e-3 .. +5.1e-3
-# (2D) and -1.3e-3 .. +2.9e-3 (3D) about 1, so no constant rescale reaches 1e-3 either.
+# default 3 dx: we assert the measured bounds). The summed density (summation_density)
+# divides by this node-centred sum; at off-node points of the lattice the sum at 3 dx
+# ranges over -3.0e-3 .. +5.1e-3 (2D) and -1.3e-3 .. +2.9e-3 (3D) about 1, so no constant
+# rescale reaches 1e-3 either.
 @pytest.mark.parametrize(("dim", "h_over_dx", "tol"), [
     (2, 4.0, 1.5e-3), (3, 4.0, 1e-3), (2, 3.0, 6e-3), (3, 3.0, 4e-3)])
 def test_partition_of_unity_on_lattice(dim, h_over_dx, tol):
