@@ -353,9 +353,9 @@ def assert_re43000_stable(sc, state, rec, steps=5000):
     # smallest shows that none went missing from the bookings; the float32 accumulators
     # of the inlet and outlet flows (3.5 kg each after 5,000 steps) round off by
     # ~1e-7 kg per step (measured: at most 2.7e-5 kg, 0.06 of a particle).
-    fluid_masses = np.asarray(sc.particles.mass)[np.asarray(sc.particles.kind) != Kind.WALL]
+    non_wall = np.asarray(sc.particles.mass)[np.asarray(sc.particles.kind) != Kind.WALL]
     np.testing.assert_allclose(rec["mass"], rec["booked"], rtol=0,
-                               atol=0.5 * float(fluid_masses.min()))
+                               atol=0.5 * float(non_wall.min()))
 
 
 def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():
