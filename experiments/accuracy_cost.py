@@ -3,6 +3,7 @@
     python experiments/accuracy_cost.py                  # the full study (19 min on 2 shared cores)
     python experiments/accuracy_cost.py --quick --out /tmp/ac    # smoke size (~2 min)
     python experiments/accuracy_cost.py --subprocess     # one process per run (clean RSS)
+    python experiments/accuracy_cost.py --out experiments/results --overwrite  # the record
 
 Sweeps (all runs in this process by default; ``--subprocess`` runs each in its own, so
 that the RSS growth is that run's own):
@@ -23,8 +24,8 @@ from the start state, compiled once), wall time per simulated second, peak memor
 growth of the process's max RSS during the run (compiler included, CPU backend) and XLA's
 ``memory_analysis`` of the compiled chunk (arguments + outputs + temporaries).
 
-Outputs in ``--out`` (default ``experiments/results``): ``accuracy_cost.csv``,
-``accuracy_cost.md`` and ``accuracy_cost_pareto.png``.
+Writes ``accuracy_cost.csv``, ``accuracy_cost.md`` and ``accuracy_cost_pareto.png`` into
+``--out`` (default ``runs/experiments/``); refuses to replace them without ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -42,8 +43,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-if str(ROOT) not in sys.path:  # this checkout's sphjax, not another installed copy
-    sys.path.insert(0, str(ROOT))
+# this checkout's sphjax, not another installed copy; experiments/ for _out when this file
+# is imported by path (tests/helpers.py: load_script) rather than run
+for _path in (ROOT, ROOT / "experiments"):
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
+OUTPUTS = ("accuracy_cost.csv", "accuracy_cost.md", "accuracy_cost_pareto.png")
 
 COLUMNS = [
     "case", "sweep", "variant", "resolution", "dtype", "h_over_dx", "format", "n_particles",
@@ -313,10 +318,12 @@ QUICK = dict(FULL, resolutions=[8, 10], h_over_dx=[3.0], format_resolutions=[8],
 
 
 def parse(argv=None):
+    from _out import RUNS, options, target
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="smoke size: tiny grid, one repeat, in-process (flags still override)")
-    ap.add_argument("--out", type=Path, default=ROOT / "experiments" / "results")
+    options(ap, "")
     ap.add_argument("--resolutions", type=int, nargs="+", help="Poiseuille d/dx levels")
     ap.add_argument("--dtypes", nargs="+", choices=["float32", "float64"])
     ap.add_argument("--h-over-dx", type=float, nargs="+", help="kernel support / dx")
@@ -332,6 +339,8 @@ def parse(argv=None):
     for key, value in (QUICK if args.quick else FULL).items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    if not args.one:  # refuse before the study, not after it
+        args.out = target(args.out or RUNS, args.overwrite, *OUTPUTS)
     return args
 
 
@@ -340,7 +349,6 @@ def main(argv=None):
     if args.one:
         print(json.dumps(measure(json.loads(args.one), args.repeats or 1)))
         return None
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i, run in enumerate(plan(args)):
         t0 = time.perf_counter()

@@ -1,12 +1,14 @@
 """Particle count of the pipe bend against resolution, and the resolutions that match the
 seed paper's runs. Layout only (numpy, no simulation).
 
-    python experiments/bend_resolution.py      # writes experiments/results/bend_resolution.md
+    python experiments/bend_resolution.py [--out FILE] [--overwrite]
+Writes runs/experiments/bend_resolution.md (or --out).
 """
 
-from pathlib import Path
+import argparse
 
 import numpy as np
+from _out import RUNS, options, target
 
 from sphjax import bend
 from sphjax.state import Kind
@@ -24,7 +26,11 @@ def counts(res: int) -> dict:
                 open=int(np.isin(k, (Kind.INFLOW, Kind.OUTFLOW, Kind.PARKED)).sum()))
 
 
-def main():
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    options(ap, "bend_resolution.md")
+    a = ap.parse_args(argv)
+    out = target(a.out or RUNS / "bend_resolution.md", a.overwrite)
     rows = [counts(r) for r in (8, 16, 24, 36, 48, 60, 76, 98)]
     lines = ["| particles across D | total N | fluid | wall (3 layers) | inflow + outflow + "
              "reservoir | nearest paper run | deviation |", "|---|---|---|---|---|---|---|"]
@@ -35,7 +41,6 @@ def main():
         dev_s = f"{100 * dev:+.1f} %" if abs(dev) <= 0.15 else ""
         lines.append(f"| {r['res']} | {r['total']:,} | {r['fluid']:,} | {r['wall']:,} | "
                      f"{r['open']:,} | {mark} | {dev_s} |")
-    out = Path(__file__).parent / "results" / "bend_resolution.md"
     out.write_text("Pipe bend (D = 48 mm, Rc = 2.8 D, 5 D upstream, 10 D downstream), "
                    "`python experiments/bend_resolution.py`\n\n" + "\n".join(lines) + "\n")
     print(out.read_text())

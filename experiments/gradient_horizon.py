@@ -6,8 +6,8 @@ C_I = 0.00066) is differentiated at C_s = 0.16, C_I = 0.001 with respect to log 
 log C_I, and compared with central differences of step 1e-4 in log space (float64).
 
     python experiments/gradient_horizon.py [--scene configs/shear_les.toml] [--set K=V]
-        [--horizons 6,24,96]
-Writes experiments/results/gradient_horizon[_<scene>].md.
+        [--horizons 6,24,96] [--out FILE] [--overwrite]
+Writes runs/experiments/gradient_horizon[_<scene>].md (or --out).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import jax.numpy as jnp
+from _out import RUNS, options, target
 
 import sphjax
 from sphjax import calibrate as cal
@@ -63,9 +64,12 @@ def main(argv=None):
     ap.add_argument("--scene", default=str(ROOT / "configs" / "shear_les.toml"))
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--horizons", default="6,24,96")
+    options(ap, "gradient_horizon[_<scene>].md")
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     scene = sphjax.load(a.scene, ['run.dtype="float64"', *a.set])
+    tag = "" if scene.name == "shear_les" else f"_{scene.name}"
+    out = target(a.out or RUNS / f"gradient_horizon{tag}.md", a.overwrite)
     rows = []
     for n in map(int, a.horizons.split(",")):
         rows.append(check(scene, n))
@@ -82,8 +86,6 @@ def main(argv=None):
                      f"{r['rel_les_cs']:.1e} | {r['grad_les_ci']:.4g} | "
                      f"{r['rel_les_ci']:.1e} | "
                      f"{abs(r['grad_les_ci'] / r['grad_les_cs']):.1e} | {r['wall_s']:.0f} |")
-    tag = "" if scene.name == "shear_les" else f"_{scene.name}"
-    out = ROOT / "experiments" / "results" / f"gradient_horizon{tag}.md"
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -11,12 +11,14 @@ developing one with the same mean), computes the SPH velocity gradient of
 force in NumPy: fluid and wall neighbours, walls at rest) on a slab 4 dx thick at the S1 station,
 and prints nu_t / nu for both LES models.
 
-    python experiments/les_eddy_viscosity.py     # writes experiments/results/les_eddy_viscosity.md
+    python experiments/les_eddy_viscosity.py [--out FILE] [--overwrite]
+Writes runs/experiments/les_eddy_viscosity.md (or --out).
 """
 
-from pathlib import Path
+import argparse
 
 import numpy as np
+from _out import RUNS, options, target
 
 from sphjax import bend, kernels
 from sphjax.state import Kind
@@ -66,7 +68,11 @@ def eddy_viscosity(res: int) -> dict:
     return out
 
 
-def main():
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    options(ap, "les_eddy_viscosity.md")
+    a = ap.parse_args(argv)
+    out = target(a.out or RUNS / "les_eddy_viscosity.md", a.overwrite)
     resolutions = (6, 8, 12, 16, 24, 36)  # 36 across D: the paper's smallest run
     rows = {res: eddy_viscosity(res) for res in resolutions}
     keys = list(rows[resolutions[0]])
@@ -80,7 +86,6 @@ def main():
             "experiments/results/bend_resolution.md). Command: "
             "`python experiments/les_eddy_viscosity.py`.\n\n" + "\n".join(lines) + "\n")
     print(text)
-    out = Path(__file__).parent / "results" / "les_eddy_viscosity.md"
     out.write_text(text)
 
 

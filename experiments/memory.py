@@ -6,8 +6,9 @@ Memory is XLA's own accounting of the compiled program (``jax.jit(f).lower(...).
 argument + output bytes; no run is needed for it. Times are the median of two runs after
 compilation (this shared 2-core CPU is noisy).
 
-    python experiments/memory.py [--scene configs/shear_les.toml] [--short 16]
-Writes experiments/results/memory.md.
+    python experiments/memory.py [--scene configs/shear_les.toml] [--short 16] [--out FILE]
+        [--overwrite]
+Writes runs/experiments/memory.md (or --out).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _out import RUNS, options, target
 
 import sphjax
 from sphjax import calibrate as cal
@@ -88,8 +90,9 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--short", type=int, default=16, help="shorter horizon (steps)")
     ap.add_argument("--no-run", action="store_true", help="memory only (no timing runs)")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "memory.md"))
+    options(ap, "memory.md")
     a = ap.parse_args(argv)
+    out = target(a.out or RUNS / "memory.md", a.overwrite)
     scene = sphjax.load(a.scene, a.set)
     st = cal.scene_stations(scene)
     rows = []
@@ -119,7 +122,7 @@ def main(argv=None):
                 "peak"]
             lines.append(f"\n{label}: value-and-grad peak at {pair[1]['steps']} steps / at "
                          f"{pair[0]['steps']} steps = **{ratio:.2f}**")
-    Path(a.out).write_text("\n".join(lines) + "\n")
+    out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

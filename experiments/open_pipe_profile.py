@@ -12,8 +12,9 @@ of the cumulative crossings) and the fluid count and mean density at the start a
         --set open.outflow_relaxation=2
 
 (Re 10, entrance length ~0.9 D: 17 min on this project's 2-core CPU.) Writes
-experiments/results/open_pipe_profile.md, and with ``--figure PNG`` a plot of the
-time-averaged profile per slab against the parabola.
+runs/experiments/open_pipe_profile.md (or ``--out FILE``), and with ``--figure PNG`` a plot
+of the time-averaged profile per slab against the parabola; neither replaces an existing
+file without ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _out import RUNS, options, target
 
 import sphjax
 from sphjax import open_boundary
@@ -38,10 +40,13 @@ def main(argv=None):
     ap.add_argument("--average-from", type=float, default=6.0, help="averaging start (s)")
     ap.add_argument("--set", action="append", default=[], metavar="K=V",
                     help="config override (repeatable)")
-    ap.add_argument("--out", default=str(ROOT / "experiments/results/open_pipe_profile.md"))
+    options(ap, "open_pipe_profile.md")
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="also plot u_x(r) per slab against Hagen-Poiseuille")
     args = ap.parse_args(argv)
+    out = target(args.out or RUNS / "open_pipe_profile.md", args.overwrite)
+    if args.figure:
+        target(args.figure, args.overwrite)
 
     sc = sphjax.load(ROOT / "configs/pipe_straight.toml", args.set)
     o, dx = sc.spec.open, sc.spec.dx
@@ -118,8 +123,7 @@ def main(argv=None):
                       int(state.step), args.average_from, args.end)
     text = "\n".join(lines) + "\n"
     print(text)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
+    out.write_text(text)
 
 
 def plot_profiles(path, edges_d, r_over_r, u, steps, t_from, t_end):

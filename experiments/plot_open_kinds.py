@@ -1,18 +1,21 @@
 """Figure of particle kinds along the straight pipe (README, "Open boundaries").
 
-    python experiments/plot_open_kinds.py [configs/pipe_straight.toml] [out.png]
+    python experiments/plot_open_kinds.py [configs/pipe_straight.toml] [--out PNG] [--overwrite]
+Writes runs/experiments/open_kinds.png (or --out; the README's figure is
+docs/figures/open_kinds.png).
 
 Left: a side view (slab |z - axis| < dx around the axis plane) of the inflow zone, fluid,
 outflow zone, walls and the parked reservoir; right: one cross-section.
 """
 
-import sys
+import argparse
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from _out import RUNS, options, target  # noqa: E402
 
 import sphjax  # noqa: E402
 from sphjax.state import Kind  # noqa: E402
@@ -21,8 +24,13 @@ COLORS = {Kind.FLUID: "tab:blue", Kind.WALL: "0.45", Kind.INFLOW: "tab:green",
           Kind.OUTFLOW: "tab:orange", Kind.PARKED: "tab:purple"}
 
 
-def main(config="configs/pipe_straight.toml", out="docs/figures/open_kinds.png"):
-    sc = sphjax.load(config)
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config", nargs="?", default="configs/pipe_straight.toml")
+    options(ap, "open_kinds.png")
+    a = ap.parse_args(argv)
+    out = target(a.out or RUNS / "open_kinds.png", a.overwrite)
+    sc = sphjax.load(a.config)
     p = sc.particles
     x, kind = np.asarray(p.position), np.asarray(p.kind)
     o, dx = sc.spec.open, sc.spec.dx
@@ -60,4 +68,4 @@ def main(config="configs/pipe_straight.toml", out="docs/figures/open_kinds.png")
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    main()

@@ -3,8 +3,9 @@ C_s = 0.20, C_I = 0.002 and report the recovered values, the loss drop and how
 identifiable C_I is (|dL/dlog C_I| / |dL/dlog C_s| along the way).
 
     python experiments/twin.py [--scene configs/shear_les.toml] [--set K=V] [--steps 6]
-        [--iterations 20] [--float32]
-Writes experiments/results/twin[_<scene>]/ (history.csv, history.png, summary.md).
+        [--iterations 20] [--float32] [--out DIR] [--overwrite]
+Writes runs/experiments/twin[_<scene>]/ (or --out DIR): history.csv, history.png,
+summary.md and the optimiser's checkpoint calibration.npz.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+from _out import RUNS, options, target
 
 import sphjax
 from sphjax import calibrate as cal
@@ -34,14 +36,15 @@ def main(argv=None):
     ap.add_argument("--spinup-steps", type=int, default=0)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--float32", action="store_true")
+    options(ap, "twin[_<scene>]/")
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     dtype = [] if a.float32 else ['run.dtype="float64"']
     scene = sphjax.load(a.scene, [*dtype, *a.set])
     tag = "" if scene.name == "shear_les" else f"_{scene.name}"
-    out = ROOT / "experiments" / "results" / f"twin{tag}"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / cal.CHECKPOINT).unlink(missing_ok=True)
+    out = target(a.out or RUNS / f"twin{tag}", a.overwrite, cal.HISTORY, cal.PLOT,
+                 "summary.md", cal.CHECKPOINT)
+    (out / cal.CHECKPOINT).unlink(missing_ok=True)  # a fresh start, not a resumed one
     st = cal.scene_stations(scene)
     t0 = time.perf_counter()
     prob = cal.Problem(scene, st, None, a.steps, state=cal.spin_up(scene, a.spinup_steps))

@@ -11,7 +11,8 @@ table: if |mean| is not several standard errors, the gradient is not informative
 horizon / number of windows.
 
     python experiments/windows.py [--scene ...] [--windows 6] [--stride 20] [--steps 6]
-Writes experiments/results/windows[_<scene>].md.
+        [--out FILE] [--overwrite]
+Writes runs/experiments/windows[_<scene>].md (or --out).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+from _out import RUNS, options, target
 
 import sphjax
 from sphjax import calibrate as cal
@@ -40,9 +42,12 @@ def main(argv=None):
     ap.add_argument("--windows", type=int, default=6)
     ap.add_argument("--stride", type=int, default=20)
     ap.add_argument("--steps", type=int, default=6)
+    options(ap, "windows[_<scene>].md")
     argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
     scene = sphjax.load(a.scene, a.set)
+    tag = "" if scene.name == "shear_les" else f"_{scene.name}"
+    out = target(a.out or RUNS / f"windows{tag}.md", a.overwrite)
     st = cal.scene_stations(scene)
     t0 = time.perf_counter()
     states = [scene.initial_state()]
@@ -54,11 +59,11 @@ def main(argv=None):
         **{k: jnp.asarray(v, dt) for k, v in TRUTH.items()}))
     vg = cal.window_value_and_grad(prob, NAMES)
     theta = jnp.log(jnp.asarray(POINT))
-    target = jnp.asarray(prob.data.v)
+    data = jnp.asarray(prob.data.v)
     rows = []
     for k, s in enumerate(states):
         nbrs = prob.neighbors.update(s.particles.position)
-        (value, aux), g = vg(theta, scene.params, target, s, nbrs)
+        (value, aux), g = vg(theta, scene.params, data, s, nbrs)
         assert not bool(aux["overflow"]), "neighbour overflow in a window"
         rows.append((k, float(s.time), float(value), float(g[0]), float(g[1])))
         print(rows[-1], flush=True)
@@ -83,9 +88,7 @@ def main(argv=None):
               f"| mean | {mean[0]:.4g} | {mean[1]:.4g} |",
               f"| std across windows | {std[0]:.3g} | {std[1]:.3g} |",
               f"| SNR = mean / std err | {snr[0]:.3g} | {snr[1]:.3g} |"]
-    tag = "" if scene.name == "shear_les" else f"_{scene.name}"
-    (ROOT / "experiments" / "results" / f"windows{tag}.md").write_text("\n".join(lines)
-                                                                      + "\n")
+    out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

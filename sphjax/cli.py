@@ -5,9 +5,13 @@
 from __future__ import annotations
 
 import argparse
+import shutil
+import signal
 import sys
+import tempfile
 import time
 import tomllib
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -19,6 +23,55 @@ from sphjax.rollout import Runner, SimulationError
 #: keys a resumed run may change; anything else would not continue the same run
 RESUME_MAY_CHANGE = {("time", "end_time"), ("output", "every_steps"),
                      ("output", "checkpoint_every_steps")}
+
+
+#: what a run writes into its --out directory (an --overwrite removes these, nothing else)
+RUN_OUTPUTS = ("run.h5", "run.h5.unreadable", checkpoint.FILE_NAME, "report")
+
+
+class OutputError(OSError):
+    """The --out directory cannot take this run (it holds one, or cannot be written)."""
+
+
+def check_out(out, resume=None, overwrite: bool = False) -> list[Path]:
+    """Check ``--out`` before anything is built: it must be a writable directory (made if
+    missing) that holds no earlier run, unless ``overwrite`` or it is the ``resume``
+    directory itself. Returns the earlier run's outputs that ``overwrite`` will replace
+    (removed only once the new scene has been built, see ``clear_outputs``)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: exists and is not a directory")
+    continuing = resume is not None and out.exists() and \
+        Path(resume).resolve() == out.resolve()
+    held = [out / name for name in RUN_OUTPUTS if (out / name).exists()]
+    if held and not continuing and not overwrite:
+        names = ", ".join(p.name for p in held)
+        raise OutputError(f"--out {out} already holds a run ({names}); nothing was changed. "
+                          f"Give --overwrite to replace it, --resume {out} to continue it, "
+                          "or another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".sphjax-write-test-"):
+            pass
+    except OSError as exc:
+        raise OutputError(f"--out {out}: not writable ({exc.strerror or exc})") from None
+    return [] if continuing else held
+
+
+def clear_outputs(paths) -> None:
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C."""
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated()
 
 
 def _resume_scene(resume, path, overrides):
@@ -49,8 +102,15 @@ def _resume_scene(resume, path, overrides):
     return sc, ck, stored_overrides
 
 
-def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None) -> int:
-    """Run a scene file (or continue the run checkpointed in ``resume``); exit status."""
+def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
+              overwrite: bool = False) -> int:
+    """Run a scene file (or continue the run checkpointed in ``resume``); exit status.
+
+    ``out`` must not hold an earlier run unless ``overwrite`` (or it is ``resume``).
+    Ctrl-C or SIGTERM saves the last good state as a snapshot and a checkpoint, prints how
+    to resume, and returns 130."""
+    out = out if out is not None else resume
+    replaced = check_out(out, resume, overwrite)
     if resume is None:
         sc = scene_mod.load(path, list(overrides))
         stored_overrides = list(overrides)
@@ -58,7 +118,6 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     else:
         sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
         state = ck.state
-    out = out if out is not None else resume
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
     observed = {} if stations is None else dict(
         observe=diagnostics.make_observer(stations), sample_every=stations.sample_every,
@@ -67,6 +126,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         observed["acc"] = diagnostics.Accumulators(*ck.acc)
     runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
                     max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
+    clear_outputs(replaced)  # only --overwrite gets here with an earlier run
     if resume is None:
         writer = io.RunWriter(out, sc)
         writer.write(state, sc.params)
@@ -106,9 +166,10 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
                bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s "
                           "[{elapsed}<{remaining}{postfix}]")
     first_step = int(state.step)
-    last = {"t": float(state.time), "step": first_step}
+    last = {"t": float(state.time), "step": first_step, "state": state}
 
     def on_chunk(s):
+        last["state"] = s
         t, step = float(s.time), int(s.step)
         bar.update(t - last["t"])
         last["t"] = t
@@ -120,8 +181,13 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
             save_checkpoint(s)
         last["step"] = step
 
+    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         state = runner.run(sc.params, state, t_end, max_steps=max_steps, on_chunk=on_chunk)
+    except KeyboardInterrupt as exc:
+        bar.close()
+        return _save_interrupted(last["state"], runner, sc, out, writer, stored_overrides,
+                                 save, isinstance(exc, _Terminated))
     except SimulationError as err:
         bar.close()
         name = save(err.state)
@@ -132,6 +198,8 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
             print(f"the last checkpoint ({checkpoint.path_in(out)}) is from before the "
                   f"failure", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     bar.close()
     save(state)
     save_checkpoint(state)
@@ -140,6 +208,25 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
           f"(compile included), neighbour re-allocations: {runner.reallocations}; "
           f"output {writer.path}")
     return 0
+
+
+def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminated) -> int:
+    """Ctrl-C / SIGTERM: keep the last completed chunk's state (snapshot + checkpoint)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the save
+    try:
+        if runner.neighbors is None or runner.neighbors.idx.is_deleted():
+            # the interrupted chunk had taken the list; rebuild it for the saved state
+            runner.neighbors = None
+            runner.allocate(state)
+        name = save(state)
+        path = checkpoint.save(out, state, runner, sc.config, sc.source, overrides)
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    what = "terminated (SIGTERM)" if terminated else "interrupted"
+    print(f"{what} at step {int(state.step)}, t = {float(state.time):.6g} s: the last good "
+          f"state is saved (snapshot {name} in {writer.path}, checkpoint {path})\n"
+          f"continue with: sphjax run --resume {out}", file=sys.stderr)
+    return 130
 
 
 def main(argv=None) -> int:
@@ -154,6 +241,8 @@ def main(argv=None) -> int:
                      help="continue the run checkpointed in DIR/checkpoint.npz")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key, e.g. --set time.end_time=0.1")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace an earlier run in --out (run.h5, checkpoint, report/)")
     run.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     cal = sub.add_parser("calibrate", help="fit LES constants (or other Params) to "
@@ -215,12 +304,19 @@ def main(argv=None) -> int:
         parser.error("run: --out DIR is required (unless resuming with --resume DIR)")
     try:
         return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
-                         args.resume)
+                         args.resume, args.overwrite)
     except config_mod.ConfigError as err:
         print(f"sphjax: invalid scene: {err}", file=sys.stderr)
         return 1
     except checkpoint.CheckpointError as err:
         print(f"sphjax: cannot resume: {err}", file=sys.stderr)
+        return 1
+    except OutputError as err:
+        print(f"sphjax: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:  # disk full, permissions, a vanished directory
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"sphjax: cannot write the run: {where}{err.strerror or err}", file=sys.stderr)
         return 1
 
 

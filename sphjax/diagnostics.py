@@ -29,6 +29,7 @@ import numpy as np
 
 from sphjax import bend as bend_mod
 from sphjax import eos, kernels
+from sphjax.safe import SHEPARD_FLOOR, safe_divide, safe_sqrt
 from sphjax.state import Kind, Params, SimState
 
 
@@ -97,11 +98,6 @@ class Accumulators(NamedTuple):
                    jnp.zeros((S, A), dtype))
 
 
-def _safe_norm(r2):
-    pos = r2 > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
-
-
 def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
     """Shepard-interpolated frame velocity (3, M, M) and the denominator (M, M)."""
     M, D, h = st.grid, st.diameter, st.h
@@ -119,7 +115,7 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
     r2 = s[:, None, None] ** 2 + du[:, :, None] ** 2 + dw[:, None, :] ** 2
     inside = ((iu >= 0) & (iu < M))[:, :, None] & ((iw >= 0) & (iw < M))[:, None, :]
     weight = jnp.where(near[:, None, None] & inside,
-                       vol[:, None, None] * kernels.w(_safe_norm(r2), h, 3), 0.0)
+                       vol[:, None, None] * kernels.w(safe_sqrt(r2), h, 3), 0.0)
     flat = (jnp.clip(iu, 0, M - 1)[:, :, None] * M + jnp.clip(iw, 0, M - 1)[:, None, :])
     flat = flat.reshape(-1)
     wflat = weight.reshape(-1)
@@ -127,7 +123,7 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
     contrib = (weight[..., None] * frame_v[:, None, None, :]).reshape(-1, 3)
     den = jnp.zeros(M * M, pos.dtype).at[flat].add(wflat)
     num = jnp.zeros((M * M, 3), pos.dtype).at[flat].add(contrib)
-    vel_grid = num / jnp.where(den > 0, den, 1.0)[:, None]
+    vel_grid = safe_divide(num, den[:, None], SHEPARD_FLOOR)
     return vel_grid.T.reshape(3, M, M), den.reshape(M, M)
 
 
@@ -138,9 +134,9 @@ def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
     dirs = (-jnp.cos(az)[:, None] * outer[None, :] + jnp.sin(az)[:, None] * ez[None, :])
     taps = point + st.tap_radius * dirs  # (A, 3)
     r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
-    weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(_safe_norm(r2), st.h, 3), 0.0)
+    weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(safe_sqrt(r2), st.h, 3), 0.0)
     den = jnp.sum(weight, axis=1)
-    return (weight @ pressure) / jnp.where(den > 0, den, 1.0)
+    return safe_divide(weight @ pressure, den, SHEPARD_FLOOR)
 
 
 def sample(st: StationSpec, params: Params, particles):

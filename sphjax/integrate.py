@@ -7,8 +7,18 @@ import jax.numpy as jnp
 from sphjax import eos
 from sphjax.neighbors import make_space
 from sphjax.physics.rates import Rates, fluid_mask
+from sphjax.safe import safe_divide, safe_norm, safe_sqrt
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState
+
+#: accelerations (m/s^2) below this set no force bound on dt (it was a 1e-30 floor)
+A_FLOOR = 1e-30
+
+
+def _force_time_step(spec: Spec, h, a):
+    """dt_f = cfl_force sqrt(h / |a|); +inf (no bound) where |a| is zero, e.g. from rest,
+    with finite gradients there."""
+    return spec.time.cfl_force * jnp.sqrt(safe_divide(h, a, A_FLOOR, jnp.inf))
 
 
 def particle_time_steps(spec: Spec, params: Params, state: SimState, rates: Rates):
@@ -16,8 +26,7 @@ def particle_time_steps(spec: Spec, params: Params, state: SimState, rates: Rate
     its minimum (the particle that sets dt is its argmin)."""
     h = spec.smoothing_length
     fluid = fluid_mask(spec, state.particles)
-    a = jnp.sqrt(jnp.sum(rates.acceleration**2, axis=-1))
-    dt_f = spec.time.cfl_force * jnp.sqrt(h / jnp.maximum(a, 1e-30))
+    dt_f = _force_time_step(spec, h, safe_norm(rates.acceleration))
     c = eos.sound_speed(state.particles.density, params)
     speed = c + rates.signal_speed + 2.5 * params.nu / h
     dt_cv = spec.time.cfl_acoustic * h / speed
@@ -38,8 +47,7 @@ def time_step(spec: Spec, params: Params, state: SimState, rates: Rates):
     h = spec.smoothing_length
     fluid = fluid_mask(spec, state.particles)
     a2 = jnp.sum(rates.acceleration**2, axis=-1)
-    a_max = jnp.sqrt(jnp.max(jnp.where(fluid, a2, 0.0)))
-    dt_f = spec.time.cfl_force * jnp.sqrt(h / jnp.maximum(a_max, 1e-30))
+    dt_f = _force_time_step(spec, h, safe_sqrt(jnp.max(jnp.where(fluid, a2, 0.0))))
     c = eos.sound_speed(state.particles.density, params)
     speed = c + rates.signal_speed + 2.5 * params.nu / h
     dt_cv = spec.time.cfl_acoustic * jnp.min(jnp.where(fluid, h / speed, jnp.inf))

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 from jax_md import partition, space
 
+from sphjax.safe import safe_norm
+
 
 @dataclasses.dataclass(frozen=True)
 class Domain:
@@ -150,9 +152,7 @@ def gather_pairs(idx, position, displacement, dense: bool = True, rows=None) -> 
         b = jnp.where(mask, b, a)
         x_ab = displacement(position[a], position[b])
         rows = None
-    r2 = jnp.sum(x_ab**2, axis=-1)
-    # double-where: sqrt has an infinite derivative at 0 (self / padded slots)
-    r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
+    r = safe_norm(x_ab)  # self and padded slots have r = 0, where sqrt' is infinite
     return Pairs(a, b, mask, x_ab, r, rows)
 
 

@@ -27,6 +27,7 @@ import math
 
 import jax.numpy as jnp
 
+from sphjax.safe import safe_divide, safe_sqrt
 from sphjax.spec import OpenSpec, Spec
 from sphjax.state import Kind, Params, SimState, Status
 
@@ -47,7 +48,7 @@ def inlet_coordinates(open_spec: OpenSpec, position):
     s = rel @ normal
     perp = rel - s[:, None] * normal
     r2 = jnp.sum(perp**2, axis=-1)
-    r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
+    r = safe_sqrt(r2)
     return s, r
 
 
@@ -93,7 +94,7 @@ def inflow_density(open_spec: OpenSpec, params: Params, particles, s_in):
     near = (particles.kind == Kind.FLUID) & (s_in >= 0) & (s_in < open_spec.inflow_slab)
     m = jnp.where(near, particles.mass, 0.0)
     total = jnp.sum(m)
-    mean = jnp.sum(m * particles.density) / jnp.where(total > 0, total, 1.0)
+    mean = safe_divide(jnp.sum(m * particles.density), total)
     return jnp.where(total > 0, mean, params.rho0)
 
 

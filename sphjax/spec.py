@@ -11,6 +11,7 @@ import dataclasses
 import jax.numpy as jnp
 
 from sphjax.neighbors import Domain, NeighborSpec
+from sphjax.safe import safe_sqrt
 
 #: Effects a scene may name. Continuity, pressure and the equation of state always run.
 EFFECTS = {
@@ -98,7 +99,7 @@ class Containment:
         perp = rel - jnp.sum(rel * direction, axis=-1, keepdims=True) * direction
         r2 = jnp.sum(perp**2, axis=-1)
         # double-where: sqrt has an infinite derivative on the axis
-        return self.radius - jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)
+        return self.radius - safe_sqrt(r2)
 
 
 @dataclasses.dataclass(frozen=True)

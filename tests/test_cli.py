@@ -1,9 +1,14 @@
 """`sphjax run` end to end: documented HDF5 output, failure report, invalid input."""
 
+import os
+import signal
+import time
+
 import numpy as np
+import pytest
 from helpers import CONFIGS
 
-from sphjax import cli, io
+from sphjax import checkpoint, cli, io
 
 
 def test_run_writes_documented_output(tmp_path):
@@ -53,3 +58,94 @@ def test_open_channel_runs_from_the_cli_and_records_fluxes(tmp_path):
     # plug inflow U = 1 through a gap d = 1 of rho0 = 1 fluid: 0.3 kg per metre in 0.3 s,
     # counted as whole columns of 8 particles (1/8 kg each)
     assert abs(last["mass_in"] - 0.3) <= 1.0 / 8 + 1e-6
+
+
+TG_SHORT = ["--set", "geometry.resolution=16", "--set", "time.end_time=0.1",
+            "--set", "run.chunk_steps=10", "--set", "output.every_steps=10", "--no-progress"]
+
+
+def _run_tg(out, *extra):
+    return cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(out), *TG_SHORT,
+                     *extra])
+
+
+def test_an_earlier_run_is_refused_untouched_unless_overwrite(tmp_path, capsys):
+    assert _run_tg(tmp_path) == 0
+    (tmp_path / "report").mkdir()
+    (tmp_path / "report" / "summary.md").write_text("an earlier report")
+    (tmp_path / "notes.txt").write_text("the user's own file")
+    before = {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()}
+    h5_bytes = (tmp_path / "run.h5").read_bytes()
+    code = _run_tg(tmp_path, "--set", "geometry.resolution=8")
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "already holds a run" in err and "--overwrite" in err and "--resume" in err
+    assert len(err.strip().splitlines()) == 1
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()} == before
+    assert (tmp_path / "run.h5").read_bytes() == h5_bytes
+    # --overwrite replaces what a run writes (report included), nothing else
+    assert _run_tg(tmp_path, "--overwrite", "--set", "geometry.resolution=8") == 0
+    assert io.read_run(tmp_path)["config"]["geometry"]["resolution"] == 8
+    assert not (tmp_path / "report").exists()
+    assert (tmp_path / "notes.txt").read_text() == "the user's own file"
+
+
+def test_overwrite_with_an_invalid_scene_deletes_nothing(tmp_path):
+    assert _run_tg(tmp_path) == 0
+    h5_bytes = (tmp_path / "run.h5").read_bytes()
+    assert _run_tg(tmp_path, "--overwrite", "--set", "fluid.nu=-1.0") == 1
+    assert (tmp_path / "run.h5").read_bytes() == h5_bytes
+
+
+def test_unwritable_out_is_one_line_before_the_scene_is_built(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for out in (blocker, blocker / "below"):
+        # an invalid scene as well: the --out check must come first
+        code = cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(out),
+                         "--set", "fluid.nu=-1.0"])
+        assert code == 1
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(out) in err and "fluid.nu" not in err
+
+
+def _interrupt_after(monkeypatch, chunks, signum):
+    """Deliver ``signum`` to this process during the run's chunk number ``chunks + 1``."""
+    calls = {"n": 0}
+    advance = cli.Runner.advance
+
+    def interrupted(self, params, state, t_end):
+        calls["n"] += 1
+        if calls["n"] > chunks:
+            os.kill(os.getpid(), signum)
+            time.sleep(1.0)  # the handler raises here, as inside a real chunk
+        return advance(self, params, state, t_end)
+
+    monkeypatch.setattr(cli.Runner, "advance", interrupted)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
+        tmp_path, monkeypatch, capsys, signum):
+    _interrupt_after(monkeypatch, 2, signum)
+    code = _run_tg(tmp_path, "--set", "output.every_steps=1000")
+    assert code == 130
+    err = capsys.readouterr().err
+    assert f"continue with: sphjax run --resume {tmp_path}" in err
+    assert "Traceback" not in err
+    ck = checkpoint.load(tmp_path)
+    assert int(ck.state.step) == 20  # two whole chunks of 10 steps
+    snaps = io.read_run(tmp_path)["snapshots"]
+    assert snaps[-1]["step"] == 20
+    np.testing.assert_array_equal(snaps[-1]["position"], np.asarray(ck.state.particles.position))
+    monkeypatch.undo()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the CLI restored it
+    # the resumed run reaches the end state of an uninterrupted one
+    assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 0
+    assert _run_tg(tmp_path / "whole") == 0
+    resumed = io.read_run(tmp_path)["snapshots"][-1]
+    whole = io.read_run(tmp_path / "whole")["snapshots"][-1]
+    assert resumed["step"] == whole["step"]
+    # float32 on the CPU: the restored list gives the same pairs, so the same numbers up
+    # to the order of summation in a rebuilt list (1e-6 m is 1e-4 dx at 16 across)
+    np.testing.assert_allclose(resumed["position"], whole["position"], atol=1e-6)

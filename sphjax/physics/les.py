@@ -23,6 +23,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
+from sphjax.safe import safe_sqrt
 
 
 def velocity_gradient(pairs: Pairs, within, grad_f, v_ab, volume_b, n: int):
@@ -39,7 +40,7 @@ def stress(grad, density, params, h: float):
     d = grad.shape[-1]
     strain = 0.5 * (grad + jnp.swapaxes(grad, -1, -2))
     s2 = 2.0 * jnp.sum(strain**2, axis=(-1, -2))
-    s_mag = jnp.sqrt(jnp.where(s2 > 0, s2, 1.0)) * (s2 > 0)  # safe gradient at |S| = 0
+    s_mag = safe_sqrt(s2)  # a zero gradient at |S| = 0
     delta = params.les_filter * h
     nu_t = (params.les_cs * delta) ** 2 * s_mag
     eye = jnp.eye(d, dtype=grad.dtype)

@@ -54,6 +54,7 @@ import jax.numpy as jnp
 from sphjax import eos, kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 from sphjax.physics.context import PairContext
+from sphjax.safe import SHEPARD_FLOOR, safe_divide
 from sphjax.spec import OpenSpec
 from sphjax.state import Kind, Params, Particles
 
@@ -103,10 +104,10 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     up = flowing & (s_ab > 0)
     w_up = jnp.where(up, -vol_b * ctx.grad_f * s_ab, 0.0)
     norm = pair_sum(w_up * s_ab, pairs, n)
-    norm = jnp.where(norm > 0, norm, 1.0)
 
     def d_dn(phi, phi_b):
-        return pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n) / norm
+        return safe_divide(pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n), norm,
+                           SHEPARD_FLOOR)
 
     rho_a = particles.density[rows]
     c = eos.sound_speed(rho_a, params)

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
+from sphjax.safe import SHEPARD_FLOOR, safe_divide
 from sphjax.state import Kind, flowing
 
 
@@ -63,16 +64,17 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
     fluid_b = flowing(kind_b) & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
-    safe_total = jnp.where(total > 0, total, 1.0)
-    mean_v = pair_sum(weight[..., None] * velocity_b, pairs, n) / safe_total[:, None]
+    floor = SHEPARD_FLOOR * kernels.w(jnp.zeros((), total.dtype), h, dim)
+    mean_v = safe_divide(pair_sum(weight[..., None] * velocity_b, pairs, n),
+                         total[:, None], floor)
     velocity = particles.velocity[rows]
-    wall = (particles.kind[rows] == Kind.WALL) & (total > 0)
+    wall = (particles.kind[rows] == Kind.WALL) & (total > floor)
     if surface is None:
         ratio = 1.0
     else:
         x_a = particles.position[rows]
         x_b = take_a(pairs, particles.position) - pairs.x_ab  # the image next to a
-        mean_d = pair_sum(weight * surface.depth(x_b), pairs, n) / safe_total
+        mean_d = safe_divide(pair_sum(weight * surface.depth(x_b), pairs, n), total, floor)
         ratio = (-surface.depth(x_a) / jnp.maximum(mean_d, 0.5 * dx))[:, None]
     return jnp.where(wall[:, None], velocity - ratio * (mean_v - velocity), velocity)
 
@@ -88,5 +90,5 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
     head = rho_b * jnp.sum(pairs.x_ab * params.body_force, axis=-1)  # g . (x_w - x_f)
     total = pair_sum(weight, pairs, n)
     summed = pair_sum(weight * (p_b + head), pairs, n)
-    seen = total > 0
-    return summed / jnp.where(seen, total, 1.0), seen
+    floor = SHEPARD_FLOOR * kernels.w(jnp.zeros((), total.dtype), h, dim)
+    return safe_divide(summed, total, floor), total > floor

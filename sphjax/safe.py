@@ -1,0 +1,40 @@
+"""Gradient-safe division and norm: the one place every normalisation goes through.
+
+Reverse mode differentiates both branches of a ``jnp.where``. A Shepard denominator
+``d = sum_b W_ab`` that is positive but tiny (a lone neighbour at r just under the
+support: W ~ 1e-26 in float32) gives a finite ``n / d`` forward, but the backward pass
+forms ``-n / d**2``, whose ``d**2`` underflows to 0: inf * 0 = NaN in every gradient
+(the float32 no-slip walls of issue 26). ``safe_divide`` treats any ``d <= floor`` as no
+denominator at all, in the value and the gradient alike (the "double where"); ``floor``
+is a physical scale given by the caller (``SHEPARD_FLOOR`` of a full kernel sum), so the
+forward result only changes where the old one was round-off anyway.
+
+``safe_norm`` is |x| with a zero (not NaN) gradient at x = 0, where sqrt' is infinite.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+#: a kernel-weighted sum below this fraction of a full one (1e-6; float32 resolves 1e-7
+#: of a sum) has no neighbour worth normalising by
+SHEPARD_FLOOR = 1e-6
+
+
+def safe_divide(num, den, floor=0.0, fallback=0.0):
+    """``num / den`` where ``den > floor``, ``fallback`` elsewhere, with finite gradients
+    on both sides (the denominator that reaches the division is never below ``floor``).
+    Broadcasts like ``num / den``; give ``den[..., None]`` for a vector ``num``."""
+    ok = den > floor
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
+
+
+def safe_sqrt(x):
+    """sqrt(x) for x >= 0, 0 with a zero gradient at x = 0."""
+    ok = x > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+
+
+def safe_norm(x, axis=-1):
+    """Euclidean norm along ``axis``, with a zero gradient at the zero vector."""
+    return safe_sqrt(jnp.sum(x**2, axis=axis))

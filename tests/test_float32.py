@@ -1,0 +1,52 @@
+"""Float32 with x64 off, as users run: gradients stay finite (issue 26).
+
+The cases run in a subprocess (``tests/float32_cases.py``) because this suite turns x64
+on for its float64 references. Before ``sphjax.safe`` the first two were NaN: a Shepard
+denominator of ~1e-26 whose square underflows in the backward pass (no_slip walls), and
+sqrt'(0) of the force bound on dt at zero acceleration (a start from rest).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).with_name("float32_cases.py")
+
+
+@pytest.fixture(scope="module")
+def float32_runs():
+    env = dict(os.environ, JAX_ENABLE_X64="0")
+    out = subprocess.run([sys.executable, str(SCRIPT)], env=env, capture_output=True,
+                         text=True, timeout=900, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_the_cases_ran_in_the_users_mode(float32_runs):
+    assert float32_runs["x64"] is False and float32_runs["float_default"] == "float32"
+    for case in ("poiseuille", "taylor_green_from_rest", "bend_coarse"):
+        assert float32_runs[case]["dtypes"] == ["float32"], case
+
+
+@pytest.mark.parametrize("case", ["poiseuille", "taylor_green_from_rest", "bend_coarse"])
+def test_float32_gradient_is_finite_and_nonzero(float32_runs, case):
+    run = float32_runs[case]
+    assert run["finite"], run
+    # a gradient that is finite because it is identically zero would hide a cut graph
+    assert all(g != 0.0 for g in run["grad"].values()), run
+
+
+def test_float32_poiseuille_gradient_matches_float64(float32_runs):
+    sys.path.insert(0, str(SCRIPT.parent))
+    import float32_cases
+
+    ref = float32_cases.poiseuille("float64")
+    got = float32_runs["poiseuille"]
+    # 100 float32 steps of an O(1) flow: the issue's bound is 2 %; measured 3e-6 relative
+    np.testing.assert_allclose(got["grad"]["nu"], ref["grad"]["nu"], rtol=0.02)
+    np.testing.assert_allclose(got["loss"], ref["loss"], rtol=1e-4)
