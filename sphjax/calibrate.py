@@ -541,6 +541,7 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
         (value, aux), g = value_and_grad(theta, base, target)
         _check_aux(aux, i)
         values = np.exp(np.asarray(theta))
+        _check_finite(i, names, values, float(value), np.asarray(g), history, out)
         # d loss / d p = d loss / d theta / p
         row = dict(iteration=i, loss=float(value), wall_s=time.perf_counter() - t0)
         row.update({n: float(values[k]) for k, n in enumerate(names)})
@@ -595,6 +596,32 @@ def main(args) -> int:
           + (f"; last evaluated loss {last['loss']:.4g}" if last else "")
           + f"; output {args.out}")
     return 0
+
+
+class NonFiniteGradient(RuntimeError):
+    """The loss or a gradient component was NaN or inf; nothing was updated with it."""
+
+
+def _check_finite(i: int, names, values, loss: float, grad, history: list, out):
+    """Stop before a NaN or inf reaches the optimiser (it would make theta NaN for good),
+    naming the iteration, the parameters and the last good values; the history so far
+    is written and the checkpoint keeps the parameters of this iteration."""
+    bad = [n for n, gk in zip(names, grad, strict=True) if not np.isfinite(gk)]
+    if np.isfinite(loss) and not bad:
+        return
+    what = "the loss" if not np.isfinite(loss) else "d loss / d " + ", ".join(bad)
+    at = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, values, strict=True))
+    msg = f"iteration {i}: {what} is not finite at {at}; nothing was updated"
+    if history:
+        last = history[-1]
+        msg += (f"; the last finite iteration was {last['iteration']} (loss "
+                f"{last['loss']:.6g} at " + ", ".join(f"{n} = {last[n]:.6g}" for n in names)
+                + ")")
+    if out is not None:
+        if history:
+            write_history(out, history, names)
+        msg += f"; history and checkpoint kept in {out}"
+    raise NonFiniteGradient(msg)
 
 
 def _check_aux(aux, iteration: int):

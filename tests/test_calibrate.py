@@ -223,3 +223,40 @@ def test_notebook_executes():
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
                    for o in c.get("outputs", []))
     assert "final C_s" in text
+
+
+def test_a_non_finite_gradient_stops_calibration_with_the_last_good_values(
+        problem, tmp_path, monkeypatch):
+    """A NaN gradient component at iteration 2 stops the loop before Adam sees it; the
+    message names the iteration, the parameter and the last good values, and the
+    checkpoint and history on disk are those of the iterations before."""
+    real = cal.Problem.value_and_grad
+    calls = {"n": 0}
+
+    def poisoned(self, names):
+        fn = real(self, names)
+
+        def wrapped(theta, base, target):
+            (value, aux), g = fn(theta, base, target)
+            calls["n"] += 1
+            if calls["n"] == 3:  # iteration 2: d loss / d les_ci is NaN
+                g = g.at[1].set(np.nan)
+            return (value, aux), g
+
+        return wrapped
+
+    monkeypatch.setattr(cal.Problem, "value_and_grad", poisoned)
+    with pytest.raises(cal.NonFiniteGradient) as err:
+        cal.calibrate(problem, NAMES, start=START, iterations=5, out=tmp_path,
+                      progress=False)
+    msg = str(err.value)
+    assert msg.startswith("iteration 2: d loss / d les_ci is not finite")
+    assert "the last finite iteration was 1" in msg and str(tmp_path) in msg
+    history = (tmp_path / "history.csv").read_text().strip().splitlines()
+    assert len(history) == 1 + 2  # header and iterations 0, 1
+    monkeypatch.undo()
+    theta, _, saved = cal.load_state(tmp_path / cal.CHECKPOINT, NAMES,
+                                     cal.default_optimizer().init(np.zeros(2)))
+    assert len(saved) == 2 and np.all(np.isfinite(np.asarray(theta)))
+    # the checkpoint holds the parameters iteration 2 was evaluated at, finite
+    assert f"les_cs = {float(np.exp(theta[0])):.6g}" in msg
