@@ -267,12 +267,16 @@ def main(argv=None) -> int:
     cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     keys = sub.add_parser("keys", help="print the documented config keys (markdown)")
     del keys
-    plot = sub.add_parser("plot", help="figures, profiles.csv and summary.md of a bend run")
+    plot = sub.add_parser("plot", help="particle figures of any run; for a bend run also "
+                          "profiles.csv, the station figures and summary.md")
     plot.add_argument("run_dir", help="run directory (or its run.h5)")
     plot.add_argument("--data", default=None, metavar="CSV",
                       help="measured profiles to overlay (station,direction,r_over_D,"
-                           "v_over_vB[,vrms_over_vB])")
+                           "v_over_vB[,vrms_over_vB]; bend runs)")
     plot.add_argument("--out", default=None, help="report directory (default RUN_DIR/report)")
+    plot.add_argument("--snapshots", default=None, metavar="I,J,...|all",
+                      help="snapshots to draw as particle figures: comma-separated indices "
+                           "(negative from the end) or 'all' (default: first, middle, last)")
     args = parser.parse_args(argv)
     if args.command == "keys":
         print(config_mod.schema_markdown())
@@ -281,8 +285,8 @@ def main(argv=None) -> int:
         from sphjax import report
 
         try:
-            out = report.write_report(args.run_dir, args.data, args.out)
-        except (ValueError, OSError) as err:
+            out = report.write_report(args.run_dir, args.data, args.out, args.snapshots)
+        except (ValueError, OSError, KeyError) as err:
             print(f"sphjax plot: {err}", file=sys.stderr)
             return 1
         print(f"report written to {out}")

@@ -1,14 +1,22 @@
-"""HDF5 output. One file ``DIR/run.h5`` per run; the format is documented in the README.
+"""HDF5 output, with an XDMF index for ParaView. One file ``DIR/run.h5`` per run (the
+format is documented in the README) and next to it ``DIR/run.xdmf``.
 
-Layout::
+Layout of ``run.h5``::
 
     /                      attrs: config (resolved TOML as JSON), source (scene file text),
                                   versions (JSON: sphjax, jax, jax-md, numpy, h5py),
-                                  dx, h, dim
-    /snapshots/NNNNNN/     attrs: time (s), step, mass_in, mass_out (kg, fluid mass
-                                  through the inlet / outlet plane since the start)
+                                  dx (m), h (m), dim, units (JSON {attr: unit})
+        polyvertex (N,) int32  0 .. N-1: the vertex list run.xdmf's Polyvertex
+                               topology points at (ParaView draws no point without it)
+    /snapshots/NNNNNNNN/   (NNNNNNNN = the step, zero-padded)
+                           attrs: time (s), step, mass_in, mass_out (kg, fluid mass
+                                  through the inlet / outlet plane since the start),
+                                  units (JSON {attr: unit}: time s, step 1, mass_in kg,
+                                  mass_out kg)
         position (N, d) m, velocity (N, d) m/s, density (N,) kg/m^3,
-        pressure (N,) Pa, kind (N,) int32 (sphjax.Kind values)
+        pressure (N,) Pa, kind (N,) int32 (sphjax.Kind values), mass (N,) kg,
+        velocity3 (N, 3) m/s (2D runs only: velocity with a zero z component, for
+        ParaView; see ``write_xdmf``)
     /failure               attrs: report (only when a guard stopped the run)
     /diagnostics/          (pipe_bend only) attrs: stations (JSON StationSpec), info (JSON:
                                   v_B, rho0, wall time, ...); datasets: the running sums
@@ -17,14 +25,28 @@ Layout::
                                   sphjax.diagnostics.Accumulators, rewritten with every
                                   snapshot
 
+Every dataset carries a ``units`` attribute: "m", "m/s", "kg/m^3", "Pa", "kg", or "1"
+(dimensionless: kind, polyvertex, the sample count and the Shepard coverage); the
+diagnostics sums carry the unit of one sample ("m/s", "m^2/s^2", "Pa"), summed over
+``count`` samples.
+
 Each snapshot group is written completely and the file is flushed before the run goes
-on, so a killed run leaves every finished snapshot readable.
+on, so a killed run leaves every finished snapshot readable. ``run.xdmf`` (XDMF 3) is
+rewritten from the file's contents after every snapshot (and when a run is resumed), by
+way of a temporary file and ``os.replace``, so it always lists exactly the snapshots in
+``run.h5``: a temporal collection of Polyvertex grids, one per snapshot, whose data items
+name ``run.h5`` by a relative path (the directory can be moved). Open it in ParaView
+with the "XDMF Reader" (Xdmf3ReaderS or Xdmf3ReaderT).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import stat
+import tempfile
+import xml.etree.ElementTree as ET
 from importlib import metadata
 from pathlib import Path
 
@@ -33,6 +55,20 @@ import numpy as np
 
 from sphjax import eos
 from sphjax.state import SimState
+
+#: ``units`` attribute of each snapshot dataset
+UNITS = {"position": "m", "velocity": "m/s", "velocity3": "m/s", "density": "kg/m^3",
+         "pressure": "Pa", "kind": "1", "mass": "kg"}
+#: units of the snapshot group's attributes (stored as JSON in its ``units`` attribute)
+SNAPSHOT_ATTR_UNITS = {"time": "s", "step": "1", "mass_in": "kg", "mass_out": "kg"}
+#: units of the root attributes (stored as JSON in the root ``units`` attribute)
+ROOT_ATTR_UNITS = {"dx": "m", "h": "m", "dim": "1"}
+#: units of the ``/diagnostics`` running sums (per sample; summed over ``count`` samples)
+DIAGNOSTICS_UNITS = {"count": "1", "velocity": "m/s", "streamwise_sq": "m^2/s^2",
+                     "coverage": "1", "wall_pressure": "Pa"}
+#: snapshot datasets that are derived for viewers and not returned by ``read_run``
+DERIVED = ("velocity3",)
+XDMF_NAME = "run.xdmf"
 
 
 def versions() -> dict:
@@ -45,17 +81,32 @@ def versions() -> dict:
     return out
 
 
+def _put(group, name: str, value, units: str):
+    group[name] = np.asarray(value)
+    group[name].attrs["units"] = units
+
+
+def _ensure_polyvertex(f, n: int):
+    if "polyvertex" in f and f["polyvertex"].shape == (n,):
+        return
+    if "polyvertex" in f:
+        del f["polyvertex"]
+    _put(f, "polyvertex", np.arange(n, dtype=np.int32), "1")
+
+
 class RunWriter:
-    """Append snapshots of one run to ``out_dir/run.h5``."""
+    """Append snapshots of one run to ``out_dir/run.h5`` and keep ``out_dir/run.xdmf``
+    in step with it."""
 
     def __init__(self, out_dir: str | Path, scene, resume_step: int | None = None):
         """A new ``run.h5``; with ``resume_step`` an existing, readable one is continued
         (snapshots after that step, written before a crash, are dropped: the resumed run
-        writes them again)."""
+        writes them again, and ``run.xdmf`` is rewritten for the snapshots kept)."""
         self.path = Path(out_dir) / "run.h5"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.scene = scene
         if resume_step is not None and self._continue(resume_step):
+            write_xdmf(self.path)
             return
         with h5py.File(self.path, "w") as f:
             f.attrs["config"] = json.dumps(scene.config)
@@ -64,7 +115,10 @@ class RunWriter:
             f.attrs["dx"] = scene.spec.dx
             f.attrs["h"] = scene.spec.h
             f.attrs["dim"] = scene.spec.dim
+            f.attrs["units"] = json.dumps(ROOT_ATTR_UNITS)
+            _ensure_polyvertex(f, int(scene.particles.position.shape[0]))
             f.create_group("snapshots")
+        write_xdmf(self.path)
 
     def _continue(self, resume_step: int) -> bool:
         try:
@@ -75,6 +129,7 @@ class RunWriter:
                         del snaps[name]
                 if "failure" in f:
                     del f["failure"]
+                _ensure_polyvertex(f, int(self.scene.particles.position.shape[0]))
                 f.flush()
         except (OSError, KeyError):
             if self.path.exists():  # keep what is there, start a fresh file
@@ -94,12 +149,20 @@ class RunWriter:
             g.attrs["step"] = int(state.step)
             g.attrs["mass_in"] = float(state.mass_in)
             g.attrs["mass_out"] = float(state.mass_out)
-            g["position"] = np.asarray(p.position)
-            g["velocity"] = np.asarray(p.velocity)
-            g["density"] = np.asarray(p.density)
-            g["pressure"] = np.asarray(eos.pressure(p.density, params))
-            g["kind"] = np.asarray(p.kind)
+            g.attrs["units"] = json.dumps(SNAPSHOT_ATTR_UNITS)
+            position = np.asarray(p.position)
+            velocity = np.asarray(p.velocity)
+            _put(g, "position", position, UNITS["position"])
+            _put(g, "velocity", velocity, UNITS["velocity"])
+            if velocity.shape[1] == 2:
+                _put(g, "velocity3", np.pad(velocity, ((0, 0), (0, 1))), UNITS["velocity3"])
+            _put(g, "density", p.density, UNITS["density"])
+            _put(g, "pressure", eos.pressure(p.density, params), UNITS["pressure"])
+            _put(g, "kind", p.kind, UNITS["kind"])
+            _put(g, "mass", p.mass, UNITS["mass"])
+            _ensure_polyvertex(f, position.shape[0])  # files from before run.xdmf
             f.flush()
+        write_xdmf(self.path)
         return name
 
     def write_diagnostics(self, stations, acc, info: dict | None = None):
@@ -111,7 +174,7 @@ class RunWriter:
             g.attrs["stations"] = json.dumps(dataclasses.asdict(stations))
             g.attrs["info"] = json.dumps(info or {})
             for name, value in acc._asdict().items():
-                g[name] = np.asarray(value)
+                _put(g, name, value, DIAGNOSTICS_UNITS.get(name, "1"))
             f.flush()
 
     def write_failure(self, report: str):
@@ -120,20 +183,135 @@ class RunWriter:
             g.attrs["report"] = report
 
 
-def read_run(path: str | Path) -> dict:
-    """Load a run file: {'config', 'versions', 'snapshots': [dict(time, step, ...)]}."""
+def _number_type(dtype: np.dtype) -> dict:
+    """XDMF NumberType and Precision (bytes) of a numpy dtype."""
+    dtype = np.dtype(dtype)
+    kind = {"f": "Float", "i": "Int", "u": "UInt"}.get(dtype.kind)
+    if kind is None:
+        raise TypeError(f"no XDMF number type for {dtype}")
+    if dtype.itemsize == 1:
+        kind = {"Int": "Char", "UInt": "UChar"}[kind]
+    return {"NumberType": kind, "Precision": str(dtype.itemsize)}
+
+
+def _data_item(parent, h5_name: str, dataset) -> ET.Element:
+    item = ET.SubElement(parent, "DataItem", Format="HDF",
+                         Dimensions=" ".join(str(n) for n in dataset.shape),
+                         **_number_type(dataset.dtype))
+    item.text = f"{h5_name}:{dataset.name}"
+    return item
+
+
+def _snapshot_grid(parent, h5_name: str, f, g) -> None:
+    n, dim = g["position"].shape
+    grid = ET.SubElement(parent, "Grid", Name=f"step {int(g.attrs['step'])}",
+                         GridType="Uniform")
+    # repr: the shortest text that reads back as the same double
+    ET.SubElement(grid, "Time", Value=repr(float(g.attrs["time"])))
+    topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex",
+                         NumberOfElements=str(n), NodesPerElement="1")
+    # ParaView's XDMF3 reader builds cells only from an explicit vertex list: with
+    # NumberOfElements alone it loads the points but no cells, and draws nothing
+    _data_item(topo, h5_name, f["polyvertex"])
+    geo = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
+    _data_item(geo, h5_name, g["position"])
+    # ParaView's XDMF3 reader (vtkXdmf3DataSet) makes an attribute the active vector
+    # field only when it has 3 components per node; a 2-component "Vector" comes in as a
+    # plain 2-component array that Glyph and Stream Tracer cannot orient by. XY geometry
+    # is padded to z = 0 by the reader itself, so for 2D runs the velocity is written
+    # padded too (velocity3) and declared as a Vector of N x 3.
+    vel = g["velocity3"] if dim == 2 and "velocity3" in g else g["velocity"]
+    if vel.shape[1] == 3:
+        att = ET.SubElement(grid, "Attribute", Name="velocity", AttributeType="Vector",
+                            Center="Node")
+    else:  # a 2D snapshot from before velocity3 was written: an array, not a Vector
+        att = ET.SubElement(grid, "Attribute", Name="velocity", AttributeType="Matrix",
+                            Center="Node")
+    _data_item(att, h5_name, vel)
+    for name in ("density", "pressure", "kind", "mass"):
+        if name in g:
+            att = ET.SubElement(grid, "Attribute", Name=name, AttributeType="Scalar",
+                                Center="Node")
+            _data_item(att, h5_name, g[name])
+
+
+def write_xdmf(path: str | Path) -> Path:
+    """(Re)write ``run.xdmf`` next to ``run.h5`` (``path``: the file or its directory)
+    from the snapshots the file holds now; returns the XDMF path. Written to a temporary
+    file in the same directory and moved into place, so a reader never sees half a file.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "run.h5"
+    xdmf = path.with_name(XDMF_NAME)
+    root = ET.Element("Xdmf", Version="3.0")
+    domain = ET.SubElement(root, "Domain")
+    series = ET.SubElement(domain, "Grid", Name="snapshots", GridType="Collection",
+                           CollectionType="Temporal")
     with h5py.File(path, "r") as f:
-        snaps = []
-        for name in sorted(f["snapshots"]):
-            g = f["snapshots"][name]
-            snap = {k: g[k][()] for k in g}
-            snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]),
-                        mass_in=float(g.attrs.get("mass_in", 0.0)),
-                        mass_out=float(g.attrs.get("mass_out", 0.0)))
-            snaps.append(snap)
+        snaps = f["snapshots"]
+        for name in sorted(snaps, key=lambda k: int(snaps[k].attrs["step"])):
+            _snapshot_grid(series, path.name, f, snaps[name])
+    ET.indent(root)
+    text = '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, "unicode") + "\n"
+    fd, tmp = tempfile.mkstemp(dir=xdmf.parent, prefix=f".{XDMF_NAME}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as out:
+            out.write(text)
+        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))  # as run.h5, not mkstemp's 0600
+        os.replace(tmp, xdmf)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return xdmf
+
+
+def _h5_path(path: str | Path) -> Path:
+    path = Path(path)
+    return path / "run.h5" if path.is_dir() else path
+
+
+def _snapshot(g) -> dict:
+    snap = {k: g[k][()] for k in g if k not in DERIVED}
+    snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]),
+                mass_in=float(g.attrs.get("mass_in", 0.0)),
+                mass_out=float(g.attrs.get("mass_out", 0.0)))
+    return snap
+
+
+def snapshot_index(path: str | Path) -> list[dict]:
+    """[dict(name, time, step)] of a run's snapshots in step order, without their data."""
+    with h5py.File(_h5_path(path), "r") as f:
+        snaps = f["snapshots"]
+        return [dict(name=k, time=float(snaps[k].attrs["time"]),
+                     step=int(snaps[k].attrs["step"])) for k in sorted(snaps)]
+
+
+def read_snapshot(path: str | Path, name: str) -> dict:
+    """One snapshot (``name`` as in ``snapshot_index``), as in ``read_run``."""
+    with h5py.File(_h5_path(path), "r") as f:
+        return _snapshot(f["snapshots"][name])
+
+
+def read_attrs(path: str | Path) -> dict:
+    """The root attributes of a run file: {'config', 'dx', 'h', 'dim'} (no snapshots)."""
+    with h5py.File(_h5_path(path), "r") as f:
+        return {"config": json.loads(f.attrs["config"]), "dx": float(f.attrs["dx"]),
+                "h": float(f.attrs["h"]), "dim": int(f.attrs["dim"])}
+
+
+def read_diagnostics(path: str | Path) -> dict | None:
+    """The ``/diagnostics`` group as in ``read_run`` (None without one), no snapshots."""
+    with h5py.File(_h5_path(path), "r") as f:
+        return _read_diagnostics(f)
+
+
+def read_run(path: str | Path) -> dict:
+    """Load a run file: {'config', 'versions', 'snapshots': [dict(time, step, position,
+    velocity, density, pressure, kind, mass, ...)], 'failure', 'diagnostics'} (``mass``
+    is absent in files written before it was; units in the module docstring)."""
+    with h5py.File(_h5_path(path), "r") as f:
+        snaps = [_snapshot(f["snapshots"][name]) for name in sorted(f["snapshots"])]
         return {
             "config": json.loads(f.attrs["config"]),
             "versions": json.loads(f.attrs["versions"]),
