@@ -44,10 +44,11 @@ class Domain:
 @dataclasses.dataclass(frozen=True)
 class NeighborSpec:
     """cutoff: kernel support h (m); skin: extra radius (m); format: 'dense'|'sparse'.
-    blocked: build the list (``sphjax.cells``: jax-md's cell test, in blocks of rows) and
-    evaluate the rates (``sphjax.physics.rates.by_rows``) in blocks of ``block_rows``
-    rows, so that no temporary grows with N x K; dense only. False: jax-md's build and
-    whole-list rates."""
+    build: 'cells' (``sphjax.cell_list``: particles sorted by cell, candidates from
+    contiguous runs, tested in blocks of ``block_rows``; dense only) or 'jax_md'
+    (``partition.neighbor_list``, for comparison and the sparse format).
+    blocked: evaluate the rates (``sphjax.physics.rates.by_rows``) in blocks of
+    ``block_rows`` rows, so that no temporary grows with N x K; dense only."""
 
     cutoff: float
     skin: float
@@ -55,6 +56,7 @@ class NeighborSpec:
     format: str = "dense"
     blocked: bool = False
     block_rows: int = 4096
+    build: str = "cells"
 
 
 def make_space(domain: Domain):
@@ -80,13 +82,20 @@ def make_space(domain: Domain):
 
 
 def neighbor_fn(domain: Domain, spec: NeighborSpec):
-    """jax-md ``NeighborListFns`` for this domain (cell list, skin, capacity)."""
-    if spec.blocked:
-        if spec.format != "dense":
-            raise ValueError("neighbors.blocked builds dense lists only")
-        from sphjax.cells import blocked_neighbor_fn
+    """jax-md ``NeighborListFns`` for this domain (cell list, skin, capacity).
 
-        return blocked_neighbor_fn(domain, spec)
+    A dense list is built by ``sphjax.cell_list`` unless ``spec.build == "jax_md"``, or
+    the box is too short along a periodic axis for its stencil (2s + 1 cells, see
+    ``cell_list.grid_for``), where jax-md's build (which needs 3 cells) is used."""
+    if spec.build not in ("cells", "jax_md"):
+        raise ValueError(f"neighbors.build: {spec.build!r}; accepted: 'cells', 'jax_md'")
+    if spec.blocked and spec.format != "dense":
+        raise ValueError("neighbors.blocked evaluates dense lists only")
+    if spec.format == "dense" and spec.build == "cells":
+        from sphjax import cell_list
+
+        if cell_list.grid_for(domain, spec.cutoff + spec.skin) is not None:
+            return cell_list.sorted_neighbor_fn(domain, spec)
     box = jnp.asarray(domain.box)
     if any(domain.periodic):
         disp, _ = space.periodic(box)

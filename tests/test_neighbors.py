@@ -4,12 +4,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_md import partition
 
 from sphjax import Kind, Particles, neighbors
 from sphjax.neighbors import Domain, NeighborSpec
 from sphjax.physics.rates import make_rates
 from sphjax.spec import Spec, TimeSpec
 from sphjax.state import Params
+
+PEC = partition.PartitionErrorCode
 
 
 def random_scene(dim, periodic, fmt, n_side=None):
@@ -85,42 +88,78 @@ def neighbour_sets(idx, n):
     return [frozenset(row[row < n].tolist()) for row in idx]
 
 
-def test_blocked_builder_lists_the_same_pairs_as_jax_md():
-    """Same cells, same test, blocks of rows: the same neighbours in every row, the same
-    capacities, at allocation and after a rebuild inside ``update``, on a bend (walls,
-    inflow, outflow, a parked reservoir; non-periodic 3D) with blocks not dividing N."""
+def _same_pairs_as_jax_md(domain, nspec, pos, moved):
+    """The sorted-cell build lists the same neighbours in every row as jax-md's, with the
+    same row capacity, at allocation and after a rebuild inside ``update``."""
+    import dataclasses
+
+    n = pos.shape[0]
+    ref = neighbors.neighbor_fn(domain, dataclasses.replace(nspec, build="jax_md"))
+    new = neighbors.neighbor_fn(domain, dataclasses.replace(nspec, build="cells"))
+    assert ref is not new and "cell_list" in new.allocate.__module__
+    a, b = ref.allocate(pos), new.allocate(pos)
+    assert b.idx.shape == a.idx.shape and not bool(b.did_buffer_overflow)
+    assert neighbour_sets(b.idx, n) == neighbour_sets(a.idx, n)
+    a2, b2 = jax.jit(ref.update)(moved, a), jax.jit(new.update)(moved, b)
+    assert not bool(b2.did_buffer_overflow)
+    assert np.array_equal(np.asarray(b2.reference_position), np.asarray(moved))  # rebuilt
+    assert neighbour_sets(b2.idx, n) == neighbour_sets(a2.idx, n)
+    return new, b
+
+
+def test_sorted_cell_build_lists_the_same_pairs_as_jax_md_on_the_bend():
+    """A bend (walls, inflow, outflow, a parked reservoir; non-periodic 3D) with blocks
+    of rows not dividing N."""
     import dataclasses
 
     from helpers import load
 
     sc = load("bend_re500_cpu", "geometry.resolution=4")
     pos = sc.particles.position
-    n = pos.shape[0]
-    ref = neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors)
-    blk = neighbors.neighbor_fn(sc.spec.domain, dataclasses.replace(
-        sc.spec.neighbors, blocked=True, block_rows=333))
-    a, b = ref.allocate(pos), blk.allocate(pos)
-    assert b.idx.shape == a.idx.shape and b.cell_list_capacity == a.cell_list_capacity
-    assert neighbour_sets(b.idx, n) == neighbour_sets(a.idx, n)
     rng = np.random.default_rng(3)
-    moved = pos + jnp.asarray(rng.uniform(-0.4, 0.4, pos.shape) * sc.spec.neighbors.skin,
-                              pos.dtype)
-    a2, b2 = jax.jit(ref.update)(moved, a), jax.jit(blk.update)(moved, b)
-    assert not bool(b2.did_buffer_overflow)
-    assert np.array_equal(np.asarray(b2.reference_position), np.asarray(moved))  # rebuilt
-    assert neighbour_sets(b2.idx, n) == neighbour_sets(a2.idx, n)
+    skin = sc.spec.neighbors.skin
+    moved = pos + jnp.asarray(rng.uniform(-0.4, 0.4, pos.shape) * skin, pos.dtype)
+    nspec = dataclasses.replace(sc.spec.neighbors, block_rows=333)
+    new, b = _same_pairs_as_jax_md(sc.spec.domain, nspec, pos, moved)
     # below half the skin nothing is rebuilt
-    still = jax.jit(blk.update)(pos + 0.1 * sc.spec.neighbors.skin, b)
+    still = jax.jit(new.update)(pos + 0.1 * skin, b)
     assert np.array_equal(np.asarray(still.reference_position), np.asarray(pos))
 
 
-def test_blocked_builder_flags_overflow():
-    spec, params, particles = random_scene(2, False, "blocked")
+@pytest.mark.parametrize("dim, n_side", [(2, 12), (3, 8)])
+def test_sorted_cell_build_wraps_periodic_axes(dim, n_side):
+    """Periodic boxes, particles on every seam: the stretches along the last axis wrap
+    in two parts (the 3D box is 2s + 2 cells wide, so a row of the stencil nearly spans
+    it and most particles' rows wrap)."""
+    from sphjax import cell_list
+
+    spec, params, particles = random_scene(dim, True, "dense", n_side)
+    reach = spec.neighbors.cutoff + spec.neighbors.skin
+    grid, s = cell_list.grid_for(spec.domain, reach)
+    assert grid.min() >= 2 * s + 1 and (dim == 2 or grid.max() == 2 * s + 2)
+    pos = particles.position
+    rng = np.random.default_rng(5)
+    side = np.asarray(spec.domain.box)
+    moved = jnp.asarray(np.mod(np.asarray(pos) + rng.uniform(-0.02, 0.02, pos.shape), side))
+    _same_pairs_as_jax_md(spec.domain, spec.neighbors, pos, moved)
+
+
+def test_a_periodic_box_too_short_for_the_stencil_uses_jax_md():
+    spec, params, particles = random_scene(3, True, "dense", 6)  # 2 cut-offs + skins
+    fn = neighbors.neighbor_fn(spec.domain, spec.neighbors)
+    assert "cell_list" not in fn.allocate.__module__
+
+
+def test_sorted_cell_build_flags_row_and_run_overflow():
+    spec, params, particles = random_scene(2, False, "dense")
     fn = neighbors.neighbor_fn(spec.domain, spec.neighbors)
     nbrs = fn.allocate(particles.position)
     centre = jnp.mean(particles.position, axis=0)
     crowded = centre + 0.5 * (particles.position - centre)  # four times the density
-    assert bool(fn.update(crowded, nbrs).did_buffer_overflow)
+    over = fn.update(crowded, nbrs)
+    assert bool(over.did_buffer_overflow)
+    code = int(over.error.code)
+    assert code & int(PEC.NEIGHBOR_LIST_OVERFLOW) and code & int(PEC.CELL_LIST_OVERFLOW)
     # re-allocation at the new positions has room again
     assert not bool(fn.update(crowded, fn.allocate(crowded)).did_buffer_overflow)
 

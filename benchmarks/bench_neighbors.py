@@ -1,0 +1,138 @@
+"""The neighbour build against one rates pass (a benchmark, not a test).
+
+    python benchmarks/bench_neighbors.py [--scene box|bend|both] [--side 31] [--repeats 5]
+        [--builds cells jax_md]
+
+Runs as users run: float32 with x64 off. For each build: the compile time of a forced
+rebuild (apart), the median of ``--repeats`` forced rebuilds and of as many rates passes
+(``jit(make_rates(spec))`` on the same list), their ratio, and the list's shape: pairs
+within the support h, slots per particle (K) and the width of a candidate run. The box
+is issue 27's: a 3D periodic Taylor-Green box, ``--side``^3 particles, support 3 dx,
+effects viscosity + summation_density + periodic. The bend is
+``configs/bend_re43000_cpu.toml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+L = 2 * math.pi  # the box side: JAX-SPH's 3D Taylor-Green box, where dt 0.0045 is stable
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import sphjax  # noqa: E402
+from sphjax.physics.rates import make_rates  # noqa: E402
+
+
+def box_scene(side: int, dtype: str = "float32"):
+    return sphjax.from_dict({
+        "scene": {"geometry": "periodic_box", "dimension": 3,
+                  "effects": ["viscosity", "summation_density", "periodic"]},
+        "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0},
+        "geometry": {"size": [L, L, L], "resolution": side},
+        "initial": {"jitter": 0.0},
+        "kernel": {"h_over_dx": 3.0},
+        "time": {"end_time": 1e9, "dt": 0.0045},
+        "run": {"dtype": dtype},
+    })
+
+
+def taylor_green_3d(scene):
+    """The scene's initial state with the 3D Taylor-Green velocity (box 2 pi, U = 1):
+    u = sin x cos y cos z, v = -cos x sin y cos z, w = 0."""
+    state = scene.initial_state()
+    x = state.particles.position
+    s, c = jnp.sin(x), jnp.cos(x)
+    v = jnp.stack([s[:, 0] * c[:, 1] * c[:, 2], -c[:, 0] * s[:, 1] * c[:, 2],
+                   jnp.zeros_like(x[:, 0])], axis=-1)
+    return state._replace(particles=state.particles._replace(velocity=v.astype(x.dtype)))
+
+
+def bend_scene():
+    return sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml", ["neighbors.blocked=false"])
+
+
+def _once(fn, *args):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
+def paired(build_fn, build_args, rates_fn, rates_args, repeats: int):
+    """Compile times, then ``repeats`` alternating (rebuild, rates) timings: medians and
+    the median ratio with its spread (min, max), paired so that drift cancels."""
+    c_build, c_rates = _once(build_fn, *build_args), _once(rates_fn, *rates_args)
+    tb, tr = [], []
+    for _ in range(repeats):
+        tb.append(_once(build_fn, *build_args))
+        tr.append(_once(rates_fn, *rates_args))
+    ratios = [b / r for b, r in zip(tb, tr, strict=True)]
+    med_b, med_r = statistics.median(tb), statistics.median(tr)
+    return dict(compile_build=c_build - med_b, compile_rates=c_rates - med_r, build_s=med_b,
+                rates_s=med_r, ratio=statistics.median(ratios), ratio_lo=min(ratios),
+                ratio_hi=max(ratios))
+
+
+def measure(scene, build: str, repeats: int) -> dict:
+    spec = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
+        scene.spec.neighbors, build=build))
+    nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
+    p = (taylor_green_3d(scene) if scene.spec.domain.periodic[0]
+         else scene.initial_state()).particles
+    nbrs = nf.allocate(p.position)
+    far = jnp.full_like(p.position, 1e3)
+
+    @jax.jit
+    def rebuild(position, nbrs):  # a reference far away: update must rebuild
+        return nf.update(position, nbrs.set(reference_position=far)).idx
+
+    rates = jax.jit(make_rates(spec))
+    timing = paired(rebuild, (p.position, nbrs), lambda *a: rates(*a).acceleration,
+                    (scene.params, p, nbrs.idx), repeats)
+    idx = np.asarray(nbrs.idx)
+    n = p.n
+    pos = np.asarray(p.position, np.float64)
+    real = idx < n
+    d = pos[:, None, :] - pos[np.minimum(idx, n - 1)]
+    box = np.asarray(spec.domain.box)
+    per = np.asarray(spec.domain.periodic)
+    d = np.where(per, d - box * np.round(d / box), d)
+    within = real & (np.sum(d**2, -1) < spec.h**2)
+    return dict(n=n, build=spec.neighbors.build, **timing, pairs_h=float(within.sum()) / n,
+                listed=float(real.sum()) / n, slots=idx.shape[1],
+                width=nbrs.cell_list_capacity)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scene", choices=("box", "bend", "both"), default="both")
+    ap.add_argument("--side", type=int, default=31)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--builds", nargs="+", default=["cells", "jax_md"])
+    a = ap.parse_args(argv)
+    print(f"devices: {jax.devices()}, x64 {jax.config.jax_enable_x64}; float32")
+    print("| scene | build | N | pairs within h | listed | slots K | run width | compile "
+          "rebuild (s) | rebuild (s) | rates pass (s) | rebuild / rates (min-max) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    scenes = {"box": lambda: box_scene(a.side), "bend": bend_scene}
+    for name in (("box", "bend") if a.scene == "both" else (a.scene,)):
+        for build in a.builds:
+            r = measure(scenes[name](), build, a.repeats)
+            print(f"| {name} | {build} | {r['n']} | {r['pairs_h']:.1f} | {r['listed']:.1f} | "
+                  f"{r['slots']} | {r['width']} | {r['compile_build']:.1f} | "
+                  f"{r['build_s']:.3f} | {r['rates_s']:.3f} | {r['ratio']:.2f} "
+                  f"({r['ratio_lo']:.2f}-{r['ratio_hi']:.2f}) |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

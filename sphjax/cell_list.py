@@ -1,0 +1,232 @@
+"""The default neighbour build: particles sorted by cell, candidates from trimmed runs.
+
+jax-md's dense build (``neighbors.build = "jax_md"``) tests every particle against the
+3^d neighbouring cells times the cell capacity and packs the result through an
+N x candidates array: at h = 3 dx in 3D that is ~2,300 candidates per particle for ~180
+pairs, and its temporaries (~100 KB per particle) set the memory of a whole step. This
+build finds the same pairs with a bounded, linear cost:
+
+1. cells of side >= (cut-off + skin) / s (``SUBDIVISION``) on a row-major grid; one
+   ``argsort`` of the cell ids puts the particles in cell order, and a cell's first
+   particle in that order is a cumulative count (two arrays the size of the grid);
+2. along the grid's last axis consecutive cells have consecutive ids, so each row of the
+   (2s + 1)^(d - 1) rows of the stencil is one contiguous stretch of the sorted order
+   (two where a periodic axis wraps). Each stretch is trimmed, per particle, to the
+   cells that the sphere of radius cut-off + skin reaches in that row: rows whose nearest
+   face is beyond the reach are dropped, and the others keep the cells within
+   sqrt(reach^2 - gap^2) along the last axis;
+3. a particle's stretches are laid end to end in ``width`` candidate slots (the list's
+   ``cell_list_capacity``, sized from the most candidates any particle has at
+   allocation), distances tested, and the pairs within reach packed into the K slots of
+   its row; blocks of ``neighbors.block_rows`` particles at a time (``lax.map``), in
+   cell order, so no temporary grows with N x candidates. At h = 3 dx and a skin of
+   0.5 dx in 3D that is ~350 candidates for ~180 pairs (s = 3).
+
+The result is jax-md's ``NeighborList`` (dense format, padding index N) with its
+``NeighborListFns`` interface: the rest of the engine (rebuild when a particle has moved
+half the skin, overflow flags, re-allocation with extra capacity, checkpoints) uses it
+unchanged, and rows are sized as jax-md sizes them. A row lists its neighbours in cell
+order, not jax-md's: sums agree to round-off, not bit for bit. Overflow of the rows
+(NEIGHBOR_LIST_OVERFLOW) or of the candidate slots (CELL_LIST_OVERFLOW) is flagged and
+recovered as jax-md's is: the host re-allocates with ``extra_capacity`` more slots
+(rows and candidates) and re-runs the chunk.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from sphjax.neighbors import Domain, NeighborSpec, make_space
+
+PEC = partition.PartitionErrorCode
+
+#: cells per cut-off + skin along each axis (s); candidates per particle at h = 3 dx,
+#: skin 0.5 dx in 3D (volume estimate): 451 at s = 2, 345 at 3, 297 at 4, for 180 pairs
+SUBDIVISION = 3
+
+#: headroom of the candidate slots over the most any particle had at allocation (the
+#: count over the trimmed stencil, ~2x the reach sphere's volume, varies less than a row's)
+CANDIDATE_MARGIN = 1.1
+
+
+def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
+    """(cells per axis, subdivision s) for a box, or None when a periodic axis is shorter
+    than 2s + 1 cells, the distinct cells a stencil needs (then jax-md's build is used:
+    a periodic axis under 2.5 cut-offs + skins long)."""
+    box = np.asarray(domain.box, float)
+    grid = np.maximum(np.floor(box * subdivision / reach).astype(np.int64), 1)
+    if np.any(np.asarray(domain.periodic, bool) & (grid < 2 * subdivision + 1)):
+        return None
+    return grid, subdivision
+
+
+def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.NeighborListFns:
+    """``NeighborListFns`` (allocate, update) of the sorted-cell build (dense format)."""
+    dim = domain.dim
+    reach = spec.cutoff + spec.skin
+    found = grid_for(domain, reach)
+    if found is None:
+        raise ValueError(f"box {domain.box} is too short along a periodic axis for the "
+                         f"sorted-cell build (cut-off + skin {reach:g} m)")
+    grid, s = found
+    box = np.asarray(domain.box, float)
+    cell_size = box / grid
+    periodic = np.asarray(domain.periodic, bool)
+    strides = np.cumprod(np.r_[1, grid[::-1][:-1]])[::-1].astype(np.int64)
+    n_cells = int(np.prod(grid))
+    if n_cells >= 2**31:
+        raise ValueError(f"{n_cells} cells do not fit int32 indices; raise the skin or "
+                         "use neighbors.build = \"jax_md\"")
+    # the stencil's rows: offsets on every axis but the last, which the stretches cover
+    rows_off = np.array(list(itertools.product(range(-s, s + 1), repeat=dim - 1)),
+                        np.int32).reshape(-1, dim - 1)
+    displacement, _ = make_space(domain)
+    block = int(spec.block_rows)
+    reach2 = reach**2
+    reach2_pad = (reach * (1 + 1e-5)) ** 2  # the trimming errs on the side of keeping
+    g = grid.astype(np.int32)
+
+    def cells_of(position):
+        c = jnp.floor(position / jnp.asarray(cell_size, position.dtype)).astype(jnp.int32)
+        c = jnp.clip(c, 0, jnp.asarray(g - 1))
+        return c, c @ jnp.asarray(strides, jnp.int32)
+
+    def stretches(x, c, start, count):
+        """(first, length), each (B, 2R): the stretches of the sorted order a particle at
+        ``x`` (B, d) in cell ``c`` must test, two per stencil row (the second is the part
+        past a periodic seam, else empty); length 0 for rows out of reach or off the grid."""
+        dtype = x.dtype
+        size = jnp.asarray(cell_size, dtype)
+        frac = x / size - c  # position inside the own cell, in cells
+        off = jnp.asarray(rows_off)  # (R, d - 1)
+        f = frac[:, None, :-1]
+        gap = jnp.maximum(jnp.maximum(off - f, -off - 1 + f), 0.0) * size[:-1]
+        gap2 = jnp.sum(gap**2, axis=-1)  # (B, R): squared distance to the row
+        half = jnp.sqrt(jnp.maximum(reach2_pad - gap2, 0.0))  # the reach along the row
+        slow = c[:, None, :-1] + off
+        per = jnp.asarray(periodic[:-1])
+        slow = jnp.where(per, slow % jnp.asarray(g[:-1]), slow)
+        live = (jnp.all((slow >= 0) & (slow < jnp.asarray(g[:-1])), axis=-1)
+                & (gap2 < reach2_pad))
+        base = jnp.clip(slow, 0, jnp.asarray(g[:-1] - 1)) @ jnp.asarray(strides[:-1],
+                                                                          jnp.int32)
+        xl = x[:, None, -1]
+        lo = jnp.floor((xl - half) / size[-1]).astype(jnp.int32)
+        hi = jnp.floor((xl + half) / size[-1]).astype(jnp.int32)
+        hi = jnp.minimum(hi, lo + 2 * s)  # never more cells than the grid holds distinct
+        last = int(g[-1])
+        if periodic[-1]:
+            a_lo = lo % last
+            a_hi = jnp.minimum(a_lo + hi - lo, last - 1)
+            b_hi = a_lo + hi - lo - last  # the wrapped part: cells 0 .. b_hi
+        else:
+            a_lo, a_hi = jnp.maximum(lo, 0), jnp.minimum(hi, last - 1)
+            b_hi = jnp.full_like(lo, -1)
+
+        def stretch(first_cell, last_cell, used):
+            i0 = base + jnp.clip(first_cell, 0, last - 1)
+            i1 = base + jnp.clip(last_cell, 0, last - 1)
+            first = start[i0]
+            return first, jnp.where(used & live, start[i1] + count[i1] - first, 0)
+
+        a_first, a_len = stretch(a_lo, a_hi, a_hi >= a_lo)
+        b_first, b_len = stretch(jnp.zeros_like(b_hi), b_hi, b_hi >= 0)
+        return (jnp.concatenate([a_first, b_first], -1),
+                jnp.concatenate([a_len, b_len], -1))
+
+    def build(position, max_neighbors: int, width: int, mode: str = "full"):
+        """mode "size": the most candidates of a particle; "count": (None, most pairs of a
+        row, most candidates); "full": (idx (N, K), most pairs, most candidates)."""
+        n = position.shape[0]
+        c, cid = cells_of(position)
+        order = jnp.argsort(cid).astype(jnp.int32)
+        count = jnp.zeros(n_cells, jnp.int32).at[cid].add(1)
+        start = (jnp.cumsum(count) - count).astype(jnp.int32)
+        pos_s, c_s = position[order], c[order]
+        n_blocks = -(-n // block)
+        t = jnp.arange(width, dtype=jnp.int32)
+
+        def one_block(rows):
+            real = rows < n
+            rows = jnp.minimum(rows, n - 1)
+            x = pos_s[rows]
+            first, length = stretches(x, c_s[rows], start, count)  # (B, 2R)
+            total = jnp.sum(length, axis=-1)
+            most_candidates = jnp.max(jnp.where(real, total, 0))
+            if mode == "size":
+                return most_candidates
+            # lay the stretches end to end: slot t belongs to the last stretch starting
+            # at or before t (empty stretches start nowhere)
+            offset = jnp.cumsum(length, axis=-1) - length
+            b_ix = jnp.arange(rows.shape[0])[:, None]
+            q = jnp.arange(length.shape[1], dtype=jnp.int32)
+            mark = jnp.full((rows.shape[0], width), -1, jnp.int32).at[
+                b_ix, jnp.where(length > 0, offset, width)].max(q, mode="drop")
+            q_t = jnp.maximum(jax.lax.cummax(mark, axis=1), 0)
+            j = (jnp.take_along_axis(first, q_t, axis=1) + t
+                 - jnp.take_along_axis(offset, q_t, axis=1))
+            ok = t < total[:, None]
+            j = jnp.clip(j, 0, n - 1)  # sorted slots
+            d = displacement(x[:, None, :], pos_s[j])
+            near = (ok & (jnp.sum(d**2, axis=-1) < reach2) & (j != rows[:, None])
+                    & real[:, None])
+            most = jnp.max(jnp.sum(near, axis=1))
+            if mode == "count":
+                return most, most_candidates
+            place = jnp.cumsum(near, axis=1) - 1
+            place = jnp.where(near & (place < max_neighbors), place, max_neighbors)
+            out = jnp.full((rows.shape[0], max_neighbors), n, jnp.int32)
+            out = out.at[b_ix, place].set(order[j], mode="drop")
+            return out, most, most_candidates
+
+        blocks = jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
+        if mode == "size":
+            return jnp.max(jax.lax.map(one_block, blocks))
+        if mode == "count":
+            most, longest = jax.lax.map(one_block, blocks)
+            return None, jnp.max(most), jnp.max(longest)
+        out, most, longest = jax.lax.map(one_block, blocks)
+        rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+        idx = out.reshape(-1, max_neighbors)[rank]  # back to slot order
+        return idx, jnp.max(most), jnp.max(longest)
+
+    build_jit = jax.jit(build, static_argnums=(1, 2, 3))  # one compile per capacity
+
+    def flags(error_code, most, longest, max_neighbors, width):
+        err = partition.PartitionError(error_code)
+        err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, most > max_neighbors)
+        return err.update(PEC.CELL_LIST_OVERFLOW, longest > width)
+
+    def allocate(position, extra_capacity: int = 0, **_):
+        position = jnp.asarray(position)
+        most_candidates = int(build_jit(position, 1, 1, "size"))
+        width = max(int(most_candidates * CANDIDATE_MARGIN + extra_capacity), 1)
+        _, most, _ = build_jit(position, 1, width, "count")
+        # sized as jax-md sizes its rows, so the two builds give the same shapes
+        max_neighbors = max(int(int(most) * spec.capacity_multiplier + extra_capacity), 1)
+        idx, most, longest = build_jit(position, max_neighbors, width)
+        return partition.NeighborList(
+            idx=idx, reference_position=position,
+            error=flags(jnp.zeros((), jnp.uint8), most, longest, max_neighbors, width),
+            cell_list_capacity=width, max_occupancy=max_neighbors,
+            format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
+            update_fn=update)
+
+    def update(position, nbrs, **_):
+        moved = displacement(position, nbrs.reference_position)
+        stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
+
+        def rebuild(_):
+            k, width = nbrs.max_occupancy, nbrs.cell_list_capacity
+            idx, most, longest = build(position, k, width)
+            return nbrs.set(idx=idx, reference_position=position,
+                            error=flags(nbrs.error.code, most, longest, k, width))
+
+        return jax.lax.cond(stale, rebuild, lambda _: nbrs, None)
+
+    return partition.NeighborListFns(allocate, update)
