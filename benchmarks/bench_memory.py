@@ -1,5 +1,9 @@
 """Device memory per particle of the full bend step, whole-list vs blocked (compile only).
 
+Runs as users run: float32 with x64 off. The list is the default build
+(``sphjax.cell_list``) in both variants; ``neighbors.blocked`` chooses whole-list or
+blocked rates.
+
     python benchmarks/bench_memory.py --resolutions 6 14 24 36 60 --block-rows 4096
     python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
         --block-rows 65536
@@ -10,8 +14,8 @@ with abstract arguments (``jax.ShapeDtypeStruct``): nothing of size N is allocat
 device, so the paper's 4 M particles (resolution 60) can be analysed on a laptop. Printed:
 XLA's ``memory_analysis`` of the compiled chunk per particle (arguments, outputs,
 temporaries, the donated list buffers that outputs reuse, and the total, arguments +
-outputs + temporaries - aliased) for ``neighbors.blocked`` = false (jax-md's build, whole-list
-rates) and true (``sphjax.cells`` build and rates in blocks of ``--block-rows`` rows).
+outputs + temporaries - aliased) for ``neighbors.blocked`` = false (whole-list rates) and
+true (rates in blocks of ``--block-rows`` rows).
 
 The list capacity K (slots per row) and the cell capacity are taken from a real
 allocation at ``--capacity-resolution`` (default 14: K = 272, as measured at 10 and 14),
@@ -70,9 +74,6 @@ def main(argv=None):
                     "geometry.resolution set from --resolutions)")
     a = ap.parse_args(argv)
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     from bench_throughput import bend_config
 
     from sphjax.neighbors import neighbor_fn
@@ -103,7 +104,7 @@ def main(argv=None):
             sc = scene(res, blocked)
             n = sc.particles.n
             fns = neighbor_fn(sc.spec.domain, sc.spec.neighbors)
-            if blocked:
+            if blocked or sc.spec.neighbors.build == "cells":
                 small = ref_list.set(update_fn=fns.update)
             else:  # jax-md's static functions, from an allocation on a sample
                 m = min(n, a.jaxmd_sample)

@@ -139,23 +139,35 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         return (jnp.concatenate([a_first, b_first], -1),
                 jnp.concatenate([a_len, b_len], -1))
 
-    def build(position, max_neighbors: int, width: int, mode: str = "full"):
+    def build(position, max_neighbors: int, width: int, mode: str = "full", into=None):
         """mode "size": the most candidates of a particle; "count": (None, most pairs of a
-        row, most candidates); "full": (idx (N, K), most pairs, most candidates)."""
+        row, most candidates); "full": (idx (N, K), most pairs, most candidates), written
+        block by block into ``into`` (the previous list, whose buffer the new one reuses:
+        no second N x K array) or a fresh array."""
+        return fill(position, sort_by_cell(position), max_neighbors, width, mode, into)
+
+    def sort_by_cell(position):
+        """(cells, order, rank, count, start, sorted positions) of a rebuild."""
         n = position.shape[0]
         c, cid = cells_of(position)
         order = jnp.argsort(cid).astype(jnp.int32)
+        rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
         count = jnp.zeros(n_cells, jnp.int32).at[cid].add(1)
         start = (jnp.cumsum(count) - count).astype(jnp.int32)
-        pos_s, c_s = position[order], c[order]
-        n_blocks = -(-n // block)
+        return c, order, rank, count, start, position[order]
+
+    def fill(position, sorted_cells, max_neighbors, width, mode="full", into=None,
+             n_iter=None):
+        """The blocks of ``build``; ``n_iter`` (traced) blocks of a full build are done
+        (all by default; 0 leaves ``into`` as it is)."""
+        n = position.shape[0]
+        c, order, rank, count, start, pos_s = sorted_cells
         t = jnp.arange(width, dtype=jnp.int32)
 
-        def one_block(rows):
-            real = rows < n
-            rows = jnp.minimum(rows, n - 1)
-            x = pos_s[rows]
-            first, length = stretches(x, c_s[rows], start, count)  # (B, 2R)
+        def one_block(rows, real):
+            """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding."""
+            x = position[rows]
+            first, length = stretches(x, c[rows], start, count)  # (B, 2R)
             total = jnp.sum(length, axis=-1)
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":
@@ -171,11 +183,11 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             j = (jnp.take_along_axis(first, q_t, axis=1) + t
                  - jnp.take_along_axis(offset, q_t, axis=1))
             ok = t < total[:, None]
-            j = jnp.clip(j, 0, n - 1)  # sorted slots
+            j = jnp.clip(j, 0, n - 1)  # slots of the sorted order
             d = displacement(x[:, None, :], pos_s[j])
-            near = (ok & (jnp.sum(d**2, axis=-1) < reach2) & (j != rows[:, None])
+            near = (ok & (jnp.sum(d**2, axis=-1) < reach2) & (j != rank[rows][:, None])
                     & real[:, None])
-            most = jnp.max(jnp.sum(near, axis=1))
+            most = jnp.max(jnp.sum(near, axis=1, dtype=jnp.int32))
             if mode == "count":
                 return most, most_candidates
             place = jnp.cumsum(near, axis=1) - 1
@@ -184,16 +196,28 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             out = out.at[b_ix, place].set(order[j], mode="drop")
             return out, most, most_candidates
 
-        blocks = jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
-        if mode == "size":
-            return jnp.max(jax.lax.map(one_block, blocks))
-        if mode == "count":
-            most, longest = jax.lax.map(one_block, blocks)
-            return None, jnp.max(most), jnp.max(longest)
-        out, most, longest = jax.lax.map(one_block, blocks)
-        rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
-        idx = out.reshape(-1, max_neighbors)[rank]  # back to slot order
-        return idx, jnp.max(most), jnp.max(longest)
+        if mode != "full":  # sizing passes: blocks padded past N
+            n_blocks = -(-n // block)
+            blocks = jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
+            got = jax.lax.map(lambda r: one_block(jnp.minimum(r, n - 1), r < n), blocks)
+            return jax.tree.map(jnp.max, got) if mode == "size" else \
+                (None, *jax.tree.map(jnp.max, got))
+        rows_a_block = min(block, n)
+        n_blocks = -(-n // rows_a_block)
+        real = jnp.ones(rows_a_block, bool)
+
+        def body(i, carry):
+            idx, most, longest = carry
+            first_row = jnp.minimum(i * rows_a_block, n - rows_a_block).astype(jnp.int32)
+            rows = first_row + jnp.arange(rows_a_block, dtype=jnp.int32)
+            out, m, lng = one_block(rows, real)
+            idx = jax.lax.dynamic_update_slice(idx, out, (first_row, jnp.int32(0)))
+            return idx, jnp.maximum(most, m), jnp.maximum(longest, lng.astype(jnp.int32))
+
+        idx = jnp.full((n, max_neighbors), n, jnp.int32) if into is None else into
+        zero = jnp.zeros((), jnp.int32)
+        return jax.lax.fori_loop(0, n_blocks if n_iter is None else n_iter, body,
+                                 (idx, zero, zero))
 
     build_jit = jax.jit(build, static_argnums=(1, 2, 3))  # one compile per capacity
 
@@ -218,15 +242,25 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             update_fn=update)
 
     def update(position, nbrs, **_):
+        """Rebuild when a particle has moved more than half the skin. The rows are
+        rewritten in place, by a loop that runs no block when nothing is stale (a
+        ``cond`` around the whole build would hold a second N x K list); only the sort,
+        O(N), sits in a ``cond``."""
         moved = displacement(position, nbrs.reference_position)
         stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
-
-        def rebuild(_):
-            k, width = nbrs.max_occupancy, nbrs.cell_list_capacity
-            idx, most, longest = build(position, k, width)
-            return nbrs.set(idx=idx, reference_position=position,
-                            error=flags(nbrs.error.code, most, longest, k, width))
-
-        return jax.lax.cond(stale, rebuild, lambda _: nbrs, None)
+        k, width = nbrs.max_occupancy, nbrs.cell_list_capacity
+        n = position.shape[0]
+        skipped = jax.eval_shape(sort_by_cell, position)
+        sorted_cells = jax.lax.cond(
+            stale, sort_by_cell,
+            lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
+        n_blocks = -(-n // min(block, n))
+        idx, most, longest = fill(position, sorted_cells, k, width, "full", nbrs.idx,
+                                  jnp.where(stale, n_blocks, 0))
+        error = jnp.where(stale, flags(nbrs.error.code, most, longest, k, width).code,
+                          nbrs.error.code)
+        reference = jnp.where(stale, position, nbrs.reference_position)
+        return nbrs.set(idx=idx, reference_position=reference,
+                        error=partition.PartitionError(error))
 
     return partition.NeighborListFns(allocate, update)

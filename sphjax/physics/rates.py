@@ -112,18 +112,33 @@ def pair_context(spec: Spec, pairs, particles: Particles, nb: NeighbourValues, r
     )
 
 
-def by_rows(fn, idx, rows, block: int, n: int):
-    """``fn(idx_block, rows_block)`` -> per-row results (a pytree of (B, ...)), evaluated
-    over blocks of ``block`` rows with ``lax.map`` and joined: the pair temporaries are
-    those of one block. Padding rows have index ``n`` (every pair masked)."""
-    r = rows.shape[0]
-    n_blocks = -(-r // block)
-    pad = n_blocks * block - r
-    idx_p = jnp.pad(idx, ((0, pad), (0, 0)), constant_values=n)
-    rows_p = jnp.pad(rows, (0, pad), constant_values=n)
-    out = jax.lax.map(lambda a: fn(*a), (idx_p.reshape(n_blocks, block, idx.shape[1]),
-                                         rows_p.reshape(n_blocks, block)))
-    return jax.tree.map(lambda x: x.reshape((n_blocks * block,) + x.shape[2:])[:r], out)
+def by_rows(fn, idx, lo: int, count: int, block: int):
+    """``fn(idx_block, rows_block)`` -> per-row results (a pytree of (B, ...)) for the
+    rows ``lo .. lo + count - 1`` of ``idx``, evaluated over blocks of ``block`` rows and
+    written into (count, ...) results: the pair temporaries are those of one block. The
+    blocks are sliced from ``idx`` as it is (no padded or sliced copy of the N x K list);
+    the last block is shifted back to end at the last row, so it recomputes a few rows
+    of the one before (the same values)."""
+    rows_a_block = min(block, count)
+    n_blocks = -(-count // rows_a_block)
+
+    def first_of(i):  # row offset of block i within the group
+        return jnp.minimum(i * rows_a_block, count - rows_a_block).astype(jnp.int32)
+
+    def block_out(i):
+        rel = first_of(i)
+        ib = jax.lax.dynamic_slice_in_dim(idx, lo + rel, rows_a_block, axis=0)
+        return fn(ib, lo + rel + jnp.arange(rows_a_block, dtype=jnp.int32))
+
+    shapes = jax.eval_shape(block_out, jnp.int32(0))
+    init = jax.tree.map(lambda a: jnp.zeros((count,) + a.shape[1:], a.dtype), shapes)
+
+    def body(i, outs):
+        rel = first_of(i)
+        return jax.tree.map(lambda buf, v: jax.lax.dynamic_update_slice_in_dim(
+            buf, v, rel, axis=0), outs, block_out(i))
+
+    return jax.lax.fori_loop(0, n_blocks, body, init)
 
 
 def make_rates(spec: Spec):
@@ -163,9 +178,9 @@ def make_rates(spec: Spec):
         dtype = particles.position.dtype
         kind = particles.kind
         mob = slice(0, m)
-        groups = {"mobile": (idx[:m], jnp.arange(m)) if dense else (idx, None)}
+        groups = {"mobile": (0, m)}  # rows lo .. lo + count - 1 of the list
         if n_wall:
-            groups["wall"] = (idx[m:], jnp.arange(m, n))
+            groups["wall"] = (m, n_wall)
         cache = {}
 
         def pairs_of(group, i, r):
@@ -183,13 +198,17 @@ def make_rates(spec: Spec):
 
         def stage(group, fn):
             """fn(pairs, nb, rows) -> per-row results, on every row of the group."""
-            i, r = groups[group]
+            lo, count = groups[group]
 
             def on(ib, rb):
                 pairs, nb = pairs_of(group, ib, rb)
                 return fn(pairs, nb, slice(None) if pairs.rows is None else pairs.rows)
 
-            return by_rows(on, i, r, spec.neighbors.block_rows, n) if blocked else on(i, r)
+            if blocked:
+                return by_rows(on, idx, lo, count, spec.neighbors.block_rows)
+            if not dense:
+                return on(idx, None)
+            return on(idx[lo:lo + count], jnp.arange(lo, lo + count))
 
         rho = particles.density
         if spec.has("summation_density"):
