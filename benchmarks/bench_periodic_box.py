@@ -2,7 +2,9 @@
 
     python benchmarks/bench_periodic_box.py [--sizes 8000 32000 128000] [--repeats 3]
 
-For each size and dtype: compile time (first call of a jitted chunk) apart from run time,
+Float32 runs with x64 off, as users run it (``--dtypes float32 float64`` adds float64
+rows, with x64 turned on after the float32 ones). For each size and dtype: compile time
+(first call of a jitted chunk) apart from run time,
 median over ``--repeats`` timed chunks of particle-steps/s and pair interactions/s (each
 pair within the support counted once per step). Then the cost of each effect at the
 middle size, float32: the step with all effects against the step without that one, and
@@ -19,10 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-
-import sphjax  # noqa: E402
-from sphjax.profiling import time_chunks  # noqa: E402
+import sphjax
+from sphjax.profiling import time_chunks
 
 
 def box_scene(n_target: int, dtype: str, effects=("viscosity", "shifting", "periodic")):
@@ -66,14 +66,18 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[8000, 32000, 128000])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "float64"],
+                    help="float64 rows turn x64 on (after the float32 rows)")
     args = ap.parse_args()
     print(f"devices: {jax.devices()}; h = 3 dx (Wendland C2 support), dense jax-md list, "
           f"Verlet, effects viscosity+shifting+periodic")
     print("| N | dtype | mean neighbours | compile (s) | s/step | particle-steps/s | "
           "pair interactions/s |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    for n in args.sizes:
-        for dtype in ("float32", "float64"):
+    for dtype in args.dtypes:  # float32 first, with x64 off as users run it
+        if dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        for n in args.sizes:
             r = measure(box_scene(n, dtype), args.steps, args.repeats)
             print(f"| {r['n']} | {dtype} | {r['neighbors']:.1f} | {r['compile']:.1f} | "
                   f"{r['run'] / r['steps']:.4f} | {r['psps']:.3g} | {r['pairs']:.3g} |",

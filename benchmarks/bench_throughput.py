@@ -103,8 +103,6 @@ def measure(resolution: int, h_over_dx: float, fmt: str, sort: bool, steps: int,
             repeats: int) -> dict:
     """One size in this process: the row of the table."""
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     from sphjax.profiling import max_rss_bytes, neighbour_stats, time_chunks, timed_runner
@@ -145,7 +143,6 @@ def memory_breakdown(resolution: int) -> dict:
     the device memory goes (compile only, nothing runs)."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     from sphjax.physics.rates import make_rates
     from sphjax.profiling import memory_of
     from sphjax.rollout import Runner
@@ -174,7 +171,6 @@ def profile(resolution: int, repeats: int) -> dict:
     """Median times of jitted parts of one step at one size (dense, float32)."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     from sphjax.physics.rates import make_rates
     from sphjax.rollout import Runner, make_chunk
 

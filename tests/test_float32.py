@@ -8,6 +8,7 @@ sqrt'(0) of the force bound on dt at zero acceleration (a start from rest).
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).with_name("float32_cases.py")
+CONFIGS = SCRIPT.parents[1] / "configs"
 
 
 @pytest.fixture(scope="module")
@@ -50,3 +52,37 @@ def test_float32_poiseuille_gradient_matches_float64(float32_runs):
     # 100 float32 steps of an O(1) flow: the issue's bound is 2 %; measured 3e-6 relative
     np.testing.assert_allclose(got["grad"]["nu"], ref["grad"]["nu"], rtol=0.02)
     np.testing.assert_allclose(got["loss"], ref["loss"], rtol=1e-4)
+
+
+F64_ARRAY = re.compile(r"tensor<[0-9x]+xf64>")
+F64_MATH = re.compile(r"stablehlo\.(add|subtract|multiply|divide|sqrt|rsqrt|power|floor|"
+                      r"round_nearest_even|remainder|compare)\b.*f64")
+
+
+@pytest.mark.parametrize("config, overrides", [
+    ("taylor_green.toml", ["geometry.resolution=16"]),
+    ("poiseuille.toml", ["geometry.resolution=10", "geometry.length=1.0"]),
+    ("pipe_bend_coarse.toml", ["geometry.resolution=4"]),
+])
+def test_lowered_float32_chunk_has_no_float64_arithmetic(config, overrides):
+    """Even with x64 on (this process), a float32 scene's chunk has no f64 array and no
+    f64 arithmetic: the box, cell and kernel constants are cast to the particles' dtype
+    (jax-md's own build, ``neighbors.build = "jax_md"``, did its cell arithmetic in f64:
+    the issue counted 252 such operations). Scalar f64 literals that XLA folds into f32
+    (weakly typed Python constants) are allowed."""
+    import jax
+    import jax.numpy as jnp
+
+    import sphjax
+    from sphjax.rollout import make_chunk
+
+    assert jax.config.jax_enable_x64
+    sc = sphjax.load(CONFIGS / config, [*overrides, 'run.dtype="float32"'])
+    nf = sphjax.neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors)
+    state = sc.initial_state()
+    text = make_chunk(sc.spec, nf, 2).lower(
+        sc.params, state, nf.allocate(state.particles.position), None,
+        jnp.asarray(1e9, state.time.dtype)).as_text()
+    bad = [line.strip() for line in text.splitlines()
+           if F64_ARRAY.search(line) or F64_MATH.search(line)]
+    assert not bad, f"{len(bad)} f64 operations, first: {bad[:3]}"
