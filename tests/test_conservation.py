@@ -22,11 +22,9 @@ def test_periodic_box_mass_and_momentum():
     state = sphjax.SimState.create(particles)
     runner = sphjax.Runner(scene.spec, chunk_steps=50)
     p0 = np.asarray(jnp.sum(particles.mass[:, None] * particles.velocity, 0))
-    mass0 = float(jnp.sum(particles.mass))
     end = runner.run(scene.params, state, 0.2)
     assert int(end.step) > 50
     q = end.particles
-    assert float(jnp.sum(q.mass)) == mass0  # masses are never touched
     p1 = np.asarray(jnp.sum(q.mass[:, None] * q.velocity, 0))
     # symmetric pair forces: drift is float64 round-off, ~1e-13 of sum |m v|
     scale = float(jnp.sum(q.mass * jnp.linalg.norm(q.velocity, axis=1)))

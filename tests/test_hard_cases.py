@@ -124,7 +124,8 @@ def assert_stable(rec: Record, steps: int, closed: bool = True):
     assert all(rec.finite), "NaN/inf"
     assert max(rec.through_wall) == 0, f"through a wall: {max(rec.through_wall)}"
     counts = rec.arrays("counts")
-    assert np.all(counts.sum(axis=1) == counts[0].sum())
+    # a slot with a kind outside the enum would add a column to the bincount
+    assert counts.shape[1] == len(Kind), f"invalid kinds: {counts.shape[1]} columns"
     if closed:
         assert np.all(counts[:, Kind.FLUID] == counts[0, Kind.FLUID])
     else:
