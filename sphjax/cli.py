@@ -5,28 +5,52 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import math
 import shutil
 import signal
 import sys
 import tempfile
+import threading
 import time
 import tomllib
 from pathlib import Path
 
-from tqdm import tqdm
-
-from sphjax import checkpoint, diagnostics, io
+# Only the jax-free config module is imported here: --help, `sphjax keys` and every scene
+# error answer in well under a CPU second. JAX, jax-md, h5py and tqdm are imported inside
+# the functions once a run starts; `cli.Runner` and the like resolve on first use (below).
 from sphjax import config as config_mod
-from sphjax import scene as scene_mod
-from sphjax.rollout import Runner, SimulationError
+
+#: names this module offers without importing them up front (tests use ``cli.Runner``)
+_LAZY = {"Runner": ("sphjax.rollout", "Runner"),
+         "SimulationError": ("sphjax.rollout", "SimulationError"),
+         "checkpoint": ("sphjax.checkpoint", None), "diagnostics": ("sphjax.diagnostics", None),
+         "io": ("sphjax.io", None), "scene_mod": ("sphjax.scene", None)}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'sphjax.cli' has no attribute {name!r}")
+    module, attr = _LAZY[name]
+    mod = importlib.import_module(module)
+    return mod if attr is None else getattr(mod, attr)
+
+
+def _checkpoint_error():
+    """``checkpoint.CheckpointError`` if that module was imported, else ``()`` (an except
+    clause that matches nothing): no such error can have been raised without it."""
+    mod = sys.modules.get("sphjax.checkpoint")
+    return () if mod is None else mod.CheckpointError
+
 
 #: keys a resumed run may change; anything else would not continue the same run
 RESUME_MAY_CHANGE = {("time", "end_time"), ("output", "every_steps"),
                      ("output", "checkpoint_every_steps")}
 
 
-#: what a run writes into its --out directory (an --overwrite removes these, nothing else)
-RUN_OUTPUTS = ("run.h5", "run.h5.unreadable", checkpoint.FILE_NAME, "report")
+#: what a run writes into its --out directory (an --overwrite removes these, nothing else);
+#: "checkpoint.npz" is ``sphjax.checkpoint.FILE_NAME`` (tests/test_cli_feedback.py)
+RUN_OUTPUTS = ("run.h5", "run.h5.unreadable", "checkpoint.npz", "report")
 
 
 class OutputError(OSError):
@@ -74,8 +98,22 @@ def _raise_terminated(signum, frame):
     raise _Terminated()
 
 
+def _size_check(cfg: dict):
+    """Print the scene's particle count and memory estimate before anything is generated;
+    ``scene.SceneTooLarge`` (a ConfigError) when it does not fit this machine."""
+    from sphjax import scene as scene_mod
+
+    est = scene_mod.check_size(cfg)
+    print(f"{cfg['scene']['name']}: {est.describe()} (estimate); generating the particles",
+          flush=True)
+    return est
+
+
 def _resume_scene(resume, path, overrides):
     """(scene, checkpoint, overrides to store) for ``--resume DIR``."""
+    from sphjax import checkpoint
+    from sphjax import scene as scene_mod
+
     ck = checkpoint.load(resume)
     if path is not None:
         cfg, text = config_mod.load(path, list(overrides))
@@ -94,6 +132,7 @@ def _resume_scene(resume, path, overrides):
         raise config_mod.ConfigError(
             f"--resume: {', '.join(changed)} differ from the checkpointed run; a resumed run "
             f"may change only {', '.join(sorted('.'.join(k) for k in RESUME_MAY_CHANGE))}")
+    _size_check(cfg)
     sc = scene_mod.build(cfg, text)
     if ck.state.particles.position.shape != sc.particles.position.shape:
         raise checkpoint.CheckpointError(
@@ -102,17 +141,176 @@ def _resume_scene(resume, path, overrides):
     return sc, ck, stored_overrides
 
 
+def format_rate(steps_per_s: float | None) -> str:
+    """A step rate as people read it: "250 steps/s", "3.4 steps/s", below one step a
+    second the seconds a step ("1.25 s/step", "12.0 s/step"); "-" when unknown."""
+    if steps_per_s is None or not steps_per_s > 0 or not math.isfinite(steps_per_s):
+        return "-"
+    if steps_per_s >= 100:
+        return f"{steps_per_s:.0f} steps/s"
+    if steps_per_s >= 1:
+        return f"{steps_per_s:.1f} steps/s"
+    seconds = 1.0 / steps_per_s
+    return f"{seconds:.2f} s/step" if seconds < 10 else f"{seconds:.1f} s/step"
+
+
+def format_duration(seconds: float | None) -> str:
+    """"42 s", "12 min 05 s", "3 h 07 min", "2 d 04 h"; "-" when unknown."""
+    if seconds is None or not math.isfinite(seconds) or seconds < 0:
+        return "-"
+    s = round(seconds)
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    if s < 86400:
+        return f"{s // 3600} h {s % 3600 // 60:02d} min"
+    return f"{s // 86400} d {s % 86400 // 3600:02d} h"
+
+
+class RunProgress:
+    """What the progress bar says about speed: "compiling" until the first chunk is done,
+    then the step rate and the time left, never counting compile time.
+
+    The first chunk runs the compile and then its steps. JAX reports the seconds it spends
+    tracing, lowering and compiling (``jax.monitoring`` events, see ``CompileClock``), so
+    the first chunk's steps are timed as its wall time less those: a rate and an ETA from
+    the first chunk (measured within 8 % of the second chunk's, pipe_bend_coarse and
+    taylor_green on this CPU). From the second chunk on they are measured over the chunks
+    after the first, less any recompile (a neighbour-list re-allocation). A shorter first
+    chunk would need a compilation of its own (the scan length is static), as long as the
+    whole chunk's (4.4 s for 1 step, 4.5 s for 20, pipe_bend_coarse), so it is not done.
+    Without compile times (``compile_s=None``) the rate waits for the second chunk, and a
+    chunk flagged ``recompiled`` restarts it. ``clock`` is injectable for tests."""
+
+    def __init__(self, step: int, time_s: float, t_end: float, chunk_steps: int,
+                 max_steps: int | None = None, clock=time.perf_counter):
+        self.clock = clock
+        self.start_wall = clock()
+        self.first_step, self.t_end, self.chunk_steps = step, t_end, chunk_steps
+        self.max_steps = max_steps
+        self.chunks = 0
+        self.first_chunk_s = None  # wall time of the first chunk (compile included)
+        self.compile_s = None  # compile seconds within it (None: not reported)
+        self._base = (self.start_wall, step, time_s, 0.0)  # wall, step, time, compile
+        self.steps_per_s = None
+        self.eta_s = None
+
+    def waiting(self) -> str:
+        return f"compiling (the first chunk of {self.chunk_steps} steps includes compile)"
+
+    def chunk_done(self, step: int, time_s: float, compile_s: float | None = None,
+                   recompiled: bool = False) -> None:
+        """After each chunk: the state's step and time, the compile seconds JAX reported
+        since the run started (None if unknown), whether the list was re-allocated."""
+        now = self.clock()
+        self.chunks += 1
+        if self.chunks == 1:
+            self.first_chunk_s = now - self.start_wall
+            self.compile_s = compile_s
+            if not compile_s:  # no compile time reported: the first chunk is no rate
+                self._base = (now, step, time_s, 0.0)
+                return
+        elif compile_s is None and recompiled:
+            self._base = (now, step, time_s, 0.0)
+            self.steps_per_s = self.eta_s = None
+            return
+        wall0, step0, t0, c0 = self._base
+        running = max(now - wall0 - ((compile_s or 0.0) - c0), 1e-9)
+        self.steps_per_s = (step - step0) / running
+        left = []
+        sim_rate = (time_s - t0) / running
+        if sim_rate > 0:
+            left.append(max(self.t_end - time_s, 0.0) / sim_rate)
+        if self.max_steps is not None and self.steps_per_s > 0:
+            # Runner.run stops at the first whole chunk at or past max_steps
+            chunks_left = -(-(self.first_step + self.max_steps - step) // self.chunk_steps)
+            left.append(max(chunks_left, 0) * self.chunk_steps / self.steps_per_s)
+        self.eta_s = min(left) if left else None
+        if self.chunks == 1:  # later rates leave the first chunk out
+            self._base = (now, step, time_s, compile_s or 0.0)
+
+    def postfix(self, step: int, dt: float) -> str:
+        if self.chunks == 0:
+            return self.waiting()
+        if self.steps_per_s is None:
+            return (f"step {step}, first chunk (compile included) "
+                    f"{format_duration(self.first_chunk_s)}; measuring the rate")
+        return (f"step {step}, {format_rate(self.steps_per_s)}, dt={dt:.3g}, "
+                f"ETA {format_duration(self.eta_s)}")
+
+    def summary(self) -> str:
+        first = f"first chunk {format_duration(self.first_chunk_s)}"
+        if self.compile_s:
+            first += f" ({format_duration(self.compile_s)} of it compile)"
+        else:
+            first += " (compile included)"
+        rate = "" if self.steps_per_s is None else f", then {format_rate(self.steps_per_s)}"
+        return first + rate
+
+
+class CompileClock:
+    """Seconds JAX spends tracing, lowering and compiling, summed from its
+    ``jax.monitoring`` duration events (``/jax/core/compile/...``); a listener while
+    ``with CompileClock() as clock:`` runs. ``seconds`` is None where JAX reports none."""
+
+    PREFIX = "/jax/core/compile/"
+
+    def __init__(self):
+        self.seconds = None
+        self._monitoring = None
+
+    def __call__(self, event: str, duration: float, **kwargs) -> None:
+        if event.startswith(self.PREFIX):
+            self.seconds = (self.seconds or 0.0) + duration
+
+    def __enter__(self):
+        try:
+            from jax import monitoring
+            monitoring.register_event_duration_secs_listener(self)
+            self._monitoring = monitoring
+        except (ImportError, AttributeError):  # a JAX without it: rates wait a chunk
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        if self._monitoring is not None:
+            self._monitoring.unregister_event_duration_listener(self)
+        return False
+
+
+def _ticker(bar, stop: threading.Event, every: float = 1.0) -> threading.Thread:
+    """Redraw ``bar`` every ``every`` s (its elapsed time moves while a chunk runs)."""
+    def tick():
+        while not stop.wait(every):
+            bar.refresh()
+    thread = threading.Thread(target=tick, name="sphjax-progress", daemon=True)
+    thread.start()
+    return thread
+
+
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
               overwrite: bool = False) -> int:
     """Run a scene file (or continue the run checkpointed in ``resume``); exit status.
 
     ``out`` must not hold an earlier run unless ``overwrite`` (or it is ``resume``).
+    Before any particle is generated it prints the particle count and memory estimate and
+    refuses (``scene.SceneTooLarge``) a scene that does not fit the machine.
     Ctrl-C or SIGTERM saves the last good state as a snapshot and a checkpoint, prints how
     to resume, and returns 130."""
     out = out if out is not None else resume
     replaced = check_out(out, resume, overwrite)
     if resume is None:
-        sc = scene_mod.load(path, list(overrides))
+        cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
+        _size_check(cfg)
+    from tqdm import tqdm
+
+    from sphjax import checkpoint, diagnostics, io
+    from sphjax import scene as scene_mod
+    from sphjax.rollout import Runner, SimulationError
+
+    if resume is None:
+        sc = scene_mod.build(cfg, text)
         stored_overrides = list(overrides)
         state = sc.initial_state()
     else:
@@ -162,19 +360,25 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
           f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
           f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}")
-    bar = tqdm(total=t_end, initial=float(state.time), unit="s", disable=not progress,
-               bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s "
-                          "[{elapsed}<{remaining}{postfix}]")
     first_step = int(state.step)
-    last = {"t": float(state.time), "step": first_step, "state": state}
+    speed = RunProgress(first_step, float(state.time), t_end, runner.chunk_steps, max_steps)
+    # the bar's own {remaining} would count the compile into the rate; ETA is in the postfix
+    bar = tqdm(total=t_end, initial=float(state.time), unit="s", disable=not progress,
+               bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s [{elapsed}{postfix}]",
+               postfix=speed.waiting())
+    last = {"t": float(state.time), "step": first_step, "state": state,
+            "reallocations": runner.reallocations}
 
     def on_chunk(s):
         last["state"] = s
         t, step = float(s.time), int(s.step)
-        bar.update(t - last["t"])
-        last["t"] = t
-        rate = (step - first_step) / max(time.perf_counter() - start, 1e-9)
-        bar.set_postfix_str(f"{step} steps, {rate:.0f} steps/s, dt={float(s.dt):.3g}")
+        speed.chunk_done(step, t, compile_clock.seconds,
+                         recompiled=runner.reallocations != last["reallocations"])
+        last["reallocations"] = runner.reallocations
+        bar.set_postfix_str(speed.postfix(step, float(s.dt)), refresh=False)
+        shown = min(t, t_end)  # a float32 time may round past t_end; the bar stops at it
+        bar.update(shown - last["t"])
+        last["t"] = shown
         if step // every > last["step"] // every or t >= t_end:
             save(s)
         if ck_every and step // ck_every > last["step"] // ck_every:
@@ -182,13 +386,21 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         last["step"] = step
 
     old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    stop_ticker = threading.Event()
+    if progress:
+        _ticker(bar, stop_ticker)
+    compile_clock = CompileClock()
     try:
-        state = runner.run(sc.params, state, t_end, max_steps=max_steps, on_chunk=on_chunk)
+        with compile_clock:
+            state = runner.run(sc.params, state, t_end, max_steps=max_steps,
+                               on_chunk=on_chunk)
     except KeyboardInterrupt as exc:
+        stop_ticker.set()
         bar.close()
         return _save_interrupted(last["state"], runner, sc, out, writer, stored_overrides,
                                  save, isinstance(exc, _Terminated))
     except SimulationError as err:
+        stop_ticker.set()
         bar.close()
         name = save(err.state)
         writer.write_failure(err.report)
@@ -199,19 +411,22 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
                   f"failure", file=sys.stderr)
         return 2
     finally:
+        stop_ticker.set()
         signal.signal(signal.SIGTERM, old_term)
     bar.close()
     save(state)
     save_checkpoint(state)
     wall = time.perf_counter() - start
     print(f"done: t = {float(state.time):.6g} s, {int(state.step)} steps in {wall:.1f} s "
-          f"(compile included), neighbour re-allocations: {runner.reallocations}; "
+          f"({speed.summary()}), neighbour re-allocations: {runner.reallocations}; "
           f"output {writer.path}")
     return 0
 
 
 def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminated) -> int:
     """Ctrl-C / SIGTERM: keep the last completed chunk's state (snapshot + checkpoint)."""
+    from sphjax import checkpoint
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the save
     try:
         if runner.neighbors is None or runner.neighbors.idx.is_deleted():
@@ -309,10 +524,10 @@ def main(argv=None) -> int:
     try:
         return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
                          args.resume, args.overwrite)
-    except config_mod.ConfigError as err:
-        print(f"sphjax: invalid scene: {err}", file=sys.stderr)
+    except config_mod.ConfigError as err:  # a SceneTooLarge says so
+        print(f"sphjax: {getattr(err, 'label', 'invalid scene')}: {err}", file=sys.stderr)
         return 1
-    except checkpoint.CheckpointError as err:
+    except _checkpoint_error() as err:
         print(f"sphjax: cannot resume: {err}", file=sys.stderr)
         return 1
     except OutputError as err:

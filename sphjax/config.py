@@ -13,7 +13,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from sphjax.spec import EFFECTS
+from sphjax.effects import EFFECTS  # jax-free: validating a scene imports no JAX
 
 REQUIRED = object()
 
@@ -348,6 +348,13 @@ def _check_consistency(cfg: dict, raw: dict):
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
     if geom in ("pipe", "pipe_bend", "pipe_periodic") and dim != 3:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 3D only (got {dim})")
+    res = g["resolution"]
+    if geom in ("pipe", "pipe_bend", "pipe_periodic") and res % 2:
+        # before the bend's checks: its default diagnostics.grid (resolution + 1) would be
+        # even and name a key the user never set
+        raise ConfigError(f"geometry.resolution: the resolution (particles across D) must be "
+                          f"even for '{geom}' (accepted: even numbers from 4), got {res}; "
+                          f"use {res - 1} or {res + 1}")
     if geom == "pipe_bend":
         _check_bend(cfg)
     effects = cfg["scene"]["effects"]
@@ -455,9 +462,6 @@ def _check_open(cfg: dict, geom: str, effects: list):
     res, spots = op["reservoir"], op["parking_spots"]
     if res is not None and spots is not None and spots < res:
         raise ConfigError(f"open.parking_spots: {spots} is below open.reservoir = {res}")
-    if geom in ("pipe", "pipe_bend") and cfg["geometry"]["resolution"] % 2:
-        raise ConfigError(f"geometry.resolution: particles across D must be even for "
-                          f"'{geom}', got {cfg['geometry']['resolution']}")
 
 
 def _check_bend(cfg: dict):

@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import math
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from sphjax import bend, diagnostics, eos, geometry, open_boundary
 from sphjax import config as config_mod
-from sphjax.neighbors import NeighborSpec
-from sphjax.spec import Containment, OpenSpec, Spec, TimeSpec
-from sphjax.state import Kind, Params, Particles, SimState
+
+if TYPE_CHECKING:  # imported where used: validating and sizing a scene imports no JAX
+    from sphjax import diagnostics, geometry
+    from sphjax.spec import OpenSpec, Spec
+    from sphjax.state import Params, Particles, SimState
 
 
 @dataclasses.dataclass
@@ -37,10 +38,14 @@ class Scene:
         return self.config["time"]["end_time"]
 
     def initial_state(self) -> SimState:
+        from sphjax.state import SimState
+
         return SimState.create(self.particles)
 
 
 def enable_float64_if(dtype: str):
+    import jax
+
     if dtype == "float64" and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
 
@@ -55,6 +60,8 @@ def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
 
 
 def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.Layout:
+    from sphjax import bend, geometry
+
     g = cfg["geometry"]
     kind = cfg["scene"]["geometry"]
     op = cfg["open"]
@@ -94,6 +101,15 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
 
 
 def build(cfg: dict, source: str = "") -> Scene:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sphjax import diagnostics, open_boundary
+    from sphjax.neighbors import NeighborSpec
+    from sphjax.spec import Containment, Spec, TimeSpec
+    from sphjax.state import Kind, Params
+
     dtype_name = cfg["run"]["dtype"]
     enable_float64_if(dtype_name)
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
@@ -210,6 +226,10 @@ def les_params(cfg: dict) -> dict:
 
 
 def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
+    import numpy as np
+
+    from sphjax.spec import Containment, OpenSpec
+
     o = layout.open
     if o is None:
         return None
@@ -240,6 +260,12 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
 
 
 def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sphjax import eos
+    from sphjax.state import Kind, Particles
+
     init = cfg["initial"]
     fl = cfg["fluid"]
     pos = layout.position.copy()
@@ -292,3 +318,232 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         mass=jnp.asarray(mass, dtype),
         kind=jnp.asarray(layout.kind, jnp.int32),
     )
+
+
+# --- the size of a scene before it is built -------------------------------------------------
+
+
+class SceneTooLarge(config_mod.ConfigError):
+    """The scene's estimated memory exceeds what this machine has available."""
+
+    label = "scene too large"  # what the sphjax command calls it
+
+
+def _ring_counts(first: int, last: int) -> int:
+    """Points of the rings ``first <= j < last`` of ``geometry.pipe_section``."""
+    return sum(max(1, round(2 * math.pi * (j + 0.5))) for j in range(first, last))
+
+
+def _lattice_disc(radius: float) -> int:
+    """Points of the cell-centred unit lattice strictly within ``radius`` of the axis
+    (``geometry.lattice_section``): for each column x = i + 1/2, the half-integers |y| < s
+    with s = sqrt(r^2 - x^2) number 2 ceil(s - 1/2)."""
+    n, r2 = 0, radius * radius
+    for i in range(int(math.ceil(radius))):
+        s2 = r2 - (i + 0.5) ** 2
+        if s2 > 0:
+            n += 2 * max(0, math.ceil(math.sqrt(s2) - 0.5))
+    return 2 * n  # x < 0 mirrors x > 0
+
+
+def _open_reservoir(cfg: dict, zone_count: int) -> int:
+    res = cfg["open"]["reservoir"]
+    return 2 * zone_count if res is None else res
+
+
+def particle_counts(cfg: dict) -> dict[str, int]:
+    """Particles of a validated scene by role (``fluid``, ``walls``, ``open`` zones,
+    ``parked`` reservoir), counted from the geometry without generating a particle: the
+    generators' lattice and ring counts in closed form (``tests/test_cli_feedback.py``
+    compares them with the generated layouts of ``configs/``)."""
+    g, kind = cfg["geometry"], cfg["scene"]["geometry"]
+    res, wl = g["resolution"], g["wall_layers"]
+    zl = cfg["open"]["zone_layers"]
+    counts = dict(fluid=0, walls=0, open=0, parked=0)
+    if kind == "periodic_box":
+        dx = g["size"][0] / res
+        counts["fluid"] = math.prod(max(1, round(s / dx)) for s in g["size"])
+    elif kind == "channel":
+        nx = round(g["length"] / (g["width"] / res))
+        staggered = "no_slip" in cfg["scene"]["effects"]
+        counts.update(fluid=nx * (res if staggered else res - 1), walls=2 * wl * nx)
+    elif kind == "tank":
+        dx = g["depth"] / res
+        nx = round(g["width"] / dx)
+        ny_wall = res if g["lid"] else round(g["height"] / dx)
+        cols = nx - 1 if g["column_width"] is None else min(round(g["column_width"] / dx),
+                                                            nx - 1)
+        across = nx + 2 * wl - 1
+        counts.update(fluid=cols * res,
+                      walls=wl * (across + 2 * ny_wall + (across if g["lid"] else 0)))
+    elif kind in ("channel_open", "pipe", "pipe_periodic"):
+        if kind == "channel_open":
+            size, section, wall = g["width"], res, 2 * wl
+        else:
+            size, section = g["diameter"], _ring_counts(0, res // 2)
+            wall = _ring_counts(res // 2, res // 2 + wl)
+        nx = round(g["length"] / (size / res))
+        if kind == "pipe_periodic":
+            counts.update(fluid=nx * section, walls=nx * wall)
+        else:
+            counts.update(fluid=nx * section, open=2 * zl * section,
+                          walls=(nx + 2 * zl) * wall,
+                          parked=_open_reservoir(cfg, zl * section))
+    elif kind == "pipe_bend":
+        dx = g["diameter"] / res
+        J = res // 2
+        section = _lattice_disc(J)
+        wall = _lattice_disc(J + wl) - section
+        arc = max(1, round(g["bend_radius"] * math.radians(g["bend_angle"]) / dx))
+        slices = round(g["upstream"] / dx) + arc + round(g["downstream"] / dx)
+        counts.update(fluid=slices * section, open=2 * zl * section,
+                      walls=(slices + 2 * zl) * wall,
+                      parked=_open_reservoir(cfg, zl * section))
+    else:
+        raise config_mod.ConfigError(f"scene.geometry: unknown '{kind}'")
+    return counts
+
+
+#: Memory of a run per particle with the whole-list (dense) neighbour list, float32,
+#: h = 3 dx, skin 0.5 dx, capacity x 1.25 (bytes): the slope of the peak RSS of
+#: ``sphjax run --max-steps 20`` (host generation, the arrays, the compiled chunk and a
+#: list rebuild) over the particle count, measured on the 2-core CPU of this work with the
+#: default list build (neighbors.build = "cells"): pipe_bend_coarse at 6, 8 and 10
+#: across D (9,056 / 16,276 / 26,592 particles: peak RSS 1.50 / 1.79 / 2.39 GB, 41-58 KB
+#: per added particle, 51 KB over the range) and taylor_green at 100 and 200 across
+#: (10,000 / 40,000 particles: 0.91 / 1.05 GB, 4.7 KB). The estimates below are within 7 %
+#: of those peaks. Other kernel supports, skins and capacities scale these by their list
+#: slots; float64 doubles them (assumed, not measured). On a GPU the device allocates what
+#: the CPU leaves untouched (XLA books 103 KB per particle for the bend's chunk with
+#: jax-md's build, benchmarks/RESULTS.md), and device memory is not checked here.
+DENSE_BYTES = {2: 5_000, 3: 50_000}
+#: ``neighbors.blocked``, per particle and per row of one block (the block's
+#: temporaries), from XLA's memory_analysis in benchmarks/RESULTS.md (3D: 2.8 KB per
+#: particle at 2.4 M particles, ~300 MB for 4,096-row blocks at 273 slots), plus the host
+#: arrays; 2D scaled by its list slots (not measured). The blocked bend above peaked at
+#: 1.33 / 1.28 GB (16,276 / 26,592 particles), which this books as 1.46 / 1.50 GB.
+BLOCKED_BYTES = {2: 1_000, 3: 3_500}
+BLOCK_ROW_BYTES = {2: 16_000, 3: 75_000}
+#: the process without particles: Python, JAX, jax-md and the compiler (the intercepts of
+#: the fits above)
+BASE_BYTES = {2: 0.9e9, 3: 1.1e9}
+#: ``geometry.balanced_section`` (pipe, pipe_periodic): bytes per (fluid point x
+#: section point) of the cross-section (tracemalloc peak: 240 at 10, 20 and 30 across D;
+#: it grows as resolution^4 and dominates a fine pipe's host memory)
+SECTION_BALANCE_BYTES = 240
+_REFERENCE_REACH, _REFERENCE_CAPACITY = 3.5, 1.25
+
+
+def _slots_ratio(cfg: dict) -> float:
+    """List slots per particle relative to the reference settings of ``DENSE_BYTES``."""
+    dim = cfg["scene"]["dimension"]
+    reach = cfg["kernel"]["h_over_dx"] + cfg["neighbors"]["skin_over_dx"]
+    return ((reach / _REFERENCE_REACH) ** dim
+            * cfg["neighbors"]["capacity_multiplier"] / _REFERENCE_CAPACITY)
+
+
+@dataclasses.dataclass(frozen=True)
+class SizeEstimate:
+    """A scene's particle count and memory, estimated before anything is generated."""
+
+    counts: dict
+    bytes: float  # the whole run (host generation + the run's buffers + BASE_BYTES)
+    available: float | None  # bytes this machine has available (None: unknown)
+
+    @property
+    def particles(self) -> int:
+        return sum(self.counts.values())
+
+    @property
+    def fits(self) -> bool:
+        return self.available is None or self.bytes <= self.available
+
+    def describe(self) -> str:
+        parts = ", ".join(f"{v:,} {_ROLES[k]}" for k, v in self.counts.items() if v)
+        have = "" if self.available is None else f" of {_gb(self.available)} available"
+        return (f"about {self.particles:,} particles ({parts}), about {_gb(self.bytes)} of "
+                f"memory{have}")
+
+
+_ROLES = dict(fluid="fluid", walls="wall", open="inflow/outflow", parked="reservoir")
+
+
+def _gb(n: float) -> str:
+    """Bytes as "0.912 GB", "403 TB", "4.03e+05 PB"."""
+    for unit, size in (("GB", 1e9), ("TB", 1e12)):
+        if n < 1000 * size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1e15:.3g} PB"
+
+
+def available_memory() -> float | None:
+    """Bytes of memory available to a new allocation now: MemAvailable of /proc/meminfo,
+    else the physical memory; None where neither is known."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def estimate_size(cfg: dict, available: float | None = None) -> SizeEstimate:
+    """Particles and memory of a validated scene, from the geometry alone (no particle is
+    generated, no JAX imported). ``available``: bytes to compare with (default
+    ``available_memory()``)."""
+    counts = particle_counts(cfg)
+    n = sum(counts.values())
+    dim = cfg["scene"]["dimension"]
+    nb = cfg["neighbors"]
+    scale = _slots_ratio(cfg) * (2 if cfg["run"]["dtype"] == "float64" else 1)
+    if nb["blocked"]:
+        per = BLOCKED_BYTES[dim] * scale
+        fixed = min(n, nb["block_rows"]) * BLOCK_ROW_BYTES[dim] * scale
+    else:
+        per, fixed = DENSE_BYTES[dim] * scale, 0.0
+    total = BASE_BYTES[dim] + fixed + n * per
+    if cfg["scene"]["geometry"] in ("pipe", "pipe_periodic"):
+        J, wl = cfg["geometry"]["resolution"] // 2, cfg["geometry"]["wall_layers"]
+        f = _ring_counts(0, J)
+        total += SECTION_BALANCE_BYTES * f * (f + _ring_counts(J, J + wl))
+    return SizeEstimate(counts, float(total),
+                        available_memory() if available is None else available)
+
+
+def check_size(cfg: dict, available: float | None = None) -> SizeEstimate:
+    """``estimate_size``, raising ``SceneTooLarge`` (one line: the count, the estimate,
+    the memory available and the key to change) when the scene does not fit."""
+    est = estimate_size(cfg, available)
+    if est.fits:
+        return est
+    res = cfg["geometry"]["resolution"]
+    fit = _largest_fitting_resolution(cfg, est.available)
+    hint = (f"about {fit} or less fits" if fit else "even the smallest resolution does "
+            "not fit")
+    blocked = "" if cfg["neighbors"]["blocked"] or cfg["scene"]["dimension"] == 2 else \
+        ", or set neighbors.blocked = true (bounded list memory)"
+    raise SceneTooLarge(f"geometry.resolution: {res} makes {est.describe()}: the scene does "
+                        f"not fit; lower geometry.resolution ({hint}){blocked}")
+
+
+def _largest_fitting_resolution(cfg: dict, available: float) -> int | None:
+    """The largest geometry.resolution (even for the pipes) whose estimate fits, or None."""
+    even = cfg["scene"]["geometry"] in ("pipe", "pipe_bend", "pipe_periodic")
+    trial = copy.deepcopy(cfg)
+
+    def fits(res: int) -> bool:
+        trial["geometry"]["resolution"] = res
+        return estimate_size(trial, available).fits
+
+    lo, hi = 4, cfg["geometry"]["resolution"]
+    if not fits(lo):
+        return None
+    while hi - lo > 1:  # fits(lo), not fits(hi)
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return lo - (lo % 2) if even else lo
