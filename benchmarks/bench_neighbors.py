@@ -83,6 +83,41 @@ def paired(build_fn, build_args, rates_fn, rates_args, repeats: int):
                 ratio_hi=max(ratios))
 
 
+def bare_rates(spec, params):
+    """The yardstick: density (kernel sum), Tait pressure, symmetric pressure gradient and
+    Morris viscosity written plainly on jax-md's dense list (the same (N, K) index array),
+    two passes like the engine's; the least the libraries allow for the box's physics."""
+    from jax_md import space
+
+    h, eps2 = spec.h, (0.01 * spec.h) ** 2  # 3D normalisation below
+    box = jnp.asarray(spec.domain.box, jnp.float32)
+
+    def disp(xa, xb):  # (N, d), (N, K, d) -> (N, K, d)
+        return space.periodic_displacement(box, xa[:, None, :] - xb)
+
+    def rates(p, idx):
+        n = p.position.shape[0]
+        mask = idx < n
+        j = jnp.where(mask, idx, jnp.arange(n)[:, None])
+        x = disp(p.position, p.position[j])
+        r2 = jnp.sum(x**2, -1)
+        r = jnp.sqrt(jnp.maximum(r2, 1e-30))
+        q = jnp.clip(r / h, 0.0, 1.0)
+        norm = 21.0 / (2.0 * jnp.pi * h**3)
+        w = jnp.where(mask, norm * (1 - q) ** 4 * (1 + 4 * q), 0.0)
+        m_j = p.mass[j]
+        rho = jnp.sum(m_j * w, 1) + p.mass * norm
+        pr = params.rho0 * params.c0**2 / 7.0 * ((rho / params.rho0) ** 7 - 1.0)
+        f = jnp.where(mask, -20.0 * norm * (1 - q) ** 3 / h**2, 0.0)  # grad W = f x
+        rho_j, p_j, v_j = rho[j], pr[j], p.velocity[j]
+        coef = -m_j * (pr[:, None] / rho[:, None] ** 2 + p_j / rho_j**2) * f
+        v_ij = p.velocity[:, None, :] - v_j
+        visc = m_j * 2 * params.nu * f * r2 / (rho_j * (r2 + eps2))
+        return jnp.sum(coef[..., None] * x + visc[..., None] * v_ij, 1)
+
+    return jax.jit(rates)
+
+
 def measure(scene, build: str, repeats: int) -> dict:
     spec = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
         scene.spec.neighbors, build=build))
@@ -99,6 +134,12 @@ def measure(scene, build: str, repeats: int) -> dict:
     rates = jax.jit(make_rates(spec))
     timing = paired(rebuild, (p.position, nbrs), lambda *a: rates(*a).acceleration,
                     (scene.params, p, nbrs.idx), repeats)
+    if spec.domain.periodic[0]:  # the yardstick on the same list, paired with the rates
+        bare = bare_rates(spec, scene.params)
+        yard = paired(lambda *a: rates(*a).acceleration, (scene.params, p, nbrs.idx), bare,
+                      (p, nbrs.idx), repeats)
+        timing.update(bare_s=yard["rates_s"], rates_over_bare=yard["ratio"],
+                      rates_over_bare_lo=yard["ratio_lo"], rates_over_bare_hi=yard["ratio_hi"])
     idx = np.asarray(nbrs.idx)
     n = p.n
     pos = np.asarray(p.position, np.float64)
@@ -132,6 +173,11 @@ def main(argv=None):
                   f"{r['slots']} | {r['width']} | {r['compile_build']:.1f} | "
                   f"{r['build_s']:.3f} | {r['rates_s']:.3f} | {r['ratio']:.2f} "
                   f"({r['ratio_lo']:.2f}-{r['ratio_hi']:.2f}) |", flush=True)
+            if "bare_s" in r:
+                print(f"|   yardstick: a bare jax-md density + pressure + viscosity pass "
+                      f"on the same list {r['bare_s']:.3f} s; the engine's rates / bare "
+                      f"{r['rates_over_bare']:.2f} ({r['rates_over_bare_lo']:.2f}-"
+                      f"{r['rates_over_bare_hi']:.2f}) |", flush=True)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,17 @@ from typing import Any
 from sphjax.effects import EFFECTS  # jax-free: validating a scene imports no JAX
 
 REQUIRED = object()
+#: neighbors.blocked = "auto" evaluates the rates in blocks above this many particles: the
+#: whole-list rates' temporaries are ~30 KB a particle in 3D (4 GB here), blocked ~2 KB
+AUTO_BLOCKED_ABOVE = 131_072
+
+
+def blocked_rates(cfg: dict, n_particles: int) -> bool:
+    """Whether a scene of ``n_particles`` evaluates its rates in blocks of rows."""
+    nb = cfg["neighbors"]
+    if nb["blocked"] == "auto":
+        return nb["format"] == "dense" and n_particles > AUTO_BLOCKED_ABOVE
+    return bool(nb["blocked"])
 
 
 class ConfigError(ValueError):
@@ -178,10 +189,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "neighbors": {
         "format": Key(str, "dense", "jax-md list format", choices=("dense", "sparse")),
-        "blocked": Key(bool, False, "build the list and evaluate the rates in blocks of "
+        "build": Key(str, "cells", "how a dense list is built: 'cells' (particles sorted "
+                     "by cell, bounded memory, sphjax.cell_list) or 'jax_md' (jax-md's own "
+                     "build, for comparison); a sparse list is always jax-md's",
+                     choices=("cells", "jax_md")),
+        "blocked": Key((bool, str), "auto", "evaluate the rates in blocks of "
                        "neighbors.block_rows rows (bounded memory: no temporary grows with "
-                       "N; dense only); false = jax-md's build, whole-list rates"),
-        "block_rows": Key(int, 4096, "rows a block when neighbors.blocked", lo=1),
+                       "N; dense only); false = whole-list rates; \"auto\" = blocked above "
+                       f"{AUTO_BLOCKED_ABOVE:,} particles (dense lists)",
+                       choices=(True, False, "auto")),
+        "block_rows": Key(int, 16384, "rows a block of the list build (and of the rates "
+                          "when blocked)", lo=1),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
         "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "
@@ -320,7 +338,7 @@ def _check_elem(name, v, key: Key):
 def _check_consistency(cfg: dict, raw: dict):
     dim = cfg["scene"]["dimension"]
     geom = cfg["scene"]["geometry"]
-    if cfg["neighbors"]["blocked"] and cfg["neighbors"]["format"] != "dense":
+    if cfg["neighbors"]["blocked"] is True and cfg["neighbors"]["format"] != "dense":
         raise ConfigError("neighbors.blocked: blocks need a dense list; set "
                           "neighbors.format = \"dense\" or neighbors.blocked = false")
     gkeys = GEOMETRY_KEYS[geom]

@@ -148,9 +148,10 @@ def build(cfg: dict, source: str = "") -> Scene:
             cutoff=h,
             skin=skin_over_dx * dx,
             capacity_multiplier=cfg["neighbors"]["capacity_multiplier"],
-            blocked=cfg["neighbors"]["blocked"],
+            blocked=config_mod.blocked_rates(cfg, layout.n),
             block_rows=cfg["neighbors"]["block_rows"],
             format=cfg["neighbors"]["format"],
+            build=cfg["neighbors"]["build"],
         ),
         time=TimeSpec(
             scheme=tcfg["scheme"],
@@ -501,7 +502,7 @@ def estimate_size(cfg: dict, available: float | None = None) -> SizeEstimate:
     dim = cfg["scene"]["dimension"]
     nb = cfg["neighbors"]
     scale = _slots_ratio(cfg) * (2 if cfg["run"]["dtype"] == "float64" else 1)
-    if nb["blocked"]:
+    if config_mod.blocked_rates(cfg, n):
         per = BLOCKED_BYTES[dim] * scale
         fixed = min(n, nb["block_rows"]) * BLOCK_ROW_BYTES[dim] * scale
     else:
@@ -525,7 +526,8 @@ def check_size(cfg: dict, available: float | None = None) -> SizeEstimate:
     fit = _largest_fitting_resolution(cfg, est.available)
     hint = (f"about {fit} or less fits" if fit else "even the smallest resolution does "
             "not fit")
-    blocked = "" if cfg["neighbors"]["blocked"] or cfg["scene"]["dimension"] == 2 else \
+    blocked = "" if (config_mod.blocked_rates(cfg, sum(est.counts.values()))
+                     or cfg["scene"]["dimension"] == 2) else \
         ", or set neighbors.blocked = true (bounded list memory)"
     raise SceneTooLarge(f"geometry.resolution: {res} makes {est.describe()}: the scene does "
                         f"not fit; lower geometry.resolution ({hint}){blocked}")

@@ -105,7 +105,9 @@ def test_a_scene_beyond_memory_is_refused_in_a_second(tmp_path, name):
 
 
 def test_the_refusal_names_a_resolution_that_fits():
-    cfg, _ = config.load(CONFIGS / "pipe_bend_coarse.toml", ["geometry.resolution=64"])
+    # whole-list rates (the default "auto" would block at this size and give no hint)
+    cfg, _ = config.load(CONFIGS / "pipe_bend_coarse.toml", ["geometry.resolution=64",
+                                                           "neighbors.blocked=false"])
     with pytest.raises(scene.SceneTooLarge) as info:
         scene.check_size(cfg, available=4e9)
     fit = int(str(info.value).split("(about ")[1].split()[0])

@@ -171,6 +171,12 @@ def make_rates(spec: Spec):
     out_cap = spec.open.outflow_capacity if (open_ and dense) else 0
     with_kind = needs_kind(spec)  # static: a scene without such terms never gathers kinds
     extrapolated_walls = n_wall > 0 and spec.wall_pressure == "extrapolated"
+    # under summation_density no mobile row keeps eq. 9: fluid takes the kernel sum, the
+    # inflow zone and parked slots are prescribed, and outflow particles take eqs. 14-17,
+    # except with the convective outflow, whose density follows eq. 9, and walls not in
+    # rows of their own (a sparse list, or wall_rows = 0)
+    eq9_on_mobile_rows = not spec.has("summation_density") or (
+        open_ and spec.open.outflow == "convective") or (spec.has("walls") and not n_wall)
 
     def rates(params: Params, particles: Particles, idx) -> Rates:
         n = particles.n
@@ -262,12 +268,14 @@ def make_rates(spec: Spec):
         def mobile_terms(pairs, nb, rows):
             ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)
             out = {}
-            if spec.has("gradient_correction"):
+            if not eq9_on_mobile_rows:  # the kernel sum replaces it for every mobile row
+                drho = jnp.zeros(pairs.a.shape[0], dtype)
+            elif spec.has("gradient_correction"):
                 with jax.named_scope("gradient_correction"):
                     drho = continuity.corrected_density_rate(ctx, pairs, rho[rows], n)
             else:
                 drho = pair_sum(continuity.density_rate(ctx, params), pairs, n)
-            if spec.has("density_diffusion"):
+            if eq9_on_mobile_rows and spec.has("density_diffusion"):
                 with jax.named_scope("density_diffusion"):
                     drho = drho + pair_sum(diffusion.density_rate(
                         ctx, params, ctx.kind_a, ctx.kind_b), pairs, n)
