@@ -82,7 +82,37 @@ def _number(text: str, where: str, column: str) -> float:
 
 
 def read_profiles(path: str | Path, station_names: Sequence[str]) -> ProfileData:
-    """Read a profile CSV; every row must name a station of ``station_names``."""
+    """Read a profile CSV; every row must name a station of ``station_names``.
+
+    Parameters
+    ----------
+    path : str or Path
+        A CSV with the header ``station,direction,r_over_D,v_over_vB`` and optionally
+        ``vrms_over_vB``; lines starting with ``#`` are comments. ``direction`` is
+        ``horizontal`` (inner -> outer wall) or ``vertical`` (bottom -> top), r/D in
+        [-0.5, 0.5], velocities divided by the bulk velocity v_B.
+    station_names : sequence of str
+        The scene's station names (``scene_stations(scene).names``).
+
+    Returns
+    -------
+    ProfileData
+        The points, with station indices into ``station_names``.
+
+    Raises
+    ------
+    DataError
+        A missing column, an unknown station, a bad direction, a value that is not a
+        finite number or r/D outside the pipe; the message names the file and line.
+
+    Examples
+    --------
+    >>> import sphjax
+    >>> from sphjax import calibrate as cal
+    >>> scene = sphjax.load("configs/pipe_bend_coarse.toml", ["geometry.resolution=4"])
+    >>> data = cal.read_profiles("data/sample_profiles_pipe_bend_coarse.csv",
+    ...                          cal.scene_stations(scene).names)
+    """
     path = Path(path)
     names = tuple(station_names)
     try:
@@ -137,7 +167,24 @@ def read_profiles(path: str | Path, station_names: Sequence[str]) -> ProfileData
 def write_profiles(path: str | Path, stats: Statistics, stations: Sequence[str] | None = None,
                    directions: Sequence[str] = DIRECTIONS) -> Path:
     """Write the mean (and rms) profiles of ``stats`` in the format ``read_profiles``
-    reads; nodes outside the fluid (NaN) are left out."""
+    reads; nodes outside the fluid (NaN) are left out.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV to write.
+    stats : Statistics
+        Station statistics (``diagnostics.statistics``, or ``report.load`` of a run).
+    stations : sequence of str, optional
+        Stations to write (default: all of them).
+    directions : sequence of str
+        Diameters to write (default both, ``horizontal`` and ``vertical``).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
     path = Path(path)
     stations = stats.names if stations is None else stations
     with path.open("w", newline="") as f:
@@ -253,6 +300,40 @@ class Problem:
 
     n_steps: differentiated horizon (steps).  checkpoint_every: steps per checkpointed
     chunk (None: one plain scan).  extra_capacity: neighbour slots added per particle.
+
+    Attributes
+    ----------
+    scene : Scene
+        The scene to differentiate (``sphjax.load``): a ``pipe_bend`` or a 3D
+        ``periodic_box``.
+    stations : StationSpec
+        Where the profiles are sampled (``scene_stations(scene)``).
+    data : ProfileData or None
+        The measured points (``read_profiles``); None until ``synthetic_data`` sets it.
+    n_steps : int
+        Differentiated horizon (steps from ``state``).
+    checkpoint_every : int or None
+        Steps per checkpointed chunk (reverse-mode memory ~ n/k + k states); None: one
+        plain scan.
+    state : SimState
+        Start of the horizon (default: the scene's initial state; ``spin_up`` gives a
+        later one).
+    extra_capacity : int
+        Neighbour slots per particle added to the allocation: the list must not
+        overflow inside the differentiated horizon.
+    rms_weight : float
+        Weight of the v_rms/v_B RMSE in the loss (when the data carry it).
+
+    Examples
+    --------
+    >>> import sphjax
+    >>> from sphjax import calibrate as cal
+    >>> scene = sphjax.load("configs/pipe_bend_coarse.toml", ["geometry.resolution=4"])
+    >>> st = cal.scene_stations(scene)
+    >>> data = cal.read_profiles("data/sample_profiles_pipe_bend_coarse.csv", st.names)
+    >>> problem = cal.Problem(scene, st, data, n_steps=20, checkpoint_every=4)
+    >>> result = cal.calibrate(problem, start=dict(les_cs=0.2, les_ci=0.002),
+    ...                        iterations=2, out="runs/cal")
     """
 
     scene: object
@@ -348,7 +429,22 @@ def window_value_and_grad(problem: Problem, names: Sequence[str]):
 def synthetic_data(problem: Problem, params: Params, names=("les_cs", "les_ci")):
     """Twin-experiment data: the model's own v/v_B at every station node (both
     diameters) at ``params``; sets and returns ``problem.data``. Uses the problem's
-    compiled value-and-grad (no extra compilation)."""
+    compiled value-and-grad (no extra compilation).
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem whose horizon makes the data (its ``data`` may be None).
+    params : Params
+        The "true" parameters, e.g. ``scene.params._replace(les_cs=0.12)``.
+    names : sequence of str
+        The fields the problem's value-and-grad is compiled for (the ones to fit).
+
+    Returns
+    -------
+    ProfileData
+        The synthetic points, also stored in ``problem.data``.
+    """
     if problem.data is None:
         n = len(problem.stations.names)
         problem.data = data_from_profiles(problem.stations,
@@ -397,8 +493,20 @@ PLOT = "history.png"
 
 @dataclasses.dataclass
 class Result:
-    """params: the final Params.  history: list of dicts (iteration, loss, each
-    parameter, grad_<name>) per evaluated iteration, resumed ones included."""
+    """What ``calibrate`` returns.
+
+    Attributes
+    ----------
+    params : Params
+        The scene's parameters with the fitted fields at their final values.
+    history : list of dict
+        One dict per evaluated iteration, resumed ones included: ``iteration``,
+        ``loss``, each fitted field's value, ``grad_<name>`` (d loss / d value) and
+        ``wall_s``.
+    theta : numpy.ndarray
+        The final values of the fitted fields, in the order of ``names`` (the values
+        themselves, not their logarithms).
+    """
 
     params: Params
     history: list
@@ -492,17 +600,59 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
               stop_after: int | None = None, truth: dict | None = None) -> Result:
     """Fit ``names`` (Params fields) to ``problem.data`` by gradient descent on log values.
 
-    start: initial values (default: the scene's).  optimizer: an optax transformation
-    (default ``optax.adam(learning_rate)``), applied to theta = log(value); after each
-    update theta is clipped to the log bounds.  out: directory for the checkpoint
-    (``calibration.npz``, written after every iteration), ``history.csv`` and
-    ``history.png``; with ``resume`` an existing checkpoint there is continued.
-    stop_after: stop after this many iterations *of this call* (to test resuming).
-    The default optimiser is Adam with b1 = 0.5 and a learning rate decaying as
-    ``learning_rate`` x 0.85^k: the RMSE is |theta - theta*|-like near its minimum, where
-    plain Adam (b1 = 0.9, constant rate) overshoots and circles for tens of iterations.
-    Each iteration evaluates the loss and its gradient at the current parameters and
-    records them, then updates.
+    The Python side of ``sphjax calibrate``. The optimiser works on theta = log(value);
+    after each update theta is clipped to the log bounds. Each iteration evaluates the
+    loss and its gradient at the current parameters and records them, then updates. The
+    checkpoint (``out/calibration.npz``) is written atomically after every iteration, so
+    a run that was stopped continues where it was when called again with the same
+    ``out`` (``resume``). The default optimiser is Adam with b1 = 0.5 and a learning rate
+    decaying as ``learning_rate`` x 0.85^k: the RMSE is |theta - theta*|-like near its
+    minimum, where plain Adam (b1 = 0.9, constant rate) overshoots and circles for tens
+    of iterations.
+
+    Parameters
+    ----------
+    problem : Problem
+        Scene, stations, data and horizon.
+    names : sequence of str
+        ``Params`` fields to fit (default the LES constants ``les_cs``, ``les_ci``).
+    start : dict, optional
+        ``{field: value}`` to start from (default: the scene's values).
+    iterations : int
+        Total iterations, resumed ones included.
+    optimizer : optax.GradientTransformation, optional
+        Default ``default_optimizer(learning_rate)``.
+    learning_rate : float
+        Initial rate of the default optimiser, in log space.
+    bounds : dict, optional
+        ``{field: (low, high)}`` updating ``DEFAULT_BOUNDS``.
+    out : str or Path, optional
+        Output directory (``calibration.npz``, ``history.csv``, ``history.png``).
+    resume : bool
+        Continue from ``out``'s checkpoint if there is one.
+    progress : bool
+        Show a progress bar.
+    stop_after : int, optional
+        Stop after this many iterations of this call.
+    truth : dict, optional
+        Known values, drawn as lines in ``history.png`` (twin experiments).
+
+    Returns
+    -------
+    Result
+        Final parameters, values and history.
+
+    Raises
+    ------
+    NonFiniteGradient
+        The loss or a gradient is NaN or inf; nothing was updated with it, and the
+        history and checkpoint of the iterations before are kept in ``out``.
+    RuntimeError
+        The neighbour list overflowed or a guard fired inside the horizon.
+
+    Examples
+    --------
+    See ``Problem``.
     """
     import optax
     from tqdm import tqdm

@@ -137,6 +137,53 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     (memory for reverse mode ~ n/k + k states instead of n). With ``observe`` (see
     ``make_chunk``) the running diagnostics ``acc`` are carried too and
     ``(state, neighbors, acc)`` is returned.
+
+    Nothing is checked on the host: the caller checks ``neighbors.did_buffer_overflow``
+    (a truncated list) and ``state.status`` (a guard) of the result.
+
+    Parameters
+    ----------
+    spec : Spec
+        The scene's static spec (``Scene.spec``).
+    neighbor_fn : object
+        The neighbour-list functions, ``sphjax.neighbors.neighbor_fn(spec.domain,
+        spec.neighbors)``.
+    params : Params
+        The differentiable parameters (``Scene.params``, or a copy with fields replaced).
+    state : SimState
+        The start state (``Scene.initial_state()``).
+    neighbors : object
+        A neighbour list allocated for ``state`` (``neighbor_fn.allocate(position)``).
+    n_steps : int
+        Steps to scan (static).
+    t_end : float
+        The scan freezes the state once its time reaches ``t_end`` (default: never).
+    checkpoint_every : int, optional
+        Steps per checkpointed chunk; must divide ``n_steps``.
+    observe : callable, optional
+        ``observe(params, state, acc) -> acc``, run every ``sample_every`` steps.
+    acc : object, optional
+        The initial running sums ``observe`` updates.
+    sample_every : int
+        Steps between ``observe`` calls; must divide the chunk length.
+
+    Returns
+    -------
+    tuple
+        ``(state, neighbors)``, or ``(state, neighbors, acc)`` with ``observe``.
+
+    Examples
+    --------
+    >>> import jax, jax.numpy as jnp, sphjax
+    >>> scene = sphjax.load("configs/poiseuille.toml")
+    >>> nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
+    >>> state = scene.initial_state(); nbrs = nf.allocate(state.particles.position)
+    >>> def kinetic_energy(nu):
+    ...     end, _ = sphjax.simulate(scene.spec, nf, scene.params._replace(nu=nu),
+    ...                              state, nbrs, 50)
+    ...     v = end.particles.velocity
+    ...     return 0.5 * jnp.sum(end.particles.mass * jnp.sum(v**2, -1))
+    >>> dke_dnu = jax.grad(kinetic_energy)(scene.params.nu)
     """
     step = make_step(spec, neighbor_fn)
     t_end = jnp.asarray(t_end, state.time.dtype)
@@ -161,7 +208,47 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
 
 @dataclasses.dataclass
 class Runner:
-    """Host-side driver holding the compiled chunk and the neighbour list for one scene."""
+    """Host-side driver holding the compiled chunk and the neighbour list for one scene.
+
+    ``run`` advances a state chunk by chunk (``chunk_steps`` steps, one jitted
+    ``lax.scan`` each) and checks between chunks: a neighbour list that overflowed is
+    re-allocated with more capacity and the chunk re-run from its start state (at most
+    ``max_reallocations`` times a chunk); a guard that fired (NaN, density range, a
+    particle through a wall, ...) raises ``SimulationError`` carrying the last good
+    state. Not differentiable: use ``simulate`` for gradients.
+
+    Attributes
+    ----------
+    spec : Spec
+        The scene's static spec (``Scene.spec``).
+    chunk_steps : int
+        Steps per compiled chunk (the scene's ``run.chunk_steps`` in ``sphjax run``).
+    neighbor_fn : object
+        Neighbour-list functions; default built from ``spec``.
+    neighbors : object
+        The current neighbour list (allocated on the first chunk).
+    extra_capacity : int
+        Neighbour slots added by re-allocations so far.
+    reallocations : int
+        Re-allocations so far.
+    observe : callable or None
+        Running diagnostics run inside the scan, see ``make_chunk``.
+    sample_every : int
+        Steps between ``observe`` calls.
+    acc : object
+        The diagnostics' running sums, carried between chunks.
+    max_reallocations : int
+        Re-allocations allowed per chunk before the run stops (NEIGHBOR_OVERFLOW).
+
+    Examples
+    --------
+    >>> import sphjax
+    >>> scene = sphjax.load("configs/poiseuille.toml", ["time.end_time=1.0"])
+    >>> runner = sphjax.Runner(scene.spec, chunk_steps=100)
+    >>> state = runner.run(scene.params, scene.initial_state(), scene.end_time)
+    >>> float(state.particles.velocity[:, 0].max())  # doctest: +SKIP
+    0.616
+    """
 
     spec: Spec
     chunk_steps: int = 100
@@ -257,7 +344,33 @@ class Runner:
     def run(self, params: Params, state: SimState, t_end: float,
             max_steps: int | None = None,
             on_chunk: Callable[[SimState], None] | None = None) -> SimState:
-        """Advance to ``t_end`` (or ``max_steps`` steps, rounded up to whole chunks)."""
+        """Advance to ``t_end`` (or ``max_steps`` steps, rounded up to whole chunks).
+
+        Parameters
+        ----------
+        params : Params
+            The scene's parameters.
+        state : SimState
+            The start state.
+        t_end : float
+            Simulated time to reach (s).
+        max_steps : int, optional
+            Stop after this many steps (whole chunks).
+        on_chunk : callable, optional
+            Called with the state after every chunk (``sphjax run`` writes snapshots
+            and checkpoints from it).
+
+        Returns
+        -------
+        SimState
+            The state at the end.
+
+        Raises
+        ------
+        SimulationError
+            A guard fired or the list kept overflowing; ``.state`` is the last good
+            state and ``.report`` says what, where and when.
+        """
         start = int(state.step)
         t_stop = float(jnp.asarray(t_end, state.time.dtype))  # t_end as the state sees it
         while float(state.time) < t_stop:

@@ -19,7 +19,31 @@ if TYPE_CHECKING:  # imported where used: validating and sizing a scene imports 
 
 @dataclasses.dataclass
 class Scene:
-    """A ready-to-run scene. ``config`` is the resolved (defaults filled) dict."""
+    """A ready-to-run scene: what ``load`` and ``from_dict`` return.
+
+    Attributes
+    ----------
+    config : dict
+        The resolved config: every section and key of ``sphjax keys``, defaults filled
+        in and overrides applied.
+    spec : Spec
+        The static part of the simulation (dimension, resolution, effects, domain, time
+        stepping, neighbour-list settings); it decides what is traced and compiled.
+    params : Params
+        The differentiable part (viscosity, sound speed, LES constants, inlet velocity,
+        ...): a pytree of arrays that ``jax.grad`` can differentiate with respect to.
+    particles : Particles
+        The initial particles: position, velocity, density, mass and kind of every slot.
+    layout : geometry.Layout
+        What the particle generator made (positions, kinds, volumes), before the state.
+    source : str
+        The scene file's text (empty for ``from_dict``); written into ``run.h5``.
+    stations : diagnostics.StationSpec or None
+        The measuring planes of a ``pipe_bend`` scene (None for other geometries).
+
+    Properties ``name`` (``scene.name``) and ``end_time`` (``time.end_time``, seconds);
+    ``initial_state()`` gives the ``SimState`` at t = 0 from ``particles``.
+    """
 
     config: dict
     spec: Spec
@@ -51,11 +75,66 @@ def enable_float64_if(dtype: str):
 
 
 def load(path: str | Path, overrides: list[str] = ()) -> Scene:
+    """Read a scene file, validate it and build the particles.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TOML scene file (the files in ``configs/``).
+    overrides : list of str
+        ``"section.key=value"`` assignments applied after the file, each value a TOML
+        literal: the ``--set`` arguments of ``sphjax run``.
+
+    Returns
+    -------
+    Scene
+        The built scene: its ``spec``, ``params``, initial ``particles`` and resolved
+        ``config``.
+
+    Raises
+    ------
+    ConfigError
+        An unknown key, a wrong type or a non-physical value; the message names the key.
+
+    Examples
+    --------
+    >>> import sphjax
+    >>> scene = sphjax.load("configs/poiseuille.toml", ["time.end_time=1.0"])
+    >>> runner = sphjax.Runner(scene.spec, chunk_steps=100)
+    >>> state = runner.run(scene.params, scene.initial_state(), scene.end_time)
+    """
     cfg, text = config_mod.load(path, overrides)
     return build(cfg, text)
 
 
 def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
+    """Build a scene from a config dict instead of a file (what ``load`` does after
+    reading the TOML).
+
+    Parameters
+    ----------
+    raw : dict
+        ``{section: {key: value}}`` as a parsed scene file; missing keys take their
+        defaults (``sphjax keys``).
+    overrides : list of str
+        ``"section.key=value"`` assignments applied on top, as in ``load``.
+
+    Returns
+    -------
+    Scene
+        The built scene (its ``source`` is empty).
+
+    Raises
+    ------
+    ConfigError
+        As ``load``.
+
+    Examples
+    --------
+    >>> import tomllib, sphjax
+    >>> raw = tomllib.load(open("configs/taylor_green.toml", "rb"))
+    >>> scene = sphjax.from_dict(raw, ["geometry.resolution=32"])
+    """
     return build(config_mod.resolve(raw, overrides))
 
 
