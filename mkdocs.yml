@@ -34,6 +34,8 @@ nav:
       - Outputs: outputs.md
       - Config keys: config.md
       - Notebooks: notebooks.md
+      - "Notebook: the bend, end to end": notebooks/bend_walkthrough.md
+      - "Notebook: calibration": notebooks/calibration.md
   - The paper's bend:
       - The 90° pipe bend: bend.md
       - Calibrating C_s and C_I: calibration.md
