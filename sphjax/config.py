@@ -46,6 +46,23 @@ class Key:
     pairs: bool = False  # a list of [x, y] number pairs
 
 
+#: effects each geometry implies: added to scene.effects when not listed (listing them
+#: stays allowed)
+IMPLIED_EFFECTS = {
+    "periodic_box": ("periodic",),
+    "channel": ("walls", "periodic"),
+    "tank": ("walls",),
+    "pipe_periodic": ("walls", "periodic"),
+    "channel_open": ("walls", "open_boundaries"),
+    "pipe": ("walls", "open_boundaries"),
+    "pipe_bend": ("walls", "open_boundaries"),
+}
+
+#: keys that act only through one effect: a value set for a scene that does not run that
+#: effect is an error (it would be silently dropped). Other effects' keys (shifting.beta,
+#: les.*, ...) may stay in a file while its effect is switched off with --set.
+EFFECT_KEYS = {("fluid", "body_force"): "body_force"}
+
 GEOMETRIES = ("periodic_box", "channel", "tank", "channel_open", "pipe", "pipe_bend",
               "pipe_periodic")
 OPEN_GEOMETRIES = ("channel_open", "pipe", "pipe_bend")
@@ -376,9 +393,15 @@ def _check_consistency(cfg: dict, raw: dict):
     if geom == "pipe_bend":
         _check_bend(cfg)
     effects = cfg["scene"]["effects"]
-    _check_open(cfg, geom, effects)
     if len(set(effects)) != len(effects):
         raise ConfigError(f"scene.effects: listed twice in {effects}")
+    effects += [e for e in IMPLIED_EFFECTS.get(geom, ()) if e not in effects]
+    for (section, name), effect in EFFECT_KEYS.items():
+        if name in (raw.get(section) or {}) and effect not in effects:
+            raise ConfigError(f"{section}.{name}: set, but the scene does not run the "
+                              f"\"{effect}\" effect that uses it; add \"{effect}\" to "
+                              f"scene.effects or remove {section}.{name}")
+    _check_open(cfg, geom, effects)
     if geom in ("channel", "tank", "pipe_periodic", *OPEN_GEOMETRIES) and "walls" not in effects:
         raise ConfigError(f"scene.effects: geometry '{geom}' has walls; add \"walls\"")
     if "wall_density_floor" in effects and "walls" not in effects:

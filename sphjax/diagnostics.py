@@ -29,7 +29,7 @@ import numpy as np
 
 from sphjax import bend as bend_mod
 from sphjax import eos, kernels
-from sphjax.safe import SHEPARD_FLOOR, safe_divide, safe_sqrt
+from sphjax.safe import safe_divide, safe_sqrt
 from sphjax.state import Kind, Params, SimState
 
 
@@ -123,7 +123,7 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
     contrib = (weight[..., None] * frame_v[:, None, None, :]).reshape(-1, 3)
     den = jnp.zeros(M * M, pos.dtype).at[flat].add(wflat)
     num = jnp.zeros((M * M, 3), pos.dtype).at[flat].add(contrib)
-    vel_grid = safe_divide(num, den[:, None], SHEPARD_FLOOR)
+    vel_grid = safe_divide(num, den[:, None])
     return vel_grid.T.reshape(3, M, M), den.reshape(M, M)
 
 
@@ -136,7 +136,7 @@ def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
     r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
     weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(safe_sqrt(r2), st.h, 3), 0.0)
     den = jnp.sum(weight, axis=1)
-    return safe_divide(weight @ pressure, den, SHEPARD_FLOOR)
+    return safe_divide(weight @ pressure, den)
 
 
 def sample(st: StationSpec, params: Params, particles):

@@ -5,9 +5,11 @@ Reverse mode differentiates both branches of a ``jnp.where``. A Shepard denomina
 support: W ~ 1e-26 in float32) gives a finite ``n / d`` forward, but the backward pass
 forms ``-n / d**2``, whose ``d**2`` underflows to 0: inf * 0 = NaN in every gradient
 (the float32 no-slip walls of issue 26). ``safe_divide`` treats any ``d <= floor`` as no
-denominator at all, in the value and the gradient alike (the "double where"); ``floor``
-is a physical scale given by the caller (``SHEPARD_FLOOR`` of a full kernel sum), so the
-forward result only changes where the old one was round-off anyway.
+denominator at all, in the value and the gradient alike (the "double where"). The default
+floor is the smallest denominator whose square is still a normal number of the dtype
+(``tiny_denominator``: 4.4e-19 in float32, 6e-154 in float64), so the forward result
+changes only where the backward pass would have been NaN: a wall particle that sees the
+fluid through a weight of 1e-10 of the kernel's peak keeps using it.
 
 ``safe_norm`` is |x| with a zero (not NaN) gradient at x = 0, where sqrt' is infinite.
 """
@@ -15,16 +17,21 @@ forward result only changes where the old one was round-off anyway.
 from __future__ import annotations
 
 import jax.numpy as jnp
-
-#: a kernel-weighted sum below this fraction of a full one (1e-6; float32 resolves 1e-7
-#: of a sum) has no neighbour worth normalising by
-SHEPARD_FLOOR = 1e-6
+import numpy as np
 
 
-def safe_divide(num, den, floor=0.0, fallback=0.0):
+def tiny_denominator(dtype) -> float:
+    """The smallest d whose d**2 (reverse mode of n / d) is a normal number, x4."""
+    return 4.0 * float(np.sqrt(np.finfo(dtype).tiny))
+
+
+def safe_divide(num, den, floor=None, fallback=0.0):
     """``num / den`` where ``den > floor``, ``fallback`` elsewhere, with finite gradients
-    on both sides (the denominator that reaches the division is never below ``floor``).
-    Broadcasts like ``num / den``; give ``den[..., None]`` for a vector ``num``."""
+    on both sides (the denominator that reaches the division is never below ``floor``;
+    default ``tiny_denominator`` of ``den``'s dtype). Broadcasts like ``num / den``; give
+    ``den[..., None]`` for a vector ``num``."""
+    den = jnp.asarray(den)
+    floor = tiny_denominator(den.dtype) if floor is None else floor
     ok = den > floor
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), fallback)
 

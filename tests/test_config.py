@@ -1,9 +1,12 @@
 """Each class of bad input gives a clear error naming the key and what is accepted."""
 
+import json
+
 import pytest
 from helpers import CONFIGS, load
 
 import sphjax
+from sphjax import config
 from sphjax.config import ConfigError
 
 
@@ -52,7 +55,6 @@ def test_malformed_toml_and_missing_file(tmp_path):
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ('scene.effects=["viscosity", "walls"]', "add \"open_boundaries\""),
     ("open.zone_layers=2", "open.zone_layers: 2 columns do not cover the kernel support"),
     ("open.profile=[[0.3, 1.0], [0.1, 1.2]]", "open.profile: r/D must ascend strictly"),
     ("open.profile=[[0.0, nan]]", "open.profile: NaN is not accepted"),
@@ -67,9 +69,35 @@ def test_open_boundary_errors_name_the_key(override, message):
     assert message in str(info.value)
 
 
+@pytest.mark.parametrize(("name", "effects", "implied"), [
+    ("channel_open", '["viscosity", "summation_density"]', {"walls", "open_boundaries"}),
+    ("hydrostatic", '["viscosity", "body_force"]', {"walls"}),
+    ("pipe_periodic", '["viscosity", "body_force", "walls"]', {"periodic"}),
+    ("taylor_green", '["viscosity", "shifting"]', {"periodic"}),
+])
+def test_the_geometry_implies_its_walls_periodic_axes_and_open_boundaries(
+        name, effects, implied):
+    """Listing them stays allowed; leaving them out gives the same scene."""
+    cfg = config.load(CONFIGS / f"{name}.toml", [f"scene.effects={effects}"])[0]
+    got = set(cfg["scene"]["effects"])
+    assert implied <= got and got - implied == set(json.loads(effects))
+    listed = config.load(CONFIGS / f"{name}.toml", [
+        f"scene.effects={json.dumps(sorted(got))}"])[0]
+    assert set(listed["scene"]["effects"]) == got
+
+
+def test_a_value_for_an_effect_the_scene_does_not_run_is_an_error():
+    """fluid.body_force without the body_force effect was accepted and dropped."""
+    with pytest.raises(ConfigError) as err:
+        load("taylor_green", "fluid.body_force=[0.0, -9.81]")
+    msg = str(err.value)
+    assert msg.startswith("fluid.body_force: set, but the scene does not run") and \
+        '"body_force"' in msg
+
+
 def test_open_boundaries_need_an_open_geometry():
     with pytest.raises(ConfigError, match="needs geometry channel_open or pipe"):
-        load("poiseuille", 'scene.effects=["viscosity", "walls", "periodic", '
+        load("poiseuille", 'scene.effects=["viscosity", "body_force", "walls", "periodic", '
              '"open_boundaries"]')
 
 
@@ -98,7 +126,6 @@ def test_shipped_configs_are_valid(name):
     ("taylor_green", "fluid={}", "key must look like section.key"),
     ("taylor_green", "time.dt_floor=-1.0", "time.dt_floor: must be >= 0"),
     ("hydrostatic", "geometry.height=0.05", "geometry.height: must be at least geometry.depth"),
-    ("hydrostatic", 'scene.effects=["viscosity", "body_force"]', "add \"walls\""),
     ("long_channel", 'open.outflow="convective"', "open.outflow_relaxation: 5 needs "
      "open.outflow = \"characteristic\""),
     ("channel_open", "open.outflow_relaxation=-1.0", "open.outflow_relaxation: must be >= 0"),
@@ -120,7 +147,6 @@ def test_shipped_configs_are_valid(name):
     ("pipe_periodic", "geometry.length=0.5", "geometry.length: the periodic length 0.5 m "
      "along axis 0 is shorter than twice the kernel support"),
     ("poiseuille", "geometry.resolution=10", "geometry.length: the periodic length 0.4 m"),
-    ("pipe_periodic", 'scene.effects=["viscosity", "body_force", "walls"]', "add \"periodic\""),
 ])
 def test_more_bad_values_name_the_key(name, override, message):
     with pytest.raises(ConfigError) as info:

@@ -54,7 +54,7 @@ import jax.numpy as jnp
 from sphjax import eos, kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 from sphjax.physics.context import PairContext
-from sphjax.safe import SHEPARD_FLOOR, safe_divide
+from sphjax.safe import safe_divide
 from sphjax.spec import OpenSpec
 from sphjax.state import Kind, Params, Particles
 
@@ -106,8 +106,7 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
     norm = pair_sum(w_up * s_ab, pairs, n)
 
     def d_dn(phi, phi_b):
-        return safe_divide(pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n), norm,
-                           SHEPARD_FLOOR)
+        return safe_divide(pair_sum(w_up * (take_a(pairs, phi) - phi_b), pairs, n), norm)
 
     rho_a = particles.density[rows]
     c = eos.sound_speed(rho_a, params)

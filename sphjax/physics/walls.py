@@ -46,7 +46,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
-from sphjax.safe import SHEPARD_FLOOR, safe_divide
+from sphjax.safe import safe_divide, tiny_denominator
 from sphjax.state import Kind, flowing
 
 
@@ -64,7 +64,7 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
     fluid_b = flowing(kind_b) & pairs.mask
     weight = jnp.where(fluid_b, kernels.w(pairs.r, h, dim), 0.0)
     total = pair_sum(weight, pairs, n)
-    floor = SHEPARD_FLOOR * kernels.w(jnp.zeros((), total.dtype), h, dim)
+    floor = tiny_denominator(total.dtype)
     mean_v = safe_divide(pair_sum(weight[..., None] * velocity_b, pairs, n),
                          total[:, None], floor)
     velocity = particles.velocity[rows]
@@ -90,5 +90,5 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
     head = rho_b * jnp.sum(pairs.x_ab * params.body_force, axis=-1)  # g . (x_w - x_f)
     total = pair_sum(weight, pairs, n)
     summed = pair_sum(weight * (p_b + head), pairs, n)
-    floor = SHEPARD_FLOOR * kernels.w(jnp.zeros((), total.dtype), h, dim)
+    floor = tiny_denominator(total.dtype)
     return safe_divide(summed, total, floor), total > floor
