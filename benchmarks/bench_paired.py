@@ -33,17 +33,18 @@ ROOT = Path(__file__).resolve().parents[1]
 STEPS = {"box": 60, "bend": 30}
 
 
-def _box(sphjax):
+def _box(sphjax, side: int = 31, blocked="auto"):
     import jax.numpy as jnp
 
-    scene = sphjax.from_dict({
+    extra = {} if blocked == "auto" else {"neighbors": {"blocked": blocked}}
+    scene = sphjax.from_dict({**extra,
         "scene": {"geometry": "periodic_box", "dimension": 3,
                   "effects": ["viscosity", "summation_density", "periodic"]},
         "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0},
-        "geometry": {"size": [L, L, L], "resolution": 31},
+        "geometry": {"size": [L, L, L], "resolution": side},
         "initial": {"jitter": 0.0},
         "kernel": {"h_over_dx": 3.0},
-        "time": {"end_time": 1e9, "dt": 0.0045},
+        "time": {"end_time": 1e9, "dt": 0.0045 * 31 / side},
         "run": {"dtype": "float32"},
     })
     state = scene.initial_state()
