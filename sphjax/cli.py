@@ -1,5 +1,6 @@
 """Command line: ``sphjax run CONFIG.toml --out DIR [--set key=value ...]``,
-``sphjax run --resume DIR [--set time.end_time=...]``, ``sphjax plot RUN_DIR [--data CSV]``,
+``sphjax run --resume DIR [--set time.end_time=...]``,
+``sphjax plot RUN_DIR [--data CSV] [--snapshots ...]``,
 ``sphjax calibrate CONFIG.toml --data PROFILES.csv --out DIR`` and ``sphjax keys``."""
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ RESUME_MAY_CHANGE = {("time", "end_time"), ("output", "every_steps"),
 
 #: what a run writes into its --out directory (an --overwrite removes these, nothing else);
 #: "checkpoint.npz" is ``sphjax.checkpoint.FILE_NAME`` (tests/test_cli_feedback.py)
-RUN_OUTPUTS = ("run.h5", "run.h5.unreadable", "checkpoint.npz", "report")
+RUN_OUTPUTS = ("run.h5", "run.xdmf", "run.h5.unreadable", "checkpoint.npz", "report")
 
 
 class OutputError(OSError):
