@@ -181,8 +181,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                              "wall)"),
     },
     "initial": {
-        "velocity": Key(str, "rest", "initial velocity field (shear_wave: u_x = U sin(2 pi y "
-                        "/ L_y), periodic_box)",
+        "velocity": Key(str, "rest", "initial velocity field (taylor_green: the 2D or 3D "
+                        "vortex, sphjax.scene.taylor_green_field; shear_wave: u_x = U "
+                        "sin(2 pi y / L_y), periodic_box); from Python, "
+                        "Scene.initial_state(velocity=f, pressure=g)",
                         choices=("rest", "taylor_green", "uniform", "shear_wave")),
         "amplitude": Key(float, 0.0, "velocity amplitude U (m/s)"),
         "jitter": Key(float, 0.0, "random position noise, fraction of dx", lo=0, hi=0.45),

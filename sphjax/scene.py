@@ -61,10 +61,44 @@ class Scene:
     def end_time(self) -> float:
         return self.config["time"]["end_time"]
 
-    def initial_state(self) -> SimState:
-        from sphjax.state import SimState
+    def initial_state(self, velocity=None, pressure=None) -> SimState:
+        """The state at t = 0. ``velocity`` and ``pressure``, optional callables of the
+        positions (a numpy array (N, d), m) returning (N, d) m/s and (N,) Pa, replace the
+        configured initial fields on the fluid particles (walls, the inflow zone and the
+        reservoir keep theirs); a pressure sets the density through the inverse of the
+        equation of state (eq. 3).
 
-        return SimState.create(self.particles)
+        >>> import numpy as np
+        >>> scene = load("configs/taylor_green.toml", ["geometry.resolution=16"])
+        >>> state = scene.initial_state(velocity=lambda x: np.stack(
+        ...     [np.sin(2 * np.pi * x[:, 1]), 0 * x[:, 0]], axis=-1))
+        """
+        import jax.numpy as jnp
+        import numpy as np
+
+        from sphjax import eos
+        from sphjax.state import Kind, SimState
+
+        p = self.particles
+        fluid = np.asarray(p.kind) == Kind.FLUID
+        x = np.asarray(p.position)
+        if velocity is not None:
+            v = np.asarray(velocity(x), float)
+            if v.shape != p.velocity.shape:
+                raise ValueError(f"initial_state: velocity(x) returned shape {v.shape}, "
+                                 f"expected {tuple(p.velocity.shape)}")
+            p = p._replace(velocity=jnp.where(jnp.asarray(fluid)[:, None],
+                                              jnp.asarray(v, p.velocity.dtype), p.velocity))
+        if pressure is not None:
+            pr = np.asarray(pressure(x), float)
+            if pr.shape != p.density.shape:
+                raise ValueError(f"initial_state: pressure(x) returned shape {pr.shape}, "
+                                 f"expected {tuple(p.density.shape)}")
+            fl = self.config["fluid"]
+            rho = eos.density_from_pressure(jnp.asarray(pr, p.density.dtype), fl["rho0"],
+                                            fl["c0"], fl["gamma"])
+            p = p._replace(density=jnp.where(jnp.asarray(fluid), rho, p.density))
+        return SimState.create(p)
 
 
 def enable_float64_if(dtype: str):
@@ -339,6 +373,32 @@ def _open_spec(cfg: dict, layout: geometry.Layout) -> OpenSpec | None:
     )
 
 
+def taylor_green_field(position, side: float, amplitude: float, rho0: float):
+    """(velocity (N, d), pressure (N,)) of the Taylor-Green vortex at t = 0 in a periodic
+    box of side ``side`` (m), k = 2 pi / side. 2D: u = -U cos kx sin ky, v = U sin kx cos ky,
+    p = -rho0 U^2 (cos 2kx + cos 2ky) / 4 (an exact Navier-Stokes solution, decaying as
+    exp(-2 nu k^2 t)). 3D (Taylor & Green 1937): u = U sin kx cos ky cos kz,
+    v = -U cos kx sin ky cos kz, w = 0, p = rho0 U^2 (cos 2kx + cos 2ky)(cos 2kz + 2) / 16
+    (divergence-free; it becomes turbulent, the classic transition benchmark)."""
+    import numpy as np
+
+    k = 2 * np.pi / side
+    x = k * np.asarray(position, float)
+    s, c = np.sin(x), np.cos(x)
+    U = amplitude
+    vel = np.zeros_like(x)
+    if x.shape[1] == 2:
+        vel[:, 0] = -U * c[:, 0] * s[:, 1]
+        vel[:, 1] = U * s[:, 0] * c[:, 1]
+        p = -0.25 * rho0 * U**2 * (np.cos(2 * x[:, 0]) + np.cos(2 * x[:, 1]))
+    else:
+        vel[:, 0] = U * s[:, 0] * c[:, 1] * c[:, 2]
+        vel[:, 1] = -U * c[:, 0] * s[:, 1] * c[:, 2]
+        p = (rho0 * U**2 / 16 * (np.cos(2 * x[:, 0]) + np.cos(2 * x[:, 1]))
+             * (np.cos(2 * x[:, 2]) + 2))
+    return vel, p
+
+
 def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
     import jax.numpy as jnp
     import numpy as np
@@ -361,12 +421,7 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
         pos[:, per] = np.mod(pos[:, per], box[per])
     U = init["amplitude"]
     if init["velocity"] == "taylor_green":
-        if dim != 2:
-            raise config_mod.ConfigError("initial.velocity: taylor_green is 2D (dimension = 2)")
-        L = layout.domain.box[0]
-        kx, ky = 2 * np.pi * pos[:, 0] / L, 2 * np.pi * pos[:, 1] / L
-        vel[:, 0] = -U * np.cos(kx) * np.sin(ky)
-        vel[:, 1] = U * np.sin(kx) * np.cos(ky)
+        vel, p_tg = taylor_green_field(pos, layout.domain.box[0], U, fl["rho0"])
     elif init["velocity"] == "shear_wave":
         if cfg["scene"]["geometry"] != "periodic_box":
             raise config_mod.ConfigError("initial.velocity: shear_wave needs geometry "
@@ -380,9 +435,7 @@ def _initial_particles(cfg: dict, layout: geometry.Layout, dtype) -> Particles:
             vel[moving] = U * layout.flow_direction[moving]
     rho = np.full(len(pos), fl["rho0"])
     if init["velocity"] == "taylor_green" and init["pressure"]:
-        # the exact solution's pressure at t = 0: p = -rho0 U^2 (cos 2kx + cos 2ky) / 4
-        p0 = -0.25 * fl["rho0"] * U**2 * (np.cos(2 * kx) + np.cos(2 * ky))
-        rho = np.asarray(eos.density_from_pressure(p0, fl["rho0"], fl["c0"], fl["gamma"]))
+        rho = np.asarray(eos.density_from_pressure(p_tg, fl["rho0"], fl["c0"], fl["gamma"]))
     if init["hydrostatic"]:
         g = -(fl["body_force"] or [0.0] * dim)[-1]
         surface = layout.wall_plane["surface"]
