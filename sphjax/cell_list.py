@@ -118,9 +118,10 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         xl = x[:, None, -1]
         lo = jnp.floor((xl - half) / size[-1]).astype(jnp.int32)
         hi = jnp.floor((xl + half) / size[-1]).astype(jnp.int32)
-        hi = jnp.minimum(hi, lo + 2 * s)  # never more cells than the grid holds distinct
         last = int(g[-1])
         if periodic[-1]:
+            # the padded reach may span one cell more than 2s + 1: never a cell twice
+            hi = jnp.minimum(hi, lo + last - 1)
             a_lo = lo % last
             a_hi = jnp.minimum(a_lo + hi - lo, last - 1)
             b_hi = a_lo + hi - lo - last  # the wrapped part: cells 0 .. b_hi

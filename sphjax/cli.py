@@ -67,7 +67,7 @@ def check_out(out, resume=None, overwrite: bool = False) -> list[Path]:
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: exists and is not a directory")
     continuing = resume is not None and out.exists() and \
-        Path(resume).resolve() == out.resolve()
+        checkpoint_dir(resume).resolve() == out.resolve()
     held = [out / name for name in RUN_OUTPUTS if (out / name).exists()]
     if held and not continuing and not overwrite:
         names = ", ".join(p.name for p in held)
@@ -81,6 +81,12 @@ def check_out(out, resume=None, overwrite: bool = False) -> list[Path]:
     except OSError as exc:
         raise OutputError(f"--out {out}: not writable ({exc.strerror or exc})") from None
     return [] if continuing else held
+
+
+def checkpoint_dir(resume) -> Path:
+    """The run directory of ``--resume`` (a directory, or its checkpoint.npz)."""
+    resume = Path(resume)
+    return resume.parent if resume.suffix == ".npz" else resume
 
 
 def clear_outputs(paths) -> None:
@@ -126,6 +132,7 @@ def _resume_scene(resume, path, overrides):
         except tomllib.TOMLDecodeError as exc:
             raise checkpoint.CheckpointError(f"checkpoint scene text: {exc}") from None
         cfg, text = config_mod.resolve(raw, stored_overrides), ck.source
+        _keep_checkpointed_defaults(cfg, raw, stored_overrides, ck.config)
     changed = sorted(f"{sec}.{key}" for sec in cfg for key in cfg[sec]
                      if (sec, key) not in RESUME_MAY_CHANGE
                      and cfg[sec][key] != ck.config.get(sec, {}).get(key, cfg[sec][key]))
@@ -140,6 +147,19 @@ def _resume_scene(resume, path, overrides):
             f"checkpoint has {ck.state.particles.n} particles, the scene "
             f"{sc.particles.n}")
     return sc, ck, stored_overrides
+
+
+def _keep_checkpointed_defaults(cfg: dict, raw: dict, overrides, ck_config: dict) -> None:
+    """Keys that neither the scene text nor an override sets take the checkpointed run's
+    resolved values, so that a default changed since (``neighbors.blocked``,
+    ``neighbors.block_rows``) does not refuse or alter the resumed run."""
+    given = {tuple(o.split("=", 1)[0].strip().split(".", 1)) for o in overrides}
+    for sec, keys in cfg.items():
+        for key in keys:
+            if key in (raw.get(sec) or {}) or (sec, key) in given:
+                continue
+            if key in ck_config.get(sec, {}):
+                cfg[sec][key] = ck_config[sec][key]
 
 
 def format_rate(steps_per_s: float | None) -> str:
@@ -299,7 +319,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     refuses (``scene.SceneTooLarge``) a scene that does not fit the machine.
     Ctrl-C or SIGTERM saves the last good state as a snapshot and a checkpoint, prints how
     to resume, and returns 130."""
-    out = out if out is not None else resume
+    out = out if out is not None else checkpoint_dir(resume)
     replaced = check_out(out, resume, overwrite)
     if resume is None:
         cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
@@ -428,7 +448,8 @@ def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminate
     """Ctrl-C / SIGTERM: keep the last completed chunk's state (snapshot + checkpoint)."""
     from sphjax import checkpoint
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the save
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second signal must not
+    old_term = signal.signal(signal.SIGTERM, signal.SIG_IGN)  # cut the save
     try:
         if runner.neighbors is None or runner.neighbors.idx.is_deleted():
             # the interrupted chunk had taken the list; rebuild it for the saved state
@@ -437,7 +458,8 @@ def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminate
         name = save(state)
         path = checkpoint.save(out, state, runner, sc.config, sc.source, overrides)
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
     what = "terminated (SIGTERM)" if terminated else "interrupted"
     print(f"{what} at step {int(state.step)}, t = {float(state.time):.6g} s: the last good "
           f"state is saved (snapshot {name} in {writer.path}, checkpoint {path})\n"

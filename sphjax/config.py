@@ -277,7 +277,8 @@ def _check_type(name: str, value, key: Key):
     if want is int and (isinstance(value, bool) or not isinstance(value, int)):
         raise ConfigError(f"{name}: expected an integer, got {value!r}")
     if not isinstance(value, want):
-        raise ConfigError(f"{name}: expected {want.__name__}, got {value!r}")
+        names = " or ".join(t.__name__ for t in (want if isinstance(want, tuple) else (want,)))
+        raise ConfigError(f"{name}: expected {names}, got {value!r}")
     return value
 
 
@@ -583,8 +584,13 @@ def with_new_defaults(cfg: dict) -> dict:
         sec = out.setdefault(section, {})
         for name, key in keys.items():
             if name not in sec and key.default is not REQUIRED:
-                sec[name] = copy.deepcopy(key.default)
+                sec[name] = copy.deepcopy(OLDER_MEANING.get((section, name), key.default))
     return out
+
+
+#: what a key added since meant for a config written without it: runs before
+#: neighbors.build existed used jax-md's build
+OLDER_MEANING = {("neighbors", "build"): "jax_md"}
 
 
 def schema_markdown() -> str:

@@ -11,8 +11,9 @@ from sphjax.safe import safe_divide, safe_norm, safe_sqrt
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState
 
-#: accelerations (m/s^2) below this set no force bound on dt (it was a 1e-30 floor)
-A_FLOOR = 1e-30
+#: accelerations (m/s^2) below this set no force bound on dt (sqrt(h / a) would be over
+#: 3e4 s for h = 1 mm): it keeps h / a**2 and its gradient finite in float32
+A_FLOOR = 1e-12
 
 
 def _force_time_step(spec: Spec, h, a):

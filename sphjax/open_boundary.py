@@ -94,8 +94,7 @@ def inflow_density(open_spec: OpenSpec, params: Params, particles, s_in):
     near = (particles.kind == Kind.FLUID) & (s_in >= 0) & (s_in < open_spec.inflow_slab)
     m = jnp.where(near, particles.mass, 0.0)
     total = jnp.sum(m)
-    mean = safe_divide(jnp.sum(m * particles.density), total)
-    return jnp.where(total > 0, mean, params.rho0)
+    return safe_divide(jnp.sum(m * particles.density), total, fallback=params.rho0)
 
 
 def _spot_of(open_spec: OpenSpec, position):

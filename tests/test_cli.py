@@ -149,3 +149,27 @@ def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
     # float32 on the CPU: the restored list gives the same pairs, so the same numbers up
     # to the order of summation in a rebuilt list (1e-6 m is 1e-4 dx at 16 across)
     np.testing.assert_allclose(resumed["position"], whole["position"], atol=1e-6)
+
+
+def test_a_checkpoint_written_with_older_defaults_resumes(tmp_path):
+    """A checkpoint from before neighbors.blocked = "auto" and 16,384-row blocks (its
+    resolved config says false and 4,096, and has no neighbors.build) resumes without a
+    spurious 'differ from the checkpointed run', keeping those values."""
+    import json
+    import zipfile
+
+    assert _run_tg(tmp_path, "--set", "output.checkpoint_every_steps=10") == 0
+    path = tmp_path / "checkpoint.npz"
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["config"]["neighbors"].update(blocked=False, block_rows=4096)
+    del meta["config"]["neighbors"]["build"]
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    assert zipfile.is_zipfile(path)
+    assert cli.main(["run", "--resume", str(tmp_path), "--set", "time.end_time=0.15",
+                     "--no-progress"]) == 0
+    cfg = checkpoint.load(tmp_path).config["neighbors"]
+    assert (cfg["blocked"], cfg["block_rows"], cfg["build"]) == (False, 4096, "jax_md")

@@ -211,3 +211,36 @@ def test_no_slip_walls_sparse_and_dense_lists_agree():
         scale = float(np.max(np.abs(b)))
         assert scale > 0
         np.testing.assert_allclose(a, b, atol=1e-10 * scale)
+
+
+def test_sorted_cell_build_keeps_a_pair_just_inside_the_reach_at_a_cell_face():
+    """Cells exactly reach / s wide and a particle 2e-5 above a cell face: the padded
+    trimming reached one cell lower, and a clamp to 2s + 1 cells then cut the far cell
+    holding a neighbour 2.99999 away (reach 3): the pair was listed on one side only.
+    Non-periodic, float32 (a review's counterexample)."""
+    box = (20.0, 20.0)
+    domain = Domain(box, (False, False), (0.0, 0.0), box)
+    spec = NeighborSpec(cutoff=2.5, skin=0.5)
+    pos = jnp.asarray([[10.5, 10.00002], [10.5, 13.00001], [3.0, 3.0]], jnp.float32)
+    nbrs = neighbors.neighbor_fn(domain, spec).allocate(pos)
+    assert "cell_list" in nbrs.update_fn.__module__
+    sets = neighbour_sets(nbrs.idx, 3)
+    assert sets[0] == {1} and sets[1] == {0} and sets[2] == set()
+
+
+def test_sparse_list_with_summation_density_gives_the_dense_rates():
+    """Under summation_density the eq. 9 sum is skipped; the zero it leaves must have
+    the shape of the rows for a sparse list too (pairs, not particles)."""
+    from helpers import load
+
+    effects = 'scene.effects=["viscosity", "periodic", "summation_density"]'
+    out = []
+    for fmt in ("sparse", "dense"):
+        sc = load("taylor_green", "geometry.resolution=16", 'run.dtype="float64"', effects,
+                  f'neighbors.format="{fmt}"')
+        p = sc.particles
+        nbrs = neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors).allocate(p.position)
+        out.append(make_rates(sc.spec)(sc.params, p, nbrs.idx))
+    scale = float(jnp.max(jnp.abs(out[1].acceleration)))
+    np.testing.assert_allclose(out[0].acceleration, out[1].acceleration, atol=1e-10 * scale)
+    np.testing.assert_array_equal(out[0].density_rate, 0.0 * out[1].density_rate)
