@@ -111,10 +111,10 @@ def test_channel_develops_plane_poiseuille(developed_channel):
     (entrance length ~0.9 d, sampled 2 .. 2.75 d downstream, time-averaged), averaged
     over three runs whose inlet velocity differs by 1e-6: one run's time average of the
     near-wall bins moves with round-off (the order of a neighbour sum): measured max
-    errors 2.8-3.9 % of u_max over three such runs with jax-md's neighbour order and
-    3.6-4.6 % with the sorted-cell order, against the bound 4.5 % (the mean of the three
-    sorted-cell runs: 3.5 %). The mean of three is
-    the profile this checks, with the noise of one run cut by about 1 / sqrt(3)."""
+    errors 0.028-0.039 U over three such runs with jax-md's neighbour order and
+    0.036-0.046 U with the sorted-cell order, against the bound 0.045 U (3 % of u_max);
+    the mean of the three sorted-cell runs is off by 0.035 U. The mean of three is the
+    profile this checks, with the noise of one run cut by about 1 / sqrt(3)."""
     sc, _, _, profile = developed_channel
     others = [develop_channel(f"open.inlet_velocity={u}")[3] for u in (1.000001, 0.999999)]
     profile = np.mean([profile, *others], axis=0)
