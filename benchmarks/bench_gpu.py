@@ -34,27 +34,14 @@ QUICK = ["box:20", "bend:6"]
 
 
 def scene_of(case: str):
-    from bench_paired import L
-
     import sphjax
 
     kind, size = case.split(":")
     size = int(size)
     if kind == "box":
-        from bench_neighbors import taylor_green_3d
+        from bench_paired import _box
 
-        scene = sphjax.from_dict({
-            "scene": {"geometry": "periodic_box", "dimension": 3,
-                      "effects": ["viscosity", "summation_density", "periodic"]},
-            "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0},
-            "geometry": {"size": [L, L, L], "resolution": size},
-            "initial": {"jitter": 0.0},
-            "kernel": {"h_over_dx": 3.0},
-            "time": {"end_time": 1e9, "dt": 0.0045 * 31 / size},
-            "neighbors": {"blocked": size >= 64, "block_rows": 16384},
-            "run": {"dtype": "float32"},
-        })
-        return scene, taylor_green_3d(scene)
+        return _box(sphjax, size)
     if kind == "bend":
         scene = sphjax.load(ROOT / "configs" / "bend_re43000.toml", [
             f"geometry.resolution={size}", 'run.dtype="float32"', "time.end_time=1e9",

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import statistics
 import sys
 import time
@@ -26,40 +25,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-L = 2 * math.pi  # the box side: JAX-SPH's 3D Taylor-Green box, where dt 0.0045 is stable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import sphjax  # noqa: E402
 from sphjax.physics.rates import make_rates  # noqa: E402
 
 
-def box_scene(side: int, dtype: str = "float32"):
-    return sphjax.from_dict({
-        "scene": {"geometry": "periodic_box", "dimension": 3,
-                  "effects": ["viscosity", "summation_density", "periodic"]},
-        "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0},
-        "geometry": {"size": [L, L, L], "resolution": side},
-        "initial": {"jitter": 0.0},
-        "kernel": {"h_over_dx": 3.0},
-        "time": {"end_time": 1e9, "dt": 0.0045},
-        "run": {"dtype": dtype},
-    })
+def box_state(side: int):
+    """(scene, state) of the 3D periodic Taylor-Green box (``bench_paired._box``)."""
+    from bench_paired import _box
+
+    return _box(sphjax, side)
 
 
-def taylor_green_3d(scene):
-    """The scene's initial state with the 3D Taylor-Green velocity (box 2 pi, U = 1):
-    u = sin x cos y cos z, v = -cos x sin y cos z, w = 0."""
-    state = scene.initial_state()
-    x = state.particles.position
-    s, c = jnp.sin(x), jnp.cos(x)
-    v = jnp.stack([s[:, 0] * c[:, 1] * c[:, 2], -c[:, 0] * s[:, 1] * c[:, 2],
-                   jnp.zeros_like(x[:, 0])], axis=-1)
-    return state._replace(particles=state.particles._replace(velocity=v.astype(x.dtype)))
-
-
-def bend_scene():
-    return sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml", ["neighbors.blocked=false"])
+def bend_state():
+    scene = sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml", ["neighbors.blocked=false"])
+    return scene, scene.initial_state()
 
 
 def _once(fn, *args):
@@ -118,12 +101,11 @@ def bare_rates(spec, params):
     return jax.jit(rates)
 
 
-def measure(scene, build: str, repeats: int) -> dict:
+def measure(scene, state, build: str, repeats: int) -> dict:
     spec = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
         scene.spec.neighbors, build=build))
     nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
-    p = (taylor_green_3d(scene) if scene.spec.domain.periodic[0]
-         else scene.initial_state()).particles
+    p = state.particles
     nbrs = nf.allocate(p.position)
     far = jnp.full_like(p.position, 1e3)
 
@@ -165,10 +147,10 @@ def main(argv=None):
     print("| scene | build | N | pairs within h | listed | slots K | run width | compile "
           "rebuild (s) | rebuild (s) | rates pass (s) | rebuild / rates (min-max) |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    scenes = {"box": lambda: box_scene(a.side), "bend": bend_scene}
+    scenes = {"box": lambda: box_state(a.side), "bend": bend_state}
     for name in (("box", "bend") if a.scene == "both" else (a.scene,)):
         for build in a.builds:
-            r = measure(scenes[name](), build, a.repeats)
+            r = measure(*scenes[name](), build, a.repeats)
             print(f"| {name} | {build} | {r['n']} | {r['pairs_h']:.1f} | {r['listed']:.1f} | "
                   f"{r['slots']} | {r['width']} | {r['compile_build']:.1f} | "
                   f"{r['build_s']:.3f} | {r['rates_s']:.3f} | {r['ratio']:.2f} "
