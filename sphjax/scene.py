@@ -134,8 +134,7 @@ def load(path: str | Path, overrides: list[str] = ()) -> Scene:
     --------
     >>> import sphjax
     >>> scene = sphjax.load("configs/poiseuille.toml", ["time.end_time=1.0"])
-    >>> runner = sphjax.Runner(scene.spec, chunk_steps=100)
-    >>> state = runner.run(scene.params, scene.initial_state(), scene.end_time)
+    >>> scene.particles.n, scene.end_time  # run it with sphjax.Runner (its example)
     """
     cfg, text = config_mod.load(path, overrides)
     return build(cfg, text)

@@ -269,7 +269,7 @@ def make_rates(spec: Spec):
             ctx = pair_context(spec, pairs, particles, nb, rho, p, v_visc)
             out = {}
             if not eq9_on_mobile_rows:  # the kernel sum replaces it for every mobile row
-                drho = pair_sum(jnp.zeros(pairs.mask.shape, dtype), pairs, n)  # row shape
+                drho = jnp.zeros(pairs.mask.shape[:1] if dense else (n,), dtype)
             elif spec.has("gradient_correction"):
                 with jax.named_scope("gradient_correction"):
                     drho = continuity.corrected_density_rate(ctx, pairs, rho[rows], n)
