@@ -13,6 +13,7 @@ Writes runs/experiments/gradient_horizon[_<scene>].md (or --out).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -41,8 +42,8 @@ def check(scene, n_steps: int) -> dict:
     st = cal.scene_stations(scene)
     prob = cal.Problem(scene, st, None, n_steps, chunk(n_steps, st.sample_every))
     t0 = time.perf_counter()
-    cal.synthetic_data(prob, scene.params._replace(
-        **{k: jnp.asarray(v, scene.params.les_cs.dtype) for k, v in TRUTH.items()}))
+    prob = dataclasses.replace(prob, data=cal.synthetic_data(prob, scene.params._replace(
+        **{k: jnp.asarray(v, scene.params.les_cs.dtype) for k, v in TRUTH.items()})))
     vg = prob.value_and_grad(NAMES)
     target = jnp.asarray(prob.data.v)
     theta = jnp.log(jnp.asarray(POINT))

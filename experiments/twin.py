@@ -11,6 +11,7 @@ summary.md and the optimiser's checkpoint calibration.npz.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -49,8 +50,8 @@ def main(argv=None):
     t0 = time.perf_counter()
     prob = cal.Problem(scene, st, None, a.steps, state=cal.spin_up(scene, a.spinup_steps))
     dt = scene.params.les_cs.dtype
-    cal.synthetic_data(prob, scene.params._replace(
-        **{k: jnp.asarray(v, dt) for k, v in TRUTH.items()}))
+    prob = dataclasses.replace(prob, data=cal.synthetic_data(prob, scene.params._replace(
+        **{k: jnp.asarray(v, dt) for k, v in TRUTH.items()})))
     res = cal.calibrate(prob, NAMES, start=START, iterations=a.iterations, out=out,
                         truth=TRUTH)
     h = res.history

@@ -18,6 +18,7 @@ Writes runs/experiments/windows[_<scene>].md (or --out).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -55,8 +56,8 @@ def main(argv=None):
         states.append(cal.spin_up(scene, a.stride, states[-1]))
     prob = cal.Problem(scene, st, None, a.steps, state=states[0])
     dt = scene.params.les_cs.dtype
-    cal.synthetic_data(prob, scene.params._replace(
-        **{k: jnp.asarray(v, dt) for k, v in TRUTH.items()}))
+    prob = dataclasses.replace(prob, data=cal.synthetic_data(prob, scene.params._replace(
+        **{k: jnp.asarray(v, dt) for k, v in TRUTH.items()})))
     vg = cal.window_value_and_grad(prob, NAMES)
     theta = jnp.log(jnp.asarray(POINT))
     data = jnp.asarray(prob.data.v)

@@ -7,6 +7,8 @@ wave with LES, 512 particles, float64), horizon N_STEPS steps, station "mid". Th
 value-and-grad is shared by every test here (``Problem.value_and_grad`` caches it).
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import CONFIGS
@@ -25,9 +27,8 @@ START = dict(les_cs=0.20, les_ci=0.002)
 def problem():
     scene = sphjax.load(CONFIGS / "shear_les.toml", ['run.dtype="float64"'])
     prob = cal.Problem(scene, cal.scene_stations(scene), None, N_STEPS)
-    cal.synthetic_data(prob, scene.params._replace(**{k: np.float64(v)
-                                                      for k, v in TRUTH.items()}))
-    return prob
+    truth = scene.params._replace(**{k: np.float64(v) for k, v in TRUTH.items()})
+    return dataclasses.replace(prob, data=cal.synthetic_data(prob, truth))
 
 
 @pytest.fixture(scope="module")

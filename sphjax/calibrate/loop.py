@@ -1,0 +1,287 @@
+"""The optimiser loop of the calibration: optax (Adam by default) on log-parameters
+clipped to bounds, a tqdm bar, an atomic ``calibration.npz`` checkpoint (resume), and
+``history.csv`` / ``history.png`` (``outputs``) at the end; it stops before a non-finite
+loss or gradient reaches the optimiser."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax.calibrate.outputs import plot_history, write_history
+from sphjax.state import Params
+
+if TYPE_CHECKING:
+    from sphjax.calibrate.loss import Problem
+
+#: default bounds (lower, upper) of the calibrated parameters, in their own units
+DEFAULT_BOUNDS = {"les_cs": (0.01, 0.5), "les_ci": (1e-5, 0.05), "nu": (1e-8, 1e-3),
+                  "inlet_velocity": (1e-4, 10.0), "les_filter": (0.1, 4.0)}
+
+
+# ------------------------------------------------------------------ log-space parameters
+
+def to_theta(params: Params, names: Sequence[str]):
+    """log of the calibrated fields, (P,)."""
+    return jnp.log(jnp.stack([jnp.asarray(getattr(params, n)) for n in names]))
+
+
+def from_theta(theta, params: Params, names: Sequence[str]) -> Params:
+    """``params`` with the calibrated fields set to exp(theta) (same dtype)."""
+    return params._replace(**{n: jnp.exp(theta[i]).astype(getattr(params, n).dtype)
+                              for i, n in enumerate(names)})
+
+
+def log_bounds(names: Sequence[str], bounds: dict | None = None):
+    """(lower, upper) of theta, (P,) each, from ``DEFAULT_BOUNDS`` updated by ``bounds``."""
+    b = dict(DEFAULT_BOUNDS, **(bounds or {}))
+    missing = [n for n in names if n not in b]
+    if missing:
+        raise ValueError(f"no bounds for {missing}; pass bounds={{name: (lo, hi)}}")
+    lo = np.log([b[n][0] for n in names])
+    hi = np.log([b[n][1] for n in names])
+    return lo, hi
+
+
+# ---------------------------------------------------------------------- the optimiser loop
+
+CHECKPOINT = "calibration.npz"
+
+
+@dataclasses.dataclass
+class Result:
+    """What ``calibrate`` returns.
+
+    Attributes
+    ----------
+    params : Params
+        The scene's parameters with the fitted fields at their final values.
+    history : list of dict
+        One dict per evaluated iteration, resumed ones included: ``iteration``,
+        ``loss``, each fitted field's value, ``grad_<name>`` (d loss / d value) and
+        ``wall_s``.
+    theta : numpy.ndarray
+        The final values of the fitted fields, in the order of ``names`` (the values
+        themselves, not their logarithms).
+    """
+
+    params: Params
+    history: list
+    theta: np.ndarray
+
+
+def save_state(path: Path, theta, opt_state, history: list, names: Sequence[str]):
+    """Atomic npz with theta, the optax state leaves and the history (write, then
+    rename in the same directory)."""
+    leaves = jax.tree.leaves(opt_state)
+    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    keys = sorted({k for row in history for k in row}) if history else []
+    table = np.asarray([[row.get(k, np.nan) for k in keys] for row in history], float)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".calibration-", suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, theta=np.asarray(theta), names=np.asarray(list(names)),
+                 history=table.reshape(len(history), len(keys)),
+                 history_keys=np.asarray(keys), n_leaves=len(leaves), **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_state(path: Path, names: Sequence[str], opt_state_like):
+    """(theta, opt_state, history) from ``save_state``; the names must match."""
+    with np.load(path) as z:
+        saved = tuple(str(n) for n in z["names"])
+        if saved != tuple(names):
+            raise ValueError(f"{path}: calibrates {saved}, this run {tuple(names)}")
+        leaves = [z[f"opt_{i}"] for i in range(int(z["n_leaves"]))]
+        keys = [str(k) for k in z["history_keys"]]
+        history = [dict(zip(keys, map(float, row), strict=True)) for row in z["history"]]
+        for row in history:
+            row["iteration"] = int(row["iteration"])
+        theta = z["theta"]
+    treedef = jax.tree.structure(opt_state_like)
+    like = jax.tree.leaves(opt_state_like)
+    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(a, b.dtype)
+                                             for a, b in zip(leaves, like, strict=True)])
+    return jnp.asarray(theta), opt_state, history
+
+
+def default_optimizer(learning_rate: float = 0.15, decay: float = 0.85):
+    """optax Adam (b1 = 0.5) with the rate ``learning_rate`` x ``decay``^k, in log space."""
+    import optax
+    return optax.adam(optax.exponential_decay(learning_rate, 1, decay), b1=0.5)
+
+
+def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
+              start: dict | None = None, iterations: int = 50, optimizer=None,
+              learning_rate: float = 0.15, bounds: dict | None = None,
+              out: str | Path | None = None, resume: bool = True, progress: bool = True,
+              stop_after: int | None = None, truth: dict | None = None) -> Result:
+    """Fit ``names`` (Params fields) to ``problem.data`` by gradient descent on log values.
+
+    The Python side of ``sphjax calibrate``. The optimiser works on theta = log(value);
+    after each update theta is clipped to the log bounds. Each iteration evaluates the
+    loss and its gradient at the current parameters and records them, then updates. The
+    checkpoint (``out/calibration.npz``) is written atomically after every iteration, so
+    a run that was stopped continues where it was when called again with the same
+    ``out`` (``resume``). The default optimiser is Adam with b1 = 0.5 and a learning rate
+    decaying as ``learning_rate`` x 0.85^k: the RMSE is |theta - theta*|-like near its
+    minimum, where plain Adam (b1 = 0.9, constant rate) overshoots and circles for tens
+    of iterations.
+
+    Parameters
+    ----------
+    problem : Problem
+        Scene, stations, data and horizon.
+    names : sequence of str
+        ``Params`` fields to fit (default the LES constants ``les_cs``, ``les_ci``).
+    start : dict, optional
+        ``{field: value}`` to start from (default: the scene's values).
+    iterations : int
+        Total iterations, resumed ones included.
+    optimizer : optax.GradientTransformation, optional
+        Default ``default_optimizer(learning_rate)``.
+    learning_rate : float
+        Initial rate of the default optimiser, in log space.
+    bounds : dict, optional
+        ``{field: (low, high)}`` updating ``DEFAULT_BOUNDS``.
+    out : str or Path, optional
+        Output directory (``calibration.npz``, ``history.csv``, ``history.png``).
+    resume : bool
+        Continue from ``out``'s checkpoint if there is one.
+    progress : bool
+        Show a progress bar.
+    stop_after : int, optional
+        Stop after this many iterations of this call.
+    truth : dict, optional
+        Known values, drawn as lines in ``history.png`` (twin experiments).
+
+    Returns
+    -------
+    Result
+        Final parameters, values and history.
+
+    Raises
+    ------
+    NonFiniteGradient
+        The loss or a gradient is NaN or inf; nothing was updated with it, and the
+        history and checkpoint of the iterations before are kept in ``out``.
+    RuntimeError
+        The neighbour list overflowed or a guard fired inside the horizon.
+
+    Examples
+    --------
+    See ``Problem``.
+    """
+    import optax
+    from tqdm import tqdm
+
+    names = tuple(names)
+    opt = optimizer or default_optimizer(learning_rate)
+    out = None if out is None else Path(out)
+    base, (lo, hi), theta, opt_state, history = _start(problem, names, start, bounds, opt,
+                                                       out, resume)
+    value_and_grad = problem.value_and_grad(names)
+    target = jnp.asarray(problem.data.v)
+
+    @jax.jit
+    def update(th, grads, state):
+        updates, state = opt.update(grads, state, th)
+        return jnp.clip(optax.apply_updates(th, updates), lo, hi), state
+
+    first = len(history)
+    todo = range(first, iterations)
+    if stop_after is not None:
+        todo = todo[:stop_after]
+    bar = tqdm(todo, initial=first, total=iterations, disable=not progress, unit="it",
+               desc="calibrate")
+    t0 = time.perf_counter()
+    for i in bar:
+        (value, aux), g = value_and_grad(theta, base, target)
+        _check_aux(aux, i)
+        values = np.exp(np.asarray(theta))
+        _check_finite(i, names, values, float(value), np.asarray(g), history, out)
+        # d loss / d p = d loss / d theta / p
+        row = dict(iteration=i, loss=float(value), wall_s=time.perf_counter() - t0)
+        row.update({n: float(values[k]) for k, n in enumerate(names)})
+        row.update({f"grad_{n}": float(g[k] / values[k]) for k, n in enumerate(names)})
+        history.append(row)
+        bar.set_postfix_str(f"loss={float(value):.4g} " + " ".join(
+            f"{n}={values[k]:.5g}" for k, n in enumerate(names)))
+        theta, opt_state = update(theta, g, opt_state)
+        if out is not None:
+            save_state(out / CHECKPOINT, theta, opt_state, history, names)
+    bar.close()
+    if out is not None and history:
+        write_history(out, history, names)
+        plot_history(out, history, names, truth)
+    return Result(from_theta(theta, base, names), history, np.exp(np.asarray(theta)))
+
+
+def _start(problem: Problem, names: tuple, start: dict | None, bounds: dict | None, opt,
+           out: Path | None, resume: bool):
+    """Where ``calibrate`` starts: (base params, (lower, upper) log bounds, theta,
+    optimiser state, history), from the scene's parameters updated by ``start`` or from
+    ``out``'s checkpoint (``resume``); creates ``out``."""
+    base = problem.scene.params
+    if start:
+        base = base._replace(**{k: jnp.asarray(v, getattr(base, k).dtype)
+                                for k, v in start.items()})
+    lo, hi = log_bounds(names, bounds)
+    theta = jnp.clip(to_theta(base, names), lo, hi)
+    opt_state = opt.init(theta)
+    history: list = []
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if resume and (out / CHECKPOINT).exists():
+            theta, opt_state, history = load_state(out / CHECKPOINT, names, opt_state)
+    return base, (lo, hi), theta, opt_state, history
+
+
+class NonFiniteGradient(RuntimeError):
+    """The loss or a gradient component was NaN or inf; nothing was updated with it."""
+
+
+def _check_finite(i: int, names, values, loss: float, grad, history: list, out):
+    """Stop before a NaN or inf reaches the optimiser (it would make theta NaN for good),
+    naming the iteration, the parameters and the last good values; the history so far
+    is written and the checkpoint keeps the parameters of this iteration."""
+    bad = [n for n, gk in zip(names, grad, strict=True) if not np.isfinite(gk)]
+    if np.isfinite(loss) and not bad:
+        return
+    what = "the loss" if not np.isfinite(loss) else "d loss / d " + ", ".join(bad)
+    at = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, values, strict=True))
+    msg = f"iteration {i}: {what} is not finite at {at}; nothing was updated"
+    if history:
+        last = history[-1]
+        msg += (f"; the last finite iteration was {last['iteration']} (loss "
+                f"{last['loss']:.6g} at " + ", ".join(f"{n} = {last[n]:.6g}" for n in names)
+                + ")")
+    if out is not None:
+        if history:
+            write_history(out, history, names)
+        msg += f"; history and checkpoint kept in {out}"
+    raise NonFiniteGradient(msg)
+
+
+def _check_aux(aux, iteration: int):
+    if bool(aux["overflow"]):
+        raise RuntimeError(f"iteration {iteration}: the neighbour list overflowed inside "
+                           "the differentiated horizon; raise Problem.extra_capacity")
+    if int(aux["status"]) != 0:
+        raise RuntimeError(f"iteration {iteration}: a guard fired in the horizon (status "
+                           f"{int(aux['status'])}); the parameters left the stable range")
+    if float(aux["samples"]) == 0:
+        raise RuntimeError("no station samples in the horizon: n_steps is shorter than "
+                           "diagnostics.sample_every or spinup")
