@@ -213,3 +213,11 @@ class Spec:
 
     def has(self, effect: str) -> bool:
         return effect in self.effects
+
+    @property
+    def terms(self) -> tuple:
+        """The scene's terms (``sphjax.physics.terms``), derived from its effects: what
+        the rates fold over. An effect without a term here is never traced."""
+        from sphjax.physics.terms import terms_for
+
+        return terms_for(self)

@@ -6,6 +6,8 @@ from typing import NamedTuple
 
 import jax
 
+from sphjax.neighbors import pair_max, pair_sum
+
 
 class PairContext(NamedTuple):
     """Quantities of pair (a, b), each of shape ``pairs.shape`` (+ (d,) for vectors).
@@ -22,6 +24,12 @@ class PairContext(NamedTuple):
     broadcast along the row.
     h_smooth: smoothing length of eqs. 10 and 20 (m, static),
     ``Spec.smoothing_length`` = half the support radius.
+    v_b: the neighbour's velocity (m/s).
+    pairs: the gathered ``sphjax.neighbors.Pairs``; n: particle count (static);
+    rows: the particles of the rows (a slice or an index array of shape (R,));
+    particles: every particle's ``Particles`` (N, ...); fields: the per-particle
+    ``sphjax.physics.terms.Fields`` the earlier stages set. Sum a per-pair value over
+    each row with ``ctx.sum``, read a row's own value with ``ctx.own``.
     """
 
     mask: jax.Array
@@ -40,6 +48,24 @@ class PairContext(NamedTuple):
     kind_b: jax.Array
     h_smooth: float
     eps_factor: float = 0.1
+    v_b: jax.Array | None = None
+    pairs: object = None
+    n: int = 0
+    rows: object = slice(None)
+    particles: object = None
+    fields: object = None
+
+    def sum(self, values):
+        """Per-row sum over the row's pairs of ``values`` (pairs.shape + ...)."""
+        return pair_sum(values, self.pairs, self.n)
+
+    def max(self, values):
+        """Per-row max over the row's pairs (zero where a row has none)."""
+        return pair_max(values, self.pairs, self.n)
+
+    def own(self, values):
+        """The rows' own entries of a per-particle array (N, ...) -> (R, ...)."""
+        return values[self.rows]
 
     @property
     def eps2(self) -> float:

@@ -17,9 +17,13 @@ the total mass of a uniform-volume fluid is unchanged to round-off.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Term
 from sphjax.state import flowing
 
 
@@ -30,3 +34,15 @@ def density_rate(ctx: PairContext, params, kind_a, kind_b):
     term = coef * (ctx.rho_b - ctx.rho_a) * weight
     pair = ctx.within & flowing(kind_a) & flowing(kind_b)
     return jnp.where(pair, term, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DensityDiffusion(Term):
+    """The delta-SPH diffusive term added to eq. 9 (module docstring)."""
+
+    name: ClassVar[str] = "density_diffusion"
+    reads_kind: ClassVar[bool] = True
+
+    def pair(self, ctx, params):
+        return Contribution(density_rate=ctx.sum(density_rate(ctx, params, ctx.kind_a,
+                                                              ctx.kind_b)))

@@ -20,10 +20,15 @@ C_I = 0.0066 and Delta = dx / sqrt(3).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
+from sphjax.physics.terms import Contribution, Stage, Term
 from sphjax.safe import safe_sqrt
+from sphjax.state import Kind
 
 
 def velocity_gradient(pairs: Pairs, within, grad_f, v_ab, volume_b, n: int):
@@ -59,3 +64,33 @@ def acceleration(pairs: Pairs, within, grad_f, tau, density, mass_b):
     grad_w = grad_f[..., None] * pairs.x_ab
     acc = mass_b[..., None] * jnp.einsum("...ij,...j->...i", pair_t, grad_w)
     return jnp.where(within[..., None], acc, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class VelocityGradient(Term):
+    """The first LES pass: grad v on the rows, hence the stress T of eq. 7 on fluid rows
+    (zero elsewhere), a field the stress divergence reads at every neighbour.
+    h: the support radius (m)."""
+
+    h: float = 0.0
+    name: ClassVar[str] = "les"
+    stage: ClassVar[Stage] = Stage.GRADIENT
+
+    def pair(self, ctx, params):
+        grad = velocity_gradient(ctx.pairs, ctx.within, ctx.grad_f, ctx.v_ab,
+                                 ctx.m_b / ctx.rho_b, ctx.n)
+        tau, _, _ = stress(grad, ctx.own(ctx.fields.density), params, self.h)
+        fluid = ctx.own(ctx.particles.kind) == Kind.FLUID
+        return Contribution(stress=jnp.where(fluid[:, None, None], tau, 0.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class StressDivergence(Term):
+    """The sub-particle stress term of eq. 10, from the stress ``VelocityGradient`` set."""
+
+    name: ClassVar[str] = "les"
+
+    def pair(self, ctx, params):
+        return Contribution(acceleration=ctx.sum(acceleration(
+            ctx.pairs, ctx.within, ctx.grad_f, ctx.fields.stress, ctx.fields.density,
+            ctx.m_b)))

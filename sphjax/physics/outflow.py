@@ -49,11 +49,15 @@ here (a 3 d channel at rest, 1 % over-dense, sigma = 0.5: down to -0.2 % at 1.4 
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from sphjax import eos, kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
 from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Term
 from sphjax.safe import safe_divide
 from sphjax.spec import OpenSpec
 from sphjax.state import Kind, Params, Particles
@@ -120,3 +124,35 @@ def outflow_rates(ctx: PairContext, pairs: Pairs, particles: Particles, params: 
         accel_n = accel_n + 0.5 * k * c * excess / rho_a
     accel = accel + accel_n[:, None] * normal
     return accel, drho
+
+
+@dataclasses.dataclass(frozen=True)
+class Outflow(Term):
+    """Eqs. 14-17 on the outflow particles (``group = Group.OUTFLOW``): their acceleration
+    (and, in the characteristic mode, density rate) replace the mobile terms'.
+    open: the scene's ``OpenSpec``; h (m), dim; viscous: with the transverse Laplacian
+    (the ``viscosity`` effect)."""
+
+    open: OpenSpec | None = None
+    h: float = 0.0
+    dim: int = 3
+    viscous: bool = False
+    name: ClassVar[str] = "open_boundaries"
+    reads_kind: ClassVar[bool] = True
+
+    def pair(self, ctx, params):
+        accel, drho = outflow_rates(ctx, ctx.pairs, ctx.particles, params, self.open, self.h,
+                                    self.dim, self.viscous, ctx.rows)
+        return Contribution(acceleration=accel, density_rate=drho)
+
+
+@dataclasses.dataclass(frozen=True)
+class PrescribedKinds(Term):
+    """Inflow and parked particles have prescribed motion and density: zero rates."""
+
+    name: ClassVar[str] = "open_boundaries"
+
+    def post(self, params, rows, c):
+        prescribed = (rows.kind == Kind.INFLOW) | (rows.kind == Kind.PARKED)
+        return c._replace(density_rate=jnp.where(prescribed, 0.0, c.density_rate),
+                          acceleration=jnp.where(prescribed[:, None], 0.0, c.acceleration))

@@ -21,10 +21,14 @@ The pair force is antisymmetric, so momentum is still conserved.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Term
 
 #: exponent n of the artificial stress (Monaghan 2000)
 STRESS_EXPONENT = 4
@@ -47,3 +51,28 @@ def artificial_stress(ctx: PairContext, params, dx: float, h: float, dim: int):
     coef = -ctx.m_b * (tension(ctx.p_a, ctx.rho_a) + tension(ctx.p_b, ctx.rho_b)) \
         * f**STRESS_EXPONENT * ctx.grad_f
     return jnp.where(ctx.within, coef, 0.0)[..., None] * ctx.x_ab
+
+
+@dataclasses.dataclass(frozen=True)
+class Pressure(Term):
+    """The symmetric pressure gradient of eq. 10 (every scene)."""
+
+    name: ClassVar[str] = "pressure"
+
+    def pair(self, ctx, params):
+        return Contribution(acceleration=ctx.sum(acceleration(ctx, params)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ArtificialStress(Term):
+    """Monaghan's repulsion where the pressure is negative (module docstring);
+    dx, h (m), dim: the lattice spacing, support radius and dimension."""
+
+    dx: float = 0.0
+    h: float = 0.0
+    dim: int = 3
+    name: ClassVar[str] = "artificial_stress"
+
+    def pair(self, ctx, params):
+        return Contribution(acceleration=ctx.sum(artificial_stress(ctx, params, self.dx,
+                                                                   self.h, self.dim)))

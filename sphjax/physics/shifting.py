@@ -14,10 +14,17 @@ d x / dt, not the momentum). On a perfect lattice the sum is exactly zero.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
+from sphjax import open_boundary
 from sphjax.neighbors import Pairs, pair_sum
 from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Term
+from sphjax.spec import OpenSpec
+from sphjax.state import Kind
 
 
 def shift_velocity(ctx: PairContext, pairs: Pairs, params, n: int):
@@ -29,3 +36,26 @@ def shift_velocity(ctx: PairContext, pairs: Pairs, params, n: int):
     count = pair_sum(near.astype(ctx.r.dtype), pairs, n)
     x0 = pair_sum(jnp.where(near, ctx.r, 0.0), pairs, n) / jnp.maximum(count, 1.0)
     return (params.shift_beta * params.v_max * x0**2)[:, None] * repulsion
+
+
+@dataclasses.dataclass(frozen=True)
+class Shifting(Term):
+    """The shifting velocity. With open boundaries (``open`` set) only fluid particles
+    shift, and none within ``open.shift_margin`` of the inlet or outlet plane."""
+
+    open: OpenSpec | None = None
+    name: ClassVar[str] = "shifting"
+
+    def pair(self, ctx, params):
+        return Contribution(shift_velocity=shift_velocity(ctx, ctx.pairs, params, ctx.n))
+
+    def post(self, params, rows, c):
+        if self.open is None:
+            return c
+        shift = jnp.where((rows.kind == Kind.FLUID)[:, None], c.shift_velocity, 0.0)
+        if self.open.shift_margin > 0:  # static: no shift next to the open planes
+            s_in = open_boundary.inlet_distance(self.open, rows.position)
+            d_out = open_boundary.outlet_distance(self.open, rows.position)
+            away = (s_in > self.open.shift_margin) & (d_out < -self.open.shift_margin)
+            shift = jnp.where(away[:, None], shift, 0.0)
+        return c._replace(shift_velocity=shift)

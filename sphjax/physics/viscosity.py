@@ -6,9 +6,13 @@ eps^2 = 0.01 h^2. With grad_a W = F x_ab, x_ab . grad_a W = F r^2.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Term
 
 
 def acceleration(ctx: PairContext, params):
@@ -16,3 +20,13 @@ def acceleration(ctx: PairContext, params):
     coef = 4.0 * params.nu * ctx.m_b / (ctx.rho_a + ctx.rho_b)
     coef = coef * ctx.grad_f * ctx.r**2 / (ctx.r**2 + ctx.eps2)
     return jnp.where(ctx.mask, coef, 0.0)[..., None] * ctx.v_ab_viscous
+
+
+@dataclasses.dataclass(frozen=True)
+class Viscosity(Term):
+    """The laminar viscous term of eq. 10."""
+
+    name: ClassVar[str] = "viscosity"
+
+    def pair(self, ctx, params):
+        return Contribution(acceleration=ctx.sum(acceleration(ctx, params)))

@@ -42,10 +42,14 @@ open pipe: the first wall ring near -8 Pa while the fluid next to it was at -1 P
 
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax.numpy as jnp
 
-from sphjax import kernels
+from sphjax import eos, kernels
 from sphjax.neighbors import Pairs, pair_sum, take_a, take_b
+from sphjax.physics.terms import Contribution, Stage, Term
 from sphjax.safe import safe_divide, tiny_denominator
 from sphjax.state import Kind, flowing
 
@@ -92,3 +96,47 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
     summed = pair_sum(weight * (p_b + head), pairs, n)
     floor = tiny_denominator(total.dtype)
     return safe_divide(summed, total, floor), total > floor
+
+
+@dataclasses.dataclass(frozen=True)
+class NoSlip(Term):
+    """The velocity the viscous term sees at walls (``no_slip``; the extrapolation above),
+    set on the rows as a field for the later stages. h (m), dim: the support radius and
+    dimension; surface, dx: as ``viscous_velocity``."""
+
+    h: float = 0.0
+    dim: int = 3
+    surface: object = None
+    dx: float = 0.0
+    name: ClassVar[str] = "no_slip"
+    stage: ClassVar[Stage] = Stage.WALLS
+    reads_kind: ClassVar[bool] = True
+
+    def pair(self, ctx, params):
+        return Contribution(viscous_velocity=viscous_velocity(
+            ctx.particles, ctx.pairs, ctx.kind_b, ctx.v_b, self.h, self.dim, ctx.rows,
+            self.surface, self.dx))
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtrapolatedPressure(Term):
+    """``walls.pressure = "extrapolated"``: the walls' pressure from the fluid next to them
+    (a wall without fluid keeps its own), their density by the inverse of eq. 3, and no
+    eq. 9 rate; set as fields before the fluid's terms read them."""
+
+    h: float = 0.0
+    dim: int = 3
+    name: ClassVar[str] = "walls"
+    stage: ClassVar[Stage] = Stage.WALLS
+    reads_kind: ClassVar[bool] = True
+
+    def pair(self, ctx, params):
+        f = ctx.fields
+        p_fluid, seen = extrapolated_pressure(ctx.particles, ctx.pairs, ctx.kind_b,
+                                              f.pressure, f.density, params, self.h,
+                                              self.dim)
+        p_wall = jnp.where(seen, p_fluid, ctx.own(f.pressure))
+        rho_wall = eos.density_from_pressure(p_wall - params.background_pressure,
+                                             params.rho0, params.c0, params.gamma)
+        return Contribution(density_rate=jnp.zeros_like(p_wall), pressure=p_wall,
+                            density=rho_wall)

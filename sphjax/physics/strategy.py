@@ -1,0 +1,242 @@
+"""How the terms' pair sums are evaluated: the one place that knows rows and blocks.
+
+The terms (``sphjax.physics.terms``) say *what* is summed over each particle's
+neighbours; a ``Strategy`` says *how* the list is walked:
+
+* the list's format: dense (N, K) rows, or sparse (2, E) pairs;
+* row groups (dense only): the mobile rows ``0 .. N - wall_rows - 1``, the wall rows
+  (the last ``Spec.wall_rows`` slots, which get only the walls' terms) and the outflow
+  particles' rows, gathered by kind into ``open.outflow_capacity`` rows (padded with row
+  N, all pairs masked). Without them every group is every row, and the outflow terms'
+  results are selected by kind;
+* blocked evaluation (``neighbors.blocked``): each pass runs over blocks of
+  ``block_rows`` rows (``by_rows``), so no pair temporary spans the whole list;
+  otherwise a group's pairs are gathered once and shared by its passes.
+
+Whatever the strategy, the rates are the same to round-off
+(tests/test_strategy.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from sphjax import kernels
+from sphjax.neighbors import gather_pairs, make_space, take_a, take_b
+from sphjax.physics.context import PairContext
+from sphjax.physics.terms import Contribution, Fields, Group
+from sphjax.state import Kind, Particles
+
+
+def by_rows(fn, idx, lo: int, count: int, block: int):
+    """``fn(idx_block, rows_block)`` -> per-row results (a pytree of (B, ...)) for the
+    rows ``lo .. lo + count - 1`` of ``idx``, evaluated over blocks of ``block`` rows and
+    written into (count, ...) results: the pair temporaries are those of one block. The
+    blocks are sliced from ``idx`` as it is (no padded or sliced copy of the N x K list);
+    the last block is shifted back to end at the last row, so it recomputes a few rows
+    of the one before (the same values)."""
+    rows_a_block = min(block, count)
+    n_blocks = -(-count // rows_a_block)
+
+    def first_of(i):  # row offset of block i within the group
+        return jnp.minimum(i * rows_a_block, count - rows_a_block).astype(jnp.int32)
+
+    def block_out(i):
+        rel = first_of(i)
+        ib = jax.lax.dynamic_slice_in_dim(idx, lo + rel, rows_a_block, axis=0)
+        return fn(ib, lo + rel + jnp.arange(rows_a_block, dtype=jnp.int32))
+
+    shapes = jax.eval_shape(block_out, jnp.int32(0))
+    init = jax.tree.map(lambda a: jnp.zeros((count,) + a.shape[1:], a.dtype), shapes)
+
+    def body(i, outs):
+        rel = first_of(i)
+        return jax.tree.map(lambda buf, v: jax.lax.dynamic_update_slice_in_dim(
+            buf, v, rel, axis=0), outs, block_out(i))
+
+    return jax.lax.fori_loop(0, n_blocks, body, init)
+
+
+def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: bool,
+                 n: int, final: bool = True) -> PairContext:
+    """Per-pair quantities of ``pairs``; the neighbour-side values are gathered together
+    (one gather), kinds only where ``with_kind``. ``final``: the density, pressure and
+    viscous velocity are final (stages from ``Stage.GRADIENT`` on), so they are gathered
+    too; before that rho_a, rho_b, p_a, p_b are None and v_ab_viscous is v_ab. Pairs with
+    a parked end are masked under open boundaries: parked particles neither receive nor
+    give anything."""
+    v_visc = fields.viscous_velocity if final else None
+    cols = [particles.velocity, particles.mass]
+    if final:
+        cols += [fields.density, fields.pressure]
+    if v_visc is not None:
+        cols.append(v_visc)
+    if with_kind:
+        cols.append(particles.kind)
+    got = take_b(pairs, *cols)
+    v_b, m_b = got[:2]
+    rho_b, p_b = got[2:4] if final else (None, None)
+    kind_b = got[-1] if with_kind else None
+    kind_a = take_a(pairs, particles.kind) if with_kind else None
+    mask = pairs.mask
+    if spec.has("open_boundaries"):
+        mask = mask & (kind_a != Kind.PARKED) & (kind_b != Kind.PARKED)
+        pairs = pairs._replace(mask=mask)
+    v_ab = take_a(pairs, particles.velocity) - v_b
+    v_ab_viscous = v_ab if v_visc is None else take_a(pairs, v_visc) - got[4]
+    return PairContext(
+        mask=mask, within=mask & (pairs.r < spec.h), x_ab=pairs.x_ab, r=pairs.r,
+        grad_f=kernels.grad_factor(pairs.r, spec.h, spec.dim), m_b=m_b,
+        rho_a=take_a(pairs, fields.density) if final else None, rho_b=rho_b,
+        p_a=take_a(pairs, fields.pressure) if final else None, p_b=p_b, v_ab=v_ab,
+        v_ab_viscous=v_ab_viscous, kind_a=kind_a, kind_b=kind_b,
+        h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs,
+        n=n, rows=slice(None) if pairs.rows is None else pairs.rows, particles=particles,
+        fields=fields)
+
+
+@dataclasses.dataclass(frozen=True)
+class Strategy:
+    """Static evaluation layout of a scene (module docstring). n_wall: wall rows (0 =
+    none); outflow_rows: outflow rows gathered by kind (0 = select by kind on every
+    row); with_kind: gather the neighbours' kinds."""
+
+    spec: object
+    dense: bool
+    blocked: bool
+    block_rows: int
+    n_wall: int
+    outflow_rows: int
+    with_kind: bool
+
+    @classmethod
+    def for_spec(cls, spec, terms) -> Strategy:
+        dense = spec.neighbors.format == "dense"
+        open_ = spec.has("open_boundaries")
+        return cls(spec=spec, dense=dense, blocked=dense and bool(spec.neighbors.blocked),
+                   block_rows=spec.neighbors.block_rows,
+                   n_wall=spec.wall_rows if dense else 0,
+                   outflow_rows=spec.open.outflow_capacity if (open_ and dense) else 0,
+                   with_kind=open_ or any(t.reads_kind for t in terms))
+
+    def bind(self, particles: Particles, idx) -> Evaluation:
+        return Evaluation(self, particles, idx)
+
+
+class Evaluation:
+    """A strategy applied to one state and list, inside the trace: runs a fold over the
+    rows of a group (``run``) and writes per-row results back to particles."""
+
+    def __init__(self, strategy: Strategy, particles: Particles, idx):
+        self.s = strategy
+        self.particles = particles
+        self.idx = idx
+        self.n = particles.n
+        self.m = self.n - strategy.n_wall  # mobile rows: 0 .. m - 1
+        self.displacement, _ = make_space(strategy.spec.domain)
+        self.cache = {}
+        self.outflow = None
+        if strategy.outflow_rows:  # fixed size, padded with row N (all pairs masked)
+            is_out = particles.kind[:self.m] == Kind.OUTFLOW
+            self.outflow = jnp.nonzero(is_out, size=strategy.outflow_rows,
+                                       fill_value=self.n)[0]
+
+    def _pairs(self, idx, rows, key=None):
+        if key is not None and key in self.cache:
+            return self.cache[key]
+        pairs = gather_pairs(idx, self.particles.position, self.displacement, self.s.dense,
+                             rows)
+        if key is not None:
+            self.cache[key] = pairs
+        return pairs
+
+    def run(self, group: Group, fn, fields: Fields, final: bool = True) -> Contribution:
+        """``fn(ctx) -> Contribution`` on every row of ``group``: per-row results, (R, ...)
+        with R the group's rows (N for a sparse list). ``final``: as ``pair_context``."""
+        s, n = self.s, self.n
+
+        def on(pairs):
+            return fn(pair_context(s.spec, pairs, self.particles, fields, s.with_kind, n,
+                                   final))
+
+        if not s.dense:  # one set of pairs for every group
+            return on(self._pairs(self.idx, None, key=Group.MOBILE))
+        if group == Group.OUTFLOW and self.outflow is not None:
+            rows = self.outflow
+            return on(self._pairs(self.idx[jnp.minimum(rows, n - 1)], rows, key=group))
+        lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
+        if s.blocked:
+            return by_rows(lambda ib, rb: on(self._pairs(ib, rb)), self.idx, lo, count,
+                           s.block_rows)
+        key = Group.MOBILE if group == Group.OUTFLOW else group
+        return on(self._pairs(self.idx[lo:lo + count], jnp.arange(lo, lo + count), key=key))
+
+    def _put(self, group: Group, base, values):
+        """``base`` with the rows of ``group`` set to ``values`` (R, ...)."""
+        if group == Group.OUTFLOW:
+            if self.outflow is None:  # every row was evaluated: select by kind
+                return jnp.where(self._is_outflow(base.shape[0], values.ndim), values, base)
+            return base.at[self.outflow].set(values, mode="drop")
+        if not self.s.dense or (group == Group.MOBILE and not self.s.n_wall):
+            return values
+        if group == Group.WALL:
+            return base.at[self.m:].set(values)
+        return base.at[:self.m].set(values)
+
+    def _is_outflow(self, rows: int, ndim: int):
+        is_out = self.particles.kind[:rows] == Kind.OUTFLOW
+        return is_out.reshape(is_out.shape + (1,) * (ndim - 1))
+
+    def set_fields(self, group: Group, fields: Fields, c: Contribution, eos_pressure):
+        """Fields with the group's rows set from ``c``; a new density without a pressure
+        gets the pressure ``eos_pressure(density)`` (every particle)."""
+        p = self.particles
+        d = p.position.shape[1]
+        defaults = {"viscous_velocity": p.velocity,
+                    "stress": jnp.zeros((self.n, d, d), p.position.dtype)}
+        new = {}
+        for name in Fields._fields:
+            value = getattr(c, name)
+            if value is not None:
+                base = getattr(fields, name)
+                new[name] = self._put(group, defaults[name] if base is None else base, value)
+        fields = fields._replace(**new)
+        if c.density is not None and c.pressure is None:
+            fields = fields._replace(pressure=eos_pressure(fields.density))
+        return fields
+
+    def replace_outflow(self, mobile: Contribution, outflow: Contribution) -> Contribution:
+        """The mobile rows' rates with the outflow particles' replaced by ``outflow``'s."""
+        out = {}
+        for name in ("density_rate", "acceleration"):
+            value = getattr(outflow, name)
+            if value is not None:
+                out[name] = self._put(Group.OUTFLOW, getattr(mobile, name), value)
+        return mobile._replace(**out)
+
+    def mobile_rows(self) -> Particles:
+        """The particles of the mobile rows."""
+        return jax.tree.map(lambda a: a[:self.m], self.particles)
+
+    def with_wall_rows(self, c: Contribution, walls: Contribution | None) -> Contribution:
+        """Rates of every particle: the mobile rows' then the wall rows' (eq. 9 only:
+        zero acceleration, shift and signal speed; walls have prescribed motion)."""
+        if not self.s.n_wall:
+            return c
+        k = self.s.n_wall
+        dtype = self.particles.position.dtype
+        d = self.particles.position.shape[1]
+        drho_wall = jnp.zeros(k, dtype) if walls is None or walls.density_rate is None \
+            else walls.density_rate
+
+        def pad(a, fill):
+            return None if a is None else jnp.concatenate([a, fill])
+
+        return c._replace(
+            density_rate=jnp.concatenate([c.density_rate, drho_wall]),
+            acceleration=pad(c.acceleration, jnp.zeros((k, d), dtype)),
+            shift_velocity=pad(c.shift_velocity, jnp.zeros((k, d), dtype)),
+            signal_speed=pad(c.signal_speed, jnp.zeros(k, dtype)))
