@@ -326,25 +326,19 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         _size_check(cfg)
     from tqdm import tqdm
 
-    from sphjax import checkpoint, diagnostics, io
+    from sphjax import checkpoint, io
     from sphjax import scene as scene_mod
-    from sphjax.rollout import Runner, SimulationError
+    from sphjax.rollout import SimulationError
 
     if resume is None:
         sc = scene_mod.build(cfg, text)
-        stored_overrides = list(overrides)
+        stored_overrides, ck = list(overrides), None
         state = sc.initial_state()
     else:
         sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
         state = ck.state
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
-    observed = {} if stations is None else dict(
-        observe=diagnostics.make_observer(stations), sample_every=stations.sample_every,
-        acc=diagnostics.Accumulators.zeros(stations, sc.particles.position.dtype))
-    if stations is not None and resume is not None and ck.acc is not None:
-        observed["acc"] = diagnostics.Accumulators(*ck.acc)
-    runner = Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
-                    max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
+    runner = _runner_for(sc, ck)
     clear_outputs(replaced)  # only --overwrite gets here with an earlier run
     if resume is None:
         writer = io.RunWriter(out, sc)
@@ -375,12 +369,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         return name
 
     t_end = sc.end_time
-    n_fluid = int((sc.particles.kind == 0).sum())
-    verb = f"resumed at step {int(state.step)}, t = {float(state.time):.6g} s" if resume \
-        else "starting"
-    print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
-          f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
-          f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}")
+    _announce(sc, state, resumed=resume is not None)
     first_step = int(state.step)
     speed = RunProgress(first_step, float(state.time), t_end, runner.chunk_steps, max_steps)
     # the bar's own {remaining} would count the compile into the rate; ETA is in the postfix
@@ -423,14 +412,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     except SimulationError as err:
         stop_ticker.set()
         bar.close()
-        name = save(err.state)
-        writer.write_failure(err.report)
-        print(err.report, file=sys.stderr)
-        print(f"last good state saved as snapshot {name} in {writer.path}", file=sys.stderr)
-        if ck_every:
-            print(f"the last checkpoint ({checkpoint.path_in(out)}) is from before the "
-                  f"failure", file=sys.stderr)
-        return 2
+        return _save_failed(err, save, writer, checkpoint.path_in(out) if ck_every else None)
     finally:
         stop_ticker.set()
         signal.signal(signal.SIGTERM, old_term)
@@ -442,6 +424,43 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
           f"({speed.summary()}), neighbour re-allocations: {runner.reallocations}; "
           f"output {writer.path}")
     return 0
+
+
+def _save_failed(err, save, writer, checkpoint_path) -> int:
+    """A guard fired: the last good state as a snapshot, the report; exit status 2."""
+    name = save(err.state)
+    writer.write_failure(err.report)
+    print(err.report, file=sys.stderr)
+    print(f"last good state saved as snapshot {name} in {writer.path}", file=sys.stderr)
+    if checkpoint_path is not None:
+        print(f"the last checkpoint ({checkpoint_path}) is from before the failure",
+              file=sys.stderr)
+    return 2
+
+
+def _runner_for(sc, ck=None):
+    """The scene's ``Runner``, with the running station sums of a bend (continued from
+    the checkpoint ``ck``'s when resuming)."""
+    from sphjax import diagnostics
+    from sphjax.rollout import Runner
+
+    stations = sc.stations
+    observed = {} if stations is None else dict(
+        observe=diagnostics.make_observer(stations), sample_every=stations.sample_every,
+        acc=diagnostics.Accumulators.zeros(stations, sc.particles.position.dtype))
+    if stations is not None and ck is not None and ck.acc is not None:
+        observed["acc"] = diagnostics.Accumulators(*ck.acc)
+    return Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
+                  max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
+
+
+def _announce(sc, state, resumed: bool) -> None:
+    n_fluid = int((sc.particles.kind == 0).sum())
+    verb = f"resumed at step {int(state.step)}, t = {float(state.time):.6g} s" if resumed \
+        else "starting"
+    print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
+          f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
+          f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}")
 
 
 def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminated) -> int:
