@@ -1,6 +1,6 @@
-"""The accuracy-cost study and the throughput benchmark at smoke size (well-formed output),
-the convergence order of plane Poiseuille start-up on resolution, and the cost model's fit.
-No timing thresholds: benchmarks are not tests."""
+"""The accuracy-cost study (sphjax.accuracy_cost) and the throughput benchmark at smoke
+size (well-formed output), the convergence order of plane Poiseuille start-up on
+resolution, and the cost model's fit. No timing thresholds: benchmarks are not tests."""
 
 import csv
 import math
@@ -8,21 +8,24 @@ import math
 import pytest
 from helpers import load_script
 
+from sphjax import accuracy_cost as ac
+
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """Three Poiseuille resolutions (float64, h = 3 dx), nothing else: the smallest sweep
-    that exercises every output and gives a convergence order."""
-    ac = load_script("experiments/accuracy_cost.py")
+    that exercises every output and gives a convergence order (as ``python
+    experiments/accuracy_cost.py --quick --resolutions 8 10 12 --dtypes float64
+    --format-resolutions --effects --tg-resolutions``)."""
     out = tmp_path_factory.mktemp("accuracy_cost")
-    rows, fits = ac.main(["--quick", "--out", str(out), "--resolutions", "8", "10", "12",
-                          "--dtypes", "float64", "--format-resolutions", "--effects",
-                          "--tg-resolutions"])
-    return ac, out, rows, fits
+    runs = ac.plan(resolutions=[8, 10, 12], dtypes=["float64"], h_over_dx=[3.0])
+    rows, fits = ac.run_study(runs, repeats=1)
+    ac.write_outputs(rows, fits, out, "tests/test_accuracy_cost.py")
+    return out, rows, fits
 
 
 def test_study_writes_well_formed_outputs(study):
-    ac, out, rows, _ = study
+    out, rows, _ = study
     with (out / "accuracy_cost.csv").open() as f:
         table = list(csv.DictReader(f))
     assert list(table[0]) == ac.COLUMNS
@@ -49,7 +52,6 @@ def test_poiseuille_convergence_order_above_one(study):
 
 
 def test_convergence_order_of_a_power_law():
-    ac = load_script("experiments/accuracy_cost.py")
     dx = [0.1, 0.05, 0.025]
     assert ac.convergence_order(dx, [3 * d**2 for d in dx]) == pytest.approx(2.0)
     assert math.isnan(ac.convergence_order(dx, [float("nan")] * 3))

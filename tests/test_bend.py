@@ -6,15 +6,13 @@ profiles are known exactly; one short jitted run checks the scene end to end.
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_open_counts, load
+from helpers import assert_density, assert_open_counts, load, run_case
 from scipy.spatial import cKDTree
 
 from sphjax import bend, diagnostics, kernels
-from sphjax.physics.rates import lattice_kernel_sum
 from sphjax.rollout import Runner
 from sphjax.state import Kind, Particles
 
@@ -83,7 +81,7 @@ def test_kernel_sum_has_no_gaps_or_overlaps_at_the_bend(res8):
     w = kernels.w_numpy(dist.data, h / lay.dx, 3)
     # (the self pair is in the distance matrix, at distance 0)
     sums = (np.bincount(dist.col, w * vol[dist.row] / lay.dx**3, minlength=len(fluid))
-            / lattice_kernel_sum(3.0, 3))
+            / kernels.lattice_kernel_sum(3.0, 3))
     # stated bound: the measured spread is +-0.8 % (staircase wall, arc stretch)
     assert np.all(np.abs(sums - 1) < 0.02), (sums.min(), sums.max())
 
@@ -233,8 +231,9 @@ def test_statistics_rms_and_cp_from_running_sums():
 
 
 def test_bend_smoke_run_keeps_particles_and_samples():
-    """Res 6 bend, all the Re-500 effects, 50 steps: finite, every particle accounted
-    for, no fluid outside the pipe, station sums accumulated on device."""
+    """Res 6 bend, all the Re-500 effects, 50 steps: finite, walls and the inflow zone keep
+    their counts, fluid + outflow + parked slots stay constant and the fluid mass equals
+    its booking, no fluid outside the pipe, station sums accumulated on device."""
     sc = load("bend_re500_cpu", "geometry.resolution=6", "geometry.upstream=0.048",
               "geometry.downstream=0.288", "diagnostics.spinup=0.0",
               "diagnostics.sample_every=10", "run.chunk_steps=50")
@@ -242,18 +241,13 @@ def test_bend_smoke_run_keeps_particles_and_samples():
     runner = Runner(sc.spec, chunk_steps=50, observe=diagnostics.make_observer(st),
                     sample_every=st.sample_every,
                     acc=diagnostics.Accumulators.zeros(st))
-    state = sc.initial_state()
-    counts0 = np.bincount(np.asarray(state.particles.kind), minlength=5)
-    state = runner.run(sc.params, state, 1e9, max_steps=50)
-    p = state.particles
+    state, rec, err = run_case(sc, 50, probe=farthest_fluid, t_end=1e9, runner=runner)
+    assert err is None, err.report
     assert int(state.step) == 50
-    for leaf in jax.tree.leaves(state):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    assert np.bincount(np.asarray(p.kind), minlength=5).sum() == counts0.sum()
-    fluid = np.asarray(p.kind) == Kind.FLUID
-    b = sc.spec.open.containment.bend
-    r = np.asarray(b.distance(p.position))[fluid]
-    assert r.max() < D / 2 + 0.5 * sc.spec.dx
+    assert all(rec.finite), "NaN/inf"
+    assert_open_counts(rec.counts)
+    assert_mass_booked(sc, rec)
+    assert max(rec.extra) < D / 2 + 0.5 * sc.spec.dx
     assert float(runner.acc.count) == 5
     s = diagnostics.statistics(st, runner.acc, float(sc.params.inlet_velocity),
                                float(sc.params.rho0))
@@ -304,58 +298,48 @@ RE43000_COARSE = ("bend_re43000_cpu", "geometry.resolution=6", "geometry.upstrea
 RE43000_HARD = ("bend_re43000_hard",)
 
 
+def farthest_fluid(sc, state) -> float:
+    """The largest distance of a fluid particle from the bend's centreline (m)."""
+    p = state.particles
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    distance = sc.spec.open.containment.bend.distance
+    return float(np.asarray(distance(p.position))[fluid].max())
+
+
+def assert_mass_booked(sc, rec):
+    """The fluid mass equals its booking (start + inlet - outlet) after every chunk.
+    Masses come in whole particles (4.4e-4 kg or more in the Re-43,000 bend), so a mismatch
+    below half the smallest shows that none went missing from the bookings; the float32
+    accumulators of the inlet and outlet flows (3.5 kg each after 5,000 steps there) round
+    off by ~1e-7 kg per step (measured: at most 2.7e-5 kg, 0.06 of a particle)."""
+    non_wall = np.asarray(sc.particles.mass)[np.asarray(sc.particles.kind) != Kind.WALL]
+    np.testing.assert_allclose(rec.fluid_mass, rec.booked, rtol=0,
+                               atol=0.5 * float(non_wall.min()))
+
+
 def run_re43000_coarse(scene: tuple, *overrides, steps: int = 5000):
     """The turbulent bend (v_B = 0.92 m/s, LES on) of ``scene`` (a scene name and its
     overrides) for ``steps`` steps (5,000 steps reach t = 1.87 s with the remedies, about
-    3 flow-through times of the 0.55 m pipe), measured after every chunk. Returns (scene,
-    final state, record): the worst fraction of fluid within 1 % of rho0, the largest
-    distance of a fluid particle from the centreline, whether every leaf stayed finite,
-    the particle count of each kind, and the fluid mass with its booking (start + inlet -
-    outlet), one entry for the start and one per chunk."""
+    3 flow-through times of the 0.55 m pipe), measured after every chunk of 50 steps with
+    the hard-case harness (``helpers.run_case``; the probe is the farthest fluid particle
+    from the centreline). Returns (scene, final state, record, error)."""
     sc = load(*scene, *overrides)
-    rho0 = float(sc.params.rho0)
-    distance = sc.spec.open.containment.bend.distance
-    start = sc.initial_state()
-    fluid0 = np.asarray(start.particles.kind) == Kind.FLUID
-    m0 = float(np.sum(np.asarray(start.particles.mass)[fluid0]))
-    rec = dict(worst=1.0, r_max=0.0, finite=True, counts=[], mass=[], booked=[])
-
-    def on_chunk(s):
-        p = s.particles
-        kind = np.asarray(p.kind)
-        fluid = kind == Kind.FLUID
-        err = np.abs(np.asarray(p.density)[fluid] / rho0 - 1)
-        rec["worst"] = min(rec["worst"], float(np.mean(err < 0.01)))
-        rec["r_max"] = max(rec["r_max"], float(np.asarray(distance(p.position))[fluid].max()))
-        rec["finite"] &= all(bool(np.isfinite(np.asarray(a)).all())
-                             for a in jax.tree.leaves(s))
-        rec["counts"].append(np.bincount(kind, minlength=len(Kind)))
-        rec["mass"].append(float(np.sum(np.asarray(p.mass)[fluid])))
-        rec["booked"].append(m0 + float(s.mass_in) - float(s.mass_out))
-
-    on_chunk(start)
-    state = Runner(sc.spec, chunk_steps=50).run(sc.params, start, 1e9, max_steps=steps,
-                                                on_chunk=on_chunk)
-    return sc, state, rec
+    return sc, *run_case(sc, steps, chunk=50, probe=farthest_fluid, t_end=1e9)
 
 
-def assert_re43000_stable(sc, state, rec, steps=5000):
+def assert_re43000_stable(sc, state, rec, err, steps=5000):
     """The hard-case criteria after every chunk: finite; 99.9 % of the fluid within 1 % of
     rho0; no fluid particle more than 0.5 dx past the wall surface; walls and the inflow
     zone keep their counts, fluid + outflow + parked slots stay constant, and the fluid
     mass equals its booking."""
+    assert err is None, err.report
     assert int(state.step) == steps
-    assert rec["finite"], "NaN/inf"
-    assert rec["worst"] >= 0.999, rec["worst"]
-    assert rec["r_max"] < D / 2 + 0.5 * sc.spec.dx, (rec["r_max"] - D / 2) / sc.spec.dx
-    assert_open_counts(rec["counts"])
-    # Masses come in whole particles (4.4e-4 kg or more here), so a mismatch below half the
-    # smallest shows that none went missing from the bookings; the float32 accumulators
-    # of the inlet and outlet flows (3.5 kg each after 5,000 steps) round off by
-    # ~1e-7 kg per step (measured: at most 2.7e-5 kg, 0.06 of a particle).
-    non_wall = np.asarray(sc.particles.mass)[np.asarray(sc.particles.kind) != Kind.WALL]
-    np.testing.assert_allclose(rec["mass"], rec["booked"], rtol=0,
-                               atol=0.5 * float(non_wall.min()))
+    assert all(rec.finite), "NaN/inf"
+    assert_density(rec)
+    r_max = max(rec.extra)
+    assert r_max < D / 2 + 0.5 * sc.spec.dx, (r_max - D / 2) / sc.spec.dx
+    assert_open_counts(rec.counts)
+    assert_mass_booked(sc, rec)
 
 
 def test_re43000_hard_scene_is_the_paper_scene_with_named_remedies():

@@ -4,10 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load, load_script
+from helpers import load
 
 import sphjax
-from sphjax import open_boundary
+from sphjax import open_boundary, pairing
 from sphjax.physics.rates import make_rates
 from sphjax.rollout import Runner, SimulationError, simulate
 from sphjax.state import Kind, SimState, Status
@@ -427,10 +427,9 @@ def test_straight_pipe_develops_hagen_poiseuille():
 
 
 def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
-    """experiments/pairing.py: the initial pipe lattice has no pairs (nearest neighbour
-    >= 0.5 dx everywhere); moving one fluid particle 0.1 dx from another makes exactly
-    those two paired, in the slab that holds them."""
-    pairing = load_script("experiments/pairing.py")
+    """sphjax.pairing (printed by experiments/pairing.py): the initial pipe lattice has no
+    pairs (nearest neighbour >= 0.5 dx everywhere); moving one fluid particle 0.1 dx from
+    another makes exactly those two paired, in the slab that holds them."""
     sc = load("pipe_straight")
     state = sc.initial_state()
     rho0 = float(sc.params.rho0)
@@ -451,11 +450,10 @@ def test_pairing_diagnostic_finds_a_pair_and_nothing_on_the_initial_lattice():
 
 
 def test_slab_table_reads_flux_one_and_full_bins_on_the_initial_pipe_and_finds_a_cavity():
-    """experiments/pairing.py's second table: on the initial pipe (uniform u = v_B, volumes
+    """sphjax.pairing's second table: on the initial pipe (uniform u = v_B, volumes
     balanced to the kernel sum) the mass flux per slab of D/2 is the inflow rate within
     1 % and every radial bin holds its initial count; parking the fluid within dx of the
     axis in one slab (a cavity) empties exactly that bin of that slab."""
-    pairing = load_script("experiments/pairing.py")
     sc = load("pipe_straight")
     state = sc.initial_state()
     args = (sc.spec, float(sc.params.rho0), float(sc.params.inlet_velocity), 0.5)
