@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from helpers import load
 
 from sphjax.neighbors import neighbor_fn
+from sphjax.physics.terms import names
 from sphjax.step import make_step
 
 
@@ -22,7 +23,7 @@ def lowered_text(scene):
 
 
 def term_names(scene) -> set[str]:
-    return {t.name for t in scene.spec.terms}
+    return names(scene.spec.terms)
 
 
 def assert_only_with(effect: str, with_it, without):

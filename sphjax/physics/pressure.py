@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.physics.context import PairContext
-from sphjax.physics.terms import Contribution, Term
+from sphjax.physics.terms import Contribution, PairwiseTerm
 
 #: exponent n of the artificial stress (Monaghan 2000)
 STRESS_EXPONENT = 4
@@ -54,17 +54,17 @@ def artificial_stress(ctx: PairContext, params, dx: float, h: float, dim: int):
 
 
 @dataclasses.dataclass(frozen=True)
-class Pressure(Term):
+class Pressure(PairwiseTerm):
     """The symmetric pressure gradient of eq. 10 (every scene)."""
 
     name: ClassVar[str] = "pressure"
 
-    def pair(self, ctx, params):
-        return Contribution(acceleration=ctx.sum(acceleration(ctx, params)))
+    def per_pair(self, ctx, params):
+        return Contribution(acceleration=acceleration(ctx, params))
 
 
 @dataclasses.dataclass(frozen=True)
-class ArtificialStress(Term):
+class ArtificialStress(PairwiseTerm):
     """Monaghan's repulsion where the pressure is negative (module docstring);
     dx, h (m), dim: the lattice spacing, support radius and dimension."""
 
@@ -73,6 +73,6 @@ class ArtificialStress(Term):
     dim: int = 3
     name: ClassVar[str] = "artificial_stress"
 
-    def pair(self, ctx, params):
-        return Contribution(acceleration=ctx.sum(artificial_stress(ctx, params, self.dx,
-                                                                   self.h, self.dim)))
+    def per_pair(self, ctx, params):
+        return Contribution(acceleration=artificial_stress(ctx, params, self.dx, self.h,
+                                                           self.dim))

@@ -120,6 +120,51 @@ class Term:
         return c
 
 
+@dataclasses.dataclass(frozen=True)
+class PairwiseTerm(Term):
+    """A term that is a plain sum over each row's pairs: ``per_pair(ctx, params)`` gives
+    per-pair values (pairs.shape + ...), ``pair`` their row sums. Several of them can be
+    summed pair by pair before one reduction (``SummedPairs``)."""
+
+    def per_pair(self, ctx: PairContext, params: Params) -> Contribution:
+        return Contribution()
+
+    def pair(self, ctx, params):
+        return row_sums(ctx, self.per_pair(ctx, params))
+
+
+def row_sums(ctx: PairContext, c: Contribution) -> Contribution:
+    """Per-pair rates reduced over each row (the signal speed by max)."""
+    return c._replace(**{name: (ctx.max if name == "signal_speed" else ctx.sum)(value)
+                         for name, value in zip(c._fields, c, strict=True)
+                         if value is not None and name in RATE_FIELDS})
+
+
+@dataclasses.dataclass(frozen=True)
+class SummedPairs(Term):
+    """Pairwise terms added pair by pair and reduced once (the momentum equation's
+    pressure, artificial stress and viscosity): one pass over the pair values instead of
+    one per term. Its parts keep their own names (``named_scope``)."""
+
+    parts: tuple[PairwiseTerm, ...] = ()
+    name: ClassVar[str] = "momentum"
+
+    def pair(self, ctx, params):
+        total = Contribution()
+        for part in self.parts:
+            with jax.named_scope(part.name):
+                total = combine(total, part.per_pair(ctx, params))
+        return row_sums(ctx, total)
+
+
+def names(terms) -> set[str]:
+    """The names of a term tuple, with the parts of ``SummedPairs``."""
+    out = set()
+    for t in terms:
+        out |= names(t.parts) if isinstance(t, SummedPairs) else {t.name}
+    return out
+
+
 def fold(terms, ctx: PairContext, params: Params) -> Contribution:
     """The terms' contributions on the rows of ``ctx``, combined in tuple order."""
     total = Contribution()
@@ -163,11 +208,12 @@ def terms_for(spec: Spec) -> tuple[Term, ...]:
                      else continuity.Continuity())
         if has("density_diffusion"):
             terms.append(diffusion.DensityDiffusion())
-    terms.append(pressure.Pressure())
+    momentum = [pressure.Pressure()]
     if has("artificial_stress"):
-        terms.append(pressure.ArtificialStress(dx=spec.dx, h=spec.h, dim=spec.dim))
+        momentum.append(pressure.ArtificialStress(dx=spec.dx, h=spec.h, dim=spec.dim))
     if has("viscosity"):
-        terms.append(visc.Viscosity())
+        momentum.append(visc.Viscosity())
+    terms.append(SummedPairs(parts=tuple(momentum)))
     if has("les"):
         terms.append(les.StressDivergence())
     if has("shifting"):

@@ -12,7 +12,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 
 from sphjax.physics.context import PairContext
-from sphjax.physics.terms import Contribution, Term
+from sphjax.physics.terms import Contribution, PairwiseTerm
 
 
 def acceleration(ctx: PairContext, params):
@@ -23,10 +23,10 @@ def acceleration(ctx: PairContext, params):
 
 
 @dataclasses.dataclass(frozen=True)
-class Viscosity(Term):
+class Viscosity(PairwiseTerm):
     """The laminar viscous term of eq. 10."""
 
     name: ClassVar[str] = "viscosity"
 
-    def pair(self, ctx, params):
-        return Contribution(acceleration=ctx.sum(acceleration(ctx, params)))
+    def per_pair(self, ctx, params):
+        return Contribution(acceleration=acceleration(ctx, params))
