@@ -264,40 +264,8 @@ def test_outflow_rows_full_is_a_clear_error():
     assert "open.outflow_capacity" in err.value.report
 
 
-def test_row_groups_give_the_rates_of_the_full_evaluation():
-    """Walls' rows get only continuity and the no-slip extrapolation, and the outflow
-    equations run on gathered outflow rows (``make_rates``): on a bend with every effect
-    (and a perturbed state) that must give the same rates as evaluating every term on
-    every row, to float64 round-off (1e-12 relative)."""
-    import dataclasses
-
-    sc = load("bend_re500_cpu", "geometry.resolution=4", 'run.dtype="float64"',
-              'scene.effects=["viscosity", "walls", "no_slip", "open_boundaries", '
-              '"summation_density", "les", "shifting", "density_diffusion"]')
-    spec = sc.spec
-    assert spec.wall_rows > 0 and spec.open.outflow_capacity > 0
-    kind = np.asarray(sc.particles.kind)
-    assert np.all(kind[-spec.wall_rows:] == Kind.WALL)  # the scene puts walls last
-    every_row = dataclasses.replace(spec, wall_rows=0, open=dataclasses.replace(
-        spec.open, outflow_capacity=0))
-    p = sc.particles
-    rng = np.random.default_rng(1)
-    moving = jnp.asarray(kind != Kind.WALL)[:, None]
-    p = p._replace(velocity=p.velocity + 2e-3 * moving * rng.standard_normal(p.velocity.shape),
-                   density=p.density * (1 + 2e-3 * rng.standard_normal(p.n)))
-    nbrs = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
-    grouped = jax.jit(make_rates(spec))(sc.params, p, nbrs.idx)
-    full = jax.jit(make_rates(every_row))(sc.params, p, nbrs.idx)
-    used = {"density_rate": kind != -1, "pressure": kind != -1, "density": kind != -1,
-            # walls' acceleration, shift and signal speed are never used (prescribed motion)
-            "acceleration": kind != Kind.WALL, "shift_velocity": kind != Kind.WALL,
-            "signal_speed": kind != Kind.WALL}
-    for name, rows in used.items():
-        a, b = np.asarray(getattr(grouped, name))[rows], np.asarray(getattr(full, name))[rows]
-        scale = np.max(np.abs(b))
-        assert scale > 0, name
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * scale, err_msg=name)
-    assert np.count_nonzero(kind == Kind.OUTFLOW) > 0
+# the row groups' rates against the plain whole-list evaluation, for every strategy:
+# tests/test_strategy.py
 
 
 def test_wall_rows_must_hold_walls():
