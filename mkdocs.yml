@@ -49,5 +49,4 @@ nav:
       - Hard cases: hard_cases.md
       - What accuracy costs: accuracy_cost.md
       - Performance: performance.md
-      - The Re 50 open pipe, run by run: open_pipe_history.md
   - API reference: api.md
