@@ -49,8 +49,9 @@ class Containment:
     a wall (``Status.THROUGH_WALL``).
 
     shape: 'slab' (``lo <= x[axis] <= hi``), 'tube' (distance from the line through
-      ``point`` along ``direction`` at most ``radius``) or 'bend' (distance from the
-      centreline of ``bend``, a ``sphjax.bend.Bend``, at most ``radius``).
+      ``point`` along ``direction`` at most ``radius``), 'bend' (distance from the
+      centreline of ``bend``, a ``sphjax.bend.Bend``, at most ``radius``) or 'box'
+      (``lower <= x <= upper`` on every axis; an open side is +-inf).
     """
 
     shape: str
@@ -61,6 +62,8 @@ class Containment:
     direction: tuple[float, ...] = ()
     radius: float = 0.0
     bend: object = None
+    lower: tuple[float, ...] = ()
+    upper: tuple[float, ...] = ()
 
     def depth(self, position):
         """Signed distance from the region's boundary, positive inside (m; jnp, any
@@ -71,8 +74,13 @@ class Containment:
             return jnp.minimum(x - self.lo, self.hi - x)
         if self.shape == "bend":
             return self.radius - self.bend.distance(position)
+        if self.shape == "box":
+            lower = jnp.asarray(self.lower, position.dtype)
+            upper = jnp.asarray(self.upper, position.dtype)
+            return jnp.min(jnp.minimum(position - lower, upper - position), axis=-1)
         if self.shape != "tube":
-            raise ValueError(f"Containment.shape: {self.shape!r}; accepted: slab, tube, bend")
+            raise ValueError(f"Containment.shape: {self.shape!r}; accepted: slab, tube, bend, "
+                             "box")
         point = jnp.asarray(self.point, position.dtype)
         direction = jnp.asarray(self.direction, position.dtype)
         rel = position - point
@@ -175,7 +183,11 @@ class Spec:
       shifting or outflow sums; 0 = every row gets every term.
     wall_pressure: 'dynamic' (Crespo et al. 2007, the paper: wall density by eq. 9) or
       'extrapolated' (wall pressure from the neighbouring fluid's, Adami et al. 2012;
-      needs ``wall_rows``)."""
+      needs ``wall_rows``).
+    containment: where fluid may be in a closed scene (a tank: the box inside its first
+      wall layer, open at the top unless it has a lid), as a ``Containment``; a fluid
+      particle on or behind that line has gone through a wall (``Status.THROUGH_WALL``).
+      None: not checked. Open scenes use ``open.containment``."""
 
     dim: int
     dx: float
@@ -190,6 +202,7 @@ class Spec:
     wall_rows: int = 0
     wall_surface: Containment | None = None
     wall_pressure: str = "dynamic"
+    containment: Containment | None = None
 
     def __post_init__(self):
         if self.wall_pressure not in ("dynamic", "extrapolated"):

@@ -213,6 +213,88 @@ def test_dam_break_density_needs_the_extrapolated_wall_pressure():
     assert min(rec.density_ok) < DENSITY_FRACTION, density_summary(rec)
 
 
+# The 1:2 column (Martin & Moyce's n^2 = 2): a column a wide and 2 a high against the left
+# wall of the 4 a tank, 20 particles across a (dx = a/20, 800 fluid particles), the
+# shipped scene otherwise (c0 = 40 m/s, density_diffusion, extrapolated walls); side
+# walls 6 a high (the run-up on the far wall reaches 4.9 a; at the shipped 3 a a splash
+# particle went over it, ESCAPED at T = 4.29, measured before the lone-particle rule).
+# T = t sqrt(2 g / a); the run goes to T = 5.4.
+DAM12_A = 0.1  # m
+DAM12_T = 5.4
+DAM12 = ("dam_break", f"geometry.column_width={DAM12_A}", f"geometry.depth={2 * DAM12_A}",
+         "geometry.resolution=40", f"geometry.height={6 * DAM12_A}",
+         f"time.end_time={DAM12_T / np.sqrt(2 * 9.81 / DAM12_A)}")
+DAM12_SPLASH = 12  # fluid particles allowed more than 1 % off rho0 after any chunk
+DAM12_DEVIATION = 0.15  # the largest |rho / rho0 - 1| allowed
+DAM12_SPEED = 8.0  # m/s; the ideal front speed is 2 sqrt(2 g a) = 2.8 m/s
+
+
+def speed_and_clearance(scene, state) -> tuple[float, float]:
+    """The fastest fluid particle (m/s) and the smallest distance of a fluid particle in
+    front of the tank's wall lines (left, right, bottom; dx, negative behind: the lines
+    of ``Spec.containment``, where THROUGH_WALL fires)."""
+    p = state.particles
+    fluid = np.asarray(p.kind) == Kind.FLUID
+    speed = np.linalg.norm(np.asarray(p.velocity)[fluid], axis=-1)
+    x = np.asarray(p.position)[fluid]
+    planes = scene.layout.wall_plane
+    depth = np.minimum.reduce([x[:, 0] - planes["left"], planes["right"] - x[:, 0],
+                               x[:, 1] - planes["bottom"]])
+    return float(speed.max()), float(depth.min() / scene.spec.dx)
+
+
+def test_dam_break_column_1_2_runs_to_the_end():
+    """The 1:2 column (DAM12) runs to T = 5.4 (5,513 steps): finite, nobody through a
+    wall, count kept, and the density within 1 % after every chunk for all but at most
+    DAM12_SPLASH = 12 splash particles. Measured: at most 7 of 800 off (T = 4.92), the
+    largest deviation 8.7 %, the fastest particle 6.2 m/s, no fluid closer than 0.19 dx
+    to a wall line. With the wall pressure mirrored as it was (before the lone-particle
+    rule of ``sphjax.physics.walls.extrapolated_pressure``), a fluid particle alone on
+    the far wall swung against it at up to 12.1 m/s, its density between 0.707 and
+    1.251 rho0, until the density guard stopped the run at T = 5.06 (with jax-md's
+    neighbour order T = 5.02, 16.2 m/s; at cfl_acoustic = 0.39 T = 5.16, 16.3 m/s).
+
+    The tolerances: which splash particles leave the bound and by how much depends on
+    the summation order and the time steps (at cfl_acoustic = 0.39 the same run ends
+    with 7 off, 5.6 %, 4.5 m/s; with jax-md's neighbour order it stops THROUGH_WALL at
+    T = 4.50, a particle at zero pressure creeping onto the left wall's line, which an
+    extrapolated wall does not push back), so they are about 1.5 times the measured
+    count, deviation and speed, and the speed bound stays below the 12-16 m/s of the
+    lone particle's swing. 26 s under pytest on the 2 shared CPU cores (up to about 60 s
+    while they were loaded)."""
+    scene = load(*DAM12)
+    state, rec, err = run_case(scene, 100000, chunk=50, probe=speed_and_clearance)
+    assert err is None, err.report
+    assert_stable(rec, 5000)
+    assert float(state.time) == pytest.approx(scene.end_time)
+    n_fluid = rec.counts[0][Kind.FLUID]
+    off = np.rint((1.0 - rec.arrays("density_ok")) * n_fluid)
+    assert off.max() <= DAM12_SPLASH, density_summary(rec)
+    assert max(rec.density_dev) < DAM12_DEVIATION, density_summary(rec)
+    speed, clearance = rec.arrays("extra").T
+    assert speed.max() < DAM12_SPEED, speed.max()
+    assert clearance.min() > 0.0, clearance.min()
+
+
+def test_dam_break_fluid_behind_a_wall_line_stops_the_run():
+    """A tank's walls bound the fluid as an open duct's containment does
+    (``Spec.containment``: the box inside the lines of the first wall layers): a fluid
+    particle put 0.1 dx behind the left wall line stops the run at step 0 with
+    THROUGH_WALL, naming that particle."""
+    scene = load(*DAM)
+    p = scene.particles
+    fluid = np.flatnonzero(np.asarray(p.kind) == Kind.FLUID)
+    i = int(fluid[np.argmin(np.asarray(p.position[fluid, 0]))])
+    x = scene.layout.wall_plane["left"] - 0.1 * scene.spec.dx
+    state = sphjax.SimState.create(p._replace(position=p.position.at[i, 0].set(x)))
+    with pytest.raises(sphjax.SimulationError) as info:
+        sphjax.Runner(scene.spec, chunk_steps=5).run(scene.params, state, scene.end_time,
+                                                      max_steps=5)
+    stopped = info.value.state
+    assert Status(int(stopped.status)) == Status.THROUGH_WALL
+    assert int(stopped.fail_step) == 0 and int(stopped.fail_particle) == i
+
+
 # --- 4. Taylor-Green at Re = 10,000 --------------------------------------------------------
 
 TG = ("taylor_green_re10k", "geometry.resolution=24")

@@ -149,3 +149,37 @@ def test_wall_density_floor_lifts_only_walls_below_rho0():
     rho = np.asarray(rho)
     assert (wall & (rho < rho0)).any() and (wall & (rho > rho0)).any()
     np.testing.assert_array_equal(out, np.where(wall, np.maximum(rho, rho0), rho))
+
+
+def test_extrapolated_wall_does_not_pull_on_a_lone_fluid_particle():
+    """walls.pressure = "extrapolated": the wall particles whose only fluid neighbour is a
+    single particle in tension (a splash particle left on a wall) take no negative
+    pressure from it (``walls.lone_fluid``; a wall that mirrors it holds the particle
+    there, tests/test_hard_cases.py DAM12), while the walls beside the fluid column, in
+    the same tension, still carry the fluid's pressure continued into the wall."""
+    scene = load("dam_break", "geometry.resolution=8")
+    p, params = scene.particles, scene.params
+    kind = np.asarray(p.kind)
+    fluid = kind == Kind.FLUID
+    planes, dx, h = scene.layout.wall_plane, scene.spec.dx, scene.spec.h
+    x = np.asarray(p.position).copy()
+    lone = int(np.flatnonzero(fluid)[-1])
+    x[lone] = [planes["right"] - dx, planes["bottom"] + 4 * dx]  # 4 dx above the floor
+    rho = np.where(fluid, 0.99 * float(params.rho0), np.asarray(p.density))
+    p = p._replace(position=jnp.asarray(x, p.position.dtype),
+                   density=jnp.asarray(rho, p.density.dtype))
+    idx = sphjax.Runner(scene.spec).allocate(sphjax.SimState.create(p)).idx
+    p_w = np.asarray(make_rates(scene.spec)(params, p, idx).pressure)
+    p_f = float(eos.pressure(jnp.asarray(0.99 * params.rho0), params))
+    assert p_f < 0
+    wall = kind == Kind.WALL
+    to_lone = np.linalg.norm(x - x[lone], axis=1)
+    r = np.linalg.norm(x[:, None] - x[fluid & (np.arange(len(x)) != lone)], axis=2)
+    to_column = r.min(axis=1)
+    beside_lone = wall & (to_lone < 0.8 * h) & (to_column > h)
+    # walls that see a body of fluid: three or more column particles in reach (a corner
+    # wall that sees one column particle is cut as the lone one's are)
+    beside_column = wall & (to_column < 0.8 * h) & ((r < h).sum(axis=1) >= 3)
+    assert beside_lone.sum() >= 4 and beside_column.sum() > 20
+    assert np.all(p_w[beside_lone] == 0.0), p_w[beside_lone]
+    assert np.all(p_w[beside_column] < 0.5 * p_f), p_w[beside_column].max()

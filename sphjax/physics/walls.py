@@ -87,7 +87,27 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
                           dim: int):
     """Wall pressure from the neighbouring fluid (the ``walls.pressure = "extrapolated"``
     form above) on the rows of ``pairs``, and whether the row has a fluid neighbour (a
-    wall without one keeps its own pressure). ``p``, ``rho``: per-particle, shape (N,)."""
+    wall without one keeps its own pressure). ``p``, ``rho``: per-particle, shape (N,).
+
+    A wall does not pull on a lone fluid particle: where the fluid a wall particle sees
+    is one particle (``lone_fluid``) a negative extrapolated pressure is scaled down to
+    zero; a positive one, which pushes the fluid off the wall, is kept. A wall that
+    mirrors the tension of a splash particle left beside it with no fluid around holds
+    the particle there, and its oscillation against the wall grows: with one particle
+    thrown at a wall from 2 dx at 0.9 rho0 its peak speed grew from 5.89 to 6.23 m/s in
+    600 steps, and fell from 5.84 to 5.75 m/s over the same time at a quarter of the
+    time step (the time integration of a stiff spring). In the 1:2 dam break at a/20
+    (``DAM12`` in tests/test_hard_cases.py) the plain mirror let a lone particle on the
+    far wall swing at up to 12.1 m/s, its density between 0.707 and 1.251 rho0, until
+    the density guard stopped the run at T = t sqrt(2 g / a) = 5.06; with this the run
+    reaches T = 5.4 (the numbers are in that test). Measured alternatives: flooring
+    every wall pressure at zero also reaches T = 5.4, in all three variants of the run
+    measured (this: two of three) and at lower speeds, but it drops the tension of a
+    fluid at rest that fills the wall's kernel, which the extrapolation must continue
+    (tests/test_walls.py); scaling the tension
+    down up to n_eff = 2 instead of 1.5 spoils the H x H dam break (a tension clump in
+    its run-up, 96.5 % of the fluid within 1 %); flooring it at the pressure of
+    0.97 rho0 still lets the density guard stop the 1:2 run (T = 5.33)."""
     n = particles.n
     weight = jnp.where(flowing(kind_b) & pairs.mask, kernels.w(pairs.r, h, dim), 0.0)
     p_b, rho_b = take_b(pairs, p, rho)
@@ -95,7 +115,30 @@ def extrapolated_pressure(particles, pairs: Pairs, kind_b, p, rho, params, h: fl
     total = pair_sum(weight, pairs, n)
     summed = pair_sum(weight * (p_b + head), pairs, n)
     floor = tiny_denominator(total.dtype)
-    return safe_divide(summed, total, floor), total > floor
+    p_w = safe_divide(summed, total, floor)
+    lone = lone_fluid(weight, total, pairs, n, h, dim, floor)
+    return jnp.where(p_w < 0, (1.0 - lone) * p_w, p_w), total > floor
+
+
+LONE_NEFF = 1.5  # n_eff at which the fluid a wall sees stops counting as one particle
+LONE_EDGE = 1e-3  # of the kernel's peak W(0): a particle beyond 0.88 of the support radius
+
+
+def lone_fluid(weight, total, pairs: Pairs, n: int, h: float, dim: int, floor):
+    """How far the fluid a wall row sees is one particle, from 0 to 1: 1 at n_eff = 1,
+    falling linearly to 0 at ``LONE_NEFF``, with n_eff = (sum W)^2 / sum W^2 the effective
+    number of fluid neighbours (1 for a single one, 2 for two at the same weight; a wall
+    row under a fluid at rest sees 2.4 from 2 dx away and 3.3 from 1 dx, measured in the
+    Poiseuille channel), and faded out where the fluid's total weight is below
+    ``LONE_EDGE`` W(0): a particle that far out feels at most 1.5 % of the kernel's
+    largest gradient from the wall, and there the plain extrapolation is kept (it must
+    be exact for the outermost wall row, which sees the fluid a kernel radius away).
+    ``weight``: the fluid pairs' W (0 elsewhere); ``total``: its row sums."""
+    squares = pair_sum(weight * weight, pairs, n)
+    n_eff = safe_divide(total * total, squares, floor)
+    edge = LONE_EDGE * kernels.w(jnp.zeros((), total.dtype), h, dim)
+    single = jnp.clip((LONE_NEFF - n_eff) / (LONE_NEFF - 1.0), 0.0, 1.0)
+    return single * jnp.minimum(total / edge, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,8 +164,9 @@ class NoSlip(Term):
 @dataclasses.dataclass(frozen=True)
 class ExtrapolatedPressure(Term):
     """``walls.pressure = "extrapolated"``: the walls' pressure from the fluid next to them
-    (a wall without fluid keeps its own), their density by the inverse of eq. 3, and no
-    eq. 9 rate; set as fields before the fluid's terms read them."""
+    (a wall without fluid keeps its own; one that sees a lone fluid particle does not
+    pull on it, ``extrapolated_pressure``), their density by the inverse of eq. 3, and
+    no eq. 9 rate; set as fields before the fluid's terms read them."""
 
     h: float = 0.0
     dim: int = 3
