@@ -212,6 +212,18 @@ def _layout(cfg: dict, margin_over_dx: float, reach_over_dx: float) -> geometry.
     raise config_mod.ConfigError(f"scene.geometry: unknown '{kind}'")
 
 
+def _tank_containment(cfg: dict, layout):
+    """A tank's inside, up to the lines of its first wall layers (``Spec.containment``:
+    fluid on or behind them has gone through a wall); None for other geometries."""
+    from sphjax.spec import Containment
+
+    if cfg["scene"]["geometry"] != "tank":
+        return None
+    planes = layout.wall_plane
+    return Containment("box", lower=(planes["left"], planes["bottom"]),
+                       upper=(planes["right"], planes.get("top", float("inf"))))
+
+
 def build(cfg: dict, source: str = "") -> Scene:
     import jax
     import jax.numpy as jnp
@@ -283,6 +295,7 @@ def build(cfg: dict, source: str = "") -> Scene:
                       if "no_slip" in cfg["scene"]["effects"] and layout.wall_surface
                       and cfg["walls"]["extrapolation"] == "distance" else None),
         wall_pressure=cfg["walls"]["pressure"],
+        containment=_tank_containment(cfg, layout),
     )
     params = Params.create(
         dim=dim,

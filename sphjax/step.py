@@ -38,6 +38,8 @@ def guard_flags(spec: Spec, params: Params, new: SimState, dt):
     if spec.has("open_boundaries"):
         escaped = escaped & (p.kind != Kind.PARKED)
         through_wall = flowing(p.kind) & ~open_boundary.contained(spec, p.position)
+    elif spec.containment is not None:  # a closed scene: on or behind a wall line
+        through_wall = flowing(p.kind) & (spec.containment.depth(p.position) <= 0)
     outflow_full = False
     if spec.has("open_boundaries") and spec.open.outflow_capacity:
         outflow_full = jnp.sum(p.kind == Kind.OUTFLOW) > spec.open.outflow_capacity
