@@ -65,6 +65,23 @@ def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
     return grid, subdivision
 
 
+def cell_index(box, grid):
+    """``cells_of(position) -> (cells, ids)`` on a grid of ``grid`` (d,) cells across
+    ``box`` (d,) m: each particle's cell (N, d) int32, positions outside clipped to the
+    edge cells, and its row-major id (N,) int32 (the last axis fastest)."""
+    grid = np.asarray(grid, np.int64)
+    cell_size = np.asarray(box, float) / grid
+    strides = np.cumprod(np.r_[1, grid[::-1][:-1]])[::-1].astype(np.int64)
+    g = grid.astype(np.int32)
+
+    def cells_of(position):
+        c = jnp.floor(position / jnp.asarray(cell_size, position.dtype)).astype(jnp.int32)
+        c = jnp.clip(c, 0, jnp.asarray(g - 1))
+        return c, c @ jnp.asarray(strides, jnp.int32)
+
+    return cells_of
+
+
 def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.NeighborListFns:
     """``NeighborListFns`` (allocate, update) of the sorted-cell build (dense format)."""
     dim = domain.dim
@@ -90,11 +107,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     reach2 = reach**2
     reach2_pad = (reach * (1 + 1e-5)) ** 2  # the trimming errs on the side of keeping
     g = grid.astype(np.int32)
-
-    def cells_of(position):
-        c = jnp.floor(position / jnp.asarray(cell_size, position.dtype)).astype(jnp.int32)
-        c = jnp.clip(c, 0, jnp.asarray(g - 1))
-        return c, c @ jnp.asarray(strides, jnp.int32)
+    cells_of = cell_index(box, grid)
 
     def stretches(x, c, start, count):
         """(first, length), each (B, 2R): the stretches of the sorted order a particle at

@@ -219,6 +219,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        choices=(True, False, "auto")),
         "block_rows": Key(int, 16384, "rows a block of the list build (and of the rates "
                           "when blocked)", lo=1),
+        "reorder": Key(bool, False, "inside a chunk, permute the particles into cell "
+                       "order at every neighbour-list rebuild (memory locality of the pair "
+                       "gathers; results equal to round-off; snapshots, checkpoints and "
+                       "the Python API keep the original slot order; sphjax.reorder)"),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
         "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "

@@ -48,7 +48,11 @@ class NeighborSpec:
     contiguous runs, tested in blocks of ``block_rows``; dense only) or 'jax_md'
     (``partition.neighbor_list``, for comparison and the sparse format).
     blocked: evaluate the rates (``sphjax.physics.rates.by_rows``) in blocks of
-    ``block_rows`` rows, so that no temporary grows with N x K; dense only."""
+    ``block_rows`` rows, so that no temporary grows with N x K; dense only.
+    reorder: inside a chunk, permute the mobile particle slots into cell order at every
+    rebuild of the list (``sphjax.reorder``), so that a row's neighbours lie near it in
+    memory; the results equal the unordered ones to round-off and every state leaving a
+    chunk is in the original slot order."""
 
     cutoff: float
     skin: float
@@ -57,6 +61,7 @@ class NeighborSpec:
     blocked: bool = False
     block_rows: int = 4096
     build: str = "cells"
+    reorder: bool = False
 
 
 def make_space(domain: Domain):

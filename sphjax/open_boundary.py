@@ -109,22 +109,39 @@ def _spot_of(open_spec: OpenSpec, position):
     return flat
 
 
-def match_by_rank(src_mask, dst_mask):
+def _rank(mask, order=None):
+    """Rank of each True slot among the True slots of ``mask``, counted in the original
+    slot order: ``order`` (the original slot of each slot, ``sphjax.reorder``) or, if
+    None, the slots' own."""
+    if order is None:
+        return jnp.cumsum(mask) - 1
+    in_original = jnp.zeros(mask.shape[0], jnp.int32).at[order].set(mask.astype(jnp.int32))
+    return (jnp.cumsum(in_original) - 1)[order]
+
+
+def match_by_rank(src_mask, dst_mask, src_order=None, dst_order=None):
     """For each True slot of ``dst_mask``, the index of the source slot with the same
     rank among the True slots of ``src_mask`` (``len(src_mask)`` if there is none).
 
-    Source slots beyond the number of destinations stay unmatched."""
+    Source slots beyond the number of destinations stay unmatched. ``src_order``,
+    ``dst_order``: count the ranks in that original order (a permuted state, see
+    ``_rank``); the indices returned are the current slots."""
     n_src = src_mask.shape[0]
-    src_rank = jnp.cumsum(src_mask) - 1
+    src_rank = _rank(src_mask, src_order)
     by_rank = jnp.full(n_src + 1, n_src, jnp.int32)
     by_rank = by_rank.at[jnp.where(src_mask, src_rank, n_src)].set(
         jnp.arange(n_src, dtype=jnp.int32), mode="drop")
-    dst_rank = jnp.cumsum(dst_mask) - 1
+    dst_rank = _rank(dst_mask, dst_order)
     return jnp.where(dst_mask, by_rank[jnp.clip(dst_rank, 0, n_src)], n_src)
 
 
-def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.ndarray]:
-    """Apply the kind transitions after a step. Returns (state, status bits)."""
+def recycle(spec: Spec, params: Params, state: SimState,
+            order=None) -> tuple[SimState, jnp.ndarray]:
+    """Apply the kind transitions after a step. Returns (state, status bits).
+
+    ``order`` (N,) int32: the original slot of each slot of a permuted state
+    (``sphjax.reorder``), so that the k-th crossing particle and the k-th parked slot,
+    and the k-th leaving particle and its spot, are those of the unpermuted state."""
     o = spec.open
     p = state.particles
     n = p.n
@@ -143,7 +160,7 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
 
     # refill: the k-th parked slot replaces the k-th crossing particle
     parked = kind == Kind.PARKED
-    src = match_by_rank(crossed, parked)
+    src = match_by_rank(crossed, parked, order, order)
     short_feed = jnp.sum(crossed) > jnp.sum(parked)
     fed = src < n
     src_safe = jnp.where(fed, src, 0)
@@ -156,7 +173,7 @@ def recycle(spec: Spec, params: Params, state: SimState) -> tuple[SimState, jnp.
     n_spots = o.parking_spots
     taken = jnp.zeros(n_spots, bool).at[jnp.where(still_parked, spots, n_spots)].set(
         True, mode="drop")
-    spot = match_by_rank(~taken, leaving)
+    spot = match_by_rank(~taken, leaving, None, order)
     short_park = jnp.sum(leaving) > jnp.sum(~taken)
     spot_pos = (jnp.asarray(o.parking_origin, dtype)
                 + o.parking_spacing * _unravel(spot, o.parking_counts, dtype))

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sphjax import reorder
 from sphjax.neighbors import capacity
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
@@ -87,20 +88,37 @@ def check_wall_rows(spec: Spec, particles) -> None:
 
 
 def _observed_body(step, params, t_end, observe, every):
-    """Scan body over ``every`` steps followed by one ``observe`` (or plain steps)."""
+    """Scan body over ``every`` steps followed by one ``observe`` (or plain steps). The
+    carry is ``(sim, acc)``, ``sim`` the step's carry: ``(state, neighbors)``, or
+    ``(state, neighbors, order)`` in a reordered scan, where ``observe`` sees the state
+    in the original slot order."""
 
     def body(carry, _):
-        state, neighbors, acc = carry
+        sim, acc = carry
         if observe is None:
-            return (*step(params, (state, neighbors), t_end), acc), None
+            return (step(params, sim, t_end), acc), None
 
         def inner(c, _):
             return step(params, c, t_end), None
 
-        (state, neighbors), _ = jax.lax.scan(inner, (state, neighbors), None, length=every)
-        return (state, neighbors, observe(params, state, acc)), None
+        sim, _ = jax.lax.scan(inner, sim, None, length=every)
+        state = sim[0] if len(sim) == 2 else reorder.restore(sim[0], sim[2])
+        return (sim, observe(params, state, acc)), None
 
     return body
+
+
+def _enter(spec: Spec, state, neighbors):
+    """The steps' carry at the start of a scan (``sphjax.reorder`` with
+    ``neighbors.reorder``)."""
+    if spec.neighbors.reorder:
+        return reorder.enter(spec, state, neighbors)
+    return state, neighbors
+
+
+def _leave(sim):
+    """(state, neighbors) in the original slot order at the end of a scan."""
+    return reorder.leave(*sim) if len(sim) > 2 else sim
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
@@ -111,7 +129,9 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
     steps inside the scan (running diagnostics); ``acc`` is passed through otherwise.
     ``donate_neighbors``: the input list's buffers are reused for the output list (the
     (N, K) index array is most of a chunk's arguments); the caller must not use the list
-    it passed in again.
+    it passed in again. With ``spec.neighbors.reorder`` the particles are in cell order
+    inside the chunk only (``sphjax.reorder``): the state and the list returned are in
+    the original slot order, as those given.
     """
     step = make_step(spec, neighbor_fn)
     every = sample_every if observe is not None else 1
@@ -121,8 +141,9 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
 
     def chunk(params: Params, state: SimState, neighbors, acc, t_end):
         body = _observed_body(step, params, t_end, observe, every)
-        (state, neighbors, acc), _ = jax.lax.scan(body, (state, neighbors, acc), None,
-                                                  length=n_steps // every)
+        (sim, acc), _ = jax.lax.scan(body, (_enter(spec, state, neighbors), acc), None,
+                                     length=n_steps // every)
+        state, neighbors = _leave(sim)
         return state, neighbors, acc
 
     return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
@@ -139,7 +160,10 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     ``(state, neighbors, acc)`` is returned.
 
     Nothing is checked on the host: the caller checks ``neighbors.did_buffer_overflow``
-    (a truncated list) and ``state.status`` (a guard) of the result.
+    (a truncated list) and ``state.status`` (a guard) of the result. With
+    ``spec.neighbors.reorder`` the scan keeps the particles in cell order
+    (``sphjax.reorder``); the state and the list returned are in the original slot
+    order, as those given.
 
     Parameters
     ----------
@@ -193,7 +217,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     if n_steps % k or k % every:
         raise ValueError(f"n_steps={n_steps} must be a multiple of checkpoint_every={k}, "
                          f"and that of sample_every={every}")
-    carry = (state, neighbors, acc)
+    carry = (_enter(spec, state, neighbors), acc)
     if checkpoint_every is None:
         carry, _ = jax.lax.scan(body, carry, None, length=n_steps // every)
     else:
@@ -203,7 +227,8 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
             return c, None
 
         carry, _ = jax.lax.scan(outer, carry, None, length=n_steps // k)
-    return carry if observe is not None else carry[:2]
+    state, neighbors = _leave(carry[0])
+    return (state, neighbors, carry[1]) if observe is not None else (state, neighbors)
 
 
 @dataclasses.dataclass

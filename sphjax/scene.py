@@ -276,6 +276,7 @@ def build(cfg: dict, source: str = "") -> Scene:
             block_rows=cfg["neighbors"]["block_rows"],
             format=cfg["neighbors"]["format"],
             build=cfg["neighbors"]["build"],
+            reorder=cfg["neighbors"]["reorder"],
         ),
         time=TimeSpec(
             scheme=tcfg["scheme"],

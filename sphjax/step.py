@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from sphjax import integrate, open_boundary
+from sphjax import integrate, open_boundary, reorder
 from sphjax.physics.rates import fluid_mask, make_rates
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status, flowing
@@ -56,11 +56,21 @@ def guard_flags(spec: Spec, params: Params, new: SimState, dt):
 
 
 def make_step(spec: Spec, neighbor_fn):
-    """Build the scanned step for a scene (effects resolved here, at trace time)."""
+    """Build the scanned step for a scene (effects resolved here, at trace time).
+
+    ``step(params, carry, t_end) -> carry`` with ``carry = (state, neighbors)``, or
+    ``(state, neighbors, order)`` in a reordered scan (``sphjax.reorder``: ``order`` (N,)
+    int32 is the original slot of each slot; the state is re-sorted into cell order at
+    every rebuild of the list when ``spec.neighbors.reorder``, and whatever depends on
+    the slots' order uses the original one)."""
     rates_fn = make_rates(spec)
+    resort = reorder.make_resort(spec) if spec.neighbors.reorder else None
 
     def step(params: Params, carry, t_end):
-        state, neighbors = carry
+        state, neighbors = carry[:2]
+        order = carry[2] if len(carry) > 2 else None
+        if order is not None and resort is not None:
+            state, neighbors, order = resort(state, neighbors, order)
         neighbors = neighbor_fn.update(state.particles.position, neighbors)
         if spec.has("open_boundaries"):
             state = state._replace(
@@ -90,18 +100,22 @@ def make_step(spec: Spec, neighbor_fn):
                 new = integrate.floor_wall_density(params, new)
         open_status = 0
         if spec.has("open_boundaries"):
-            new, open_status = open_boundary.recycle(spec, params, new)
+            new, open_status = open_boundary.recycle(spec, params, new, order)
         status, bad = guard_flags(spec, params, new, dt_stable)
         if spec.time.fixed_dt is None:  # name the particle that sets a collapsing dt
-            limiting = jnp.argmin(integrate.particle_time_steps(spec, params, state, rates))
-            bad = bad | ((dt_stable < spec.time.dt_floor)
-                         & (jnp.arange(bad.shape[0]) == limiting))
+            dts = integrate.particle_time_steps(spec, params, state, rates)
+            if order is None:
+                limiting = jnp.arange(bad.shape[0]) == jnp.argmin(dts)
+            else:  # the first of the smallest in the original order, as argmin would
+                limiting = order == reorder.first_in_order(dts == jnp.min(dts), order)
+            bad = bad | ((dt_stable < spec.time.dt_floor) & limiting)
         status = status | open_status
         failed = status != 0
         new = new._replace(
             status=status,
             fail_step=jnp.where(failed, state.step, -1),
-            fail_particle=jnp.where(failed & jnp.any(bad), jnp.argmax(bad), -1).astype(jnp.int32),
+            fail_particle=jnp.where(failed & jnp.any(bad), reorder.first_in_order(bad, order),
+                                    -1).astype(jnp.int32),
         )
         keep_old = (state.status != 0) | (state.time >= t_end)
         # on failure, keep the last good particles but report the failure
@@ -112,6 +126,6 @@ def make_step(spec: Spec, neighbor_fn):
             fail_step=jnp.where(keep_old, state.fail_step, new.fail_step),
             fail_particle=jnp.where(keep_old, state.fail_particle, new.fail_particle),
         )
-        return out, neighbors
+        return (out, neighbors) if order is None else (out, neighbors, order)
 
     return step

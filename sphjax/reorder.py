@@ -1,0 +1,164 @@
+"""Particles in cell order inside a chunk (``neighbors.reorder``).
+
+A row of the neighbour list gathers its neighbours' values by slot. Open boundaries
+recycle slots through the reservoir, so after a while a slot's neighbours lie anywhere in
+memory. With ``NeighborSpec.reorder`` the state is permuted into the cell order of the
+sorted-cell build (row-major cells of a third of cut-off + skin, the last axis fastest)
+every time the list is rebuilt, so that consecutive slots are neighbours in space and a
+row's neighbours are a few contiguous stretches of memory:
+
+* the permutation lives only inside a jitted chunk (``rollout.make_chunk``) or a
+  ``rollout.simulate`` scan: ``enter`` puts the state and the list in the cell order of
+  the positions at the start; at every rebuild the step (``sphjax.step``) calls
+  ``resort``, which permutes the mobile slots ``0 .. N - Spec.wall_rows - 1`` (the wall
+  rows stay last, in place) and every per-particle array of the state before the list is
+  rebuilt on the permuted positions; ``leave`` puts the state and the list back in the
+  original slot order. The carry holds ``order`` (N,) int32, the original slot of each
+  current slot;
+* whatever depends on the order of the slots uses the original one: the reservoir's
+  "k-th crossing particle, k-th parked slot" (``open_boundary.recycle``), the guards'
+  ``fail_particle``, the state an ``observe`` function sees. Sums (the rates, the station
+  sums, the mass bookings) change only in round-off, and the list rebuilds at the same
+  steps as without (its reference positions travel with the slots).
+
+The cost: one ``argsort`` of the mobile slots and a gather of the state per rebuild, and
+a gather of the list (rows and indices) at the start and the end of each chunk, which
+holds a second N x K index array for that moment.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphjax import cell_list
+from sphjax.neighbors import make_space
+from sphjax.spec import Spec
+from sphjax.state import SimState
+
+
+def cell_key_fn(spec: Spec):
+    """``key(position) -> (N,) int32``: the row-major cell of each position (N, d), on the
+    grid of the sorted-cell build (``cell_list.grid_for``; cells of cut-off + skin where
+    that build does not apply), coarsened until the ids fit int32."""
+    box = np.asarray(spec.domain.box, float)
+    reach = spec.neighbors.cutoff + spec.neighbors.skin
+    found = cell_list.grid_for(spec.domain, reach)
+    grid = found[0] if found is not None else np.maximum(np.floor(box / reach), 1)
+    grid = np.asarray(grid, np.int64)
+    while np.prod(grid) >= 2**31:
+        grid = np.maximum(grid // 2, 1)
+    cells_of = cell_list.cell_index(box, grid)
+    return lambda position: cells_of(position)[1]
+
+
+def cell_permutation(key, position, n_mobile: int):
+    """(N,) int32: the slots in cell order, ``key`` from ``cell_key_fn``. The first
+    ``n_mobile`` slots are sorted by cell (a stable sort: slots of one cell keep their
+    order); the others (the wall rows) stay where they are."""
+    n = position.shape[0]
+    head = jnp.argsort(key(position[:n_mobile]), stable=True).astype(jnp.int32)
+    return jnp.concatenate([head, jnp.arange(n_mobile, n, dtype=jnp.int32)])
+
+
+def inverse(perm):
+    """The inverse permutation (N,) int32: ``inverse(p)[p[i]] = i``."""
+    n = perm.shape[0]
+    return jnp.zeros(n, jnp.int32).at[perm].set(jnp.arange(n, dtype=jnp.int32))
+
+
+def permute(state: SimState, perm) -> SimState:
+    """The state with slot ``i`` taking slot ``perm[i]``'s values: every array whose
+    leading axis is the particles' (``particles.*``, ``velocity_prev``,
+    ``density_prev``, ...); the scalars stay."""
+    n = state.particles.n
+    return jax.tree.map(lambda a: a[perm] if a.ndim and a.shape[0] == n else a, state)
+
+
+def restore(state: SimState, order) -> SimState:
+    """A permuted state back in the original slot order (``order``: the original slot
+    of each current slot)."""
+    return permute(state, inverse(order))
+
+
+def stale_reference(spec: Spec, position):
+    """A reference position (N, d) half a box away from ``position`` on every axis
+    (inside the box): any list ``update`` (the sorted-cell build's or jax-md's) sees every
+    particle moved by more than half its skin and rebuilds."""
+    box = jnp.asarray(spec.domain.box, position.dtype)
+    return jax.lax.stop_gradient(jnp.mod(position + 0.5 * box, box))
+
+
+def needs_rebuild(spec: Spec, position, reference):
+    """The rebuild criterion of the list updates: a particle moved more than half the
+    skin since ``reference``."""
+    displacement, _ = make_space(spec.domain)
+    moved = displacement(position, reference)
+    return jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.neighbors.skin) ** 2
+
+
+def permute_neighbors(neighbors, perm, inv):
+    """The list of the state ``permute(state, perm)`` (``inv = inverse(perm)``): row ``i``
+    is row ``perm[i]`` with every index ``j`` read as ``inv[j]`` (padding N stays N), the
+    reference positions permuted; dense (N, K) or sparse (2, E) lists."""
+    from jax_md import partition
+
+    n = perm.shape[0]
+    new_index = jnp.concatenate([inv, jnp.full((1,), n, jnp.int32)])
+    idx = neighbors.idx
+    if neighbors.format is partition.Dense:
+        idx = new_index[idx[perm]]
+    elif neighbors.format is partition.Sparse:
+        idx = new_index[idx]
+    else:
+        raise ValueError(f"neighbors.reorder: no reordering of a {neighbors.format} list")
+    return neighbors.set(idx=idx.astype(neighbors.idx.dtype),
+                         reference_position=neighbors.reference_position[perm])
+
+
+def enter(spec: Spec, state: SimState, neighbors):
+    """The carry ``(state, neighbors, order)`` of a reordered scan: the state and its list
+    in the cell order of the start positions, ``order`` that permutation."""
+    position = state.particles.position
+    order = cell_permutation(cell_key_fn(spec), position, position.shape[0] - spec.wall_rows)
+    return permute(state, order), permute_neighbors(neighbors, order, inverse(order)), order
+
+
+def leave(state: SimState, neighbors, order):
+    """(state, list) of a reordered carry back in the original slot order."""
+    inv = inverse(order)
+    return permute(state, inv), permute_neighbors(neighbors, inv, order)
+
+
+def make_resort(spec: Spec):
+    """``resort(state, neighbors, order) -> (state, neighbors, order)``, run at the top of
+    a step before the list's ``update``: where the list is due for a rebuild (the
+    update's own criterion), the mobile slots are put in cell order and the reference is
+    set so that the update rebuilds on the permuted positions (whatever its own
+    rounding); otherwise nothing changes."""
+    key = cell_key_fn(spec)
+    n_wall = spec.wall_rows
+
+    def sort(operands):
+        state, order = operands
+        position = state.particles.position
+        perm = cell_permutation(key, position, position.shape[0] - n_wall)
+        state = permute(state, perm)
+        return state, order[perm], stale_reference(spec, state.particles.position)
+
+    def resort(state: SimState, neighbors, order):
+        stale = needs_rebuild(spec, state.particles.position, neighbors.reference_position)
+        state, order, ref = jax.lax.cond(
+            stale, sort, lambda ops: (*ops, neighbors.reference_position), (state, order))
+        return state, neighbors.set(reference_position=ref), order
+
+    return resort
+
+
+def first_in_order(mask, order):
+    """The original slot of the first True slot of ``mask`` in the original order
+    (``argmax(mask)`` of the unpermuted state), N where none; ``order`` None: unpermuted."""
+    if order is None:
+        return jnp.where(jnp.any(mask), jnp.argmax(mask), mask.shape[0])
+    return jnp.min(jnp.where(mask, order, mask.shape[0]))
