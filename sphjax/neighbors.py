@@ -47,7 +47,7 @@ class NeighborSpec:
     build: 'cells' (``sphjax.cell_list``: particles sorted by cell, candidates from
     contiguous runs, tested in blocks of ``block_rows``; dense only) or 'jax_md'
     (``partition.neighbor_list``, for comparison and the sparse format).
-    blocked: evaluate the rates (``sphjax.physics.rates.by_rows``) in blocks of
+    blocked: evaluate the rates (``sphjax.physics.strategy.by_rows``) in blocks of
     ``block_rows`` rows, so that no temporary grows with N x K; dense only.
     reorder: inside a chunk, permute the mobile particle slots into cell order at every
     rebuild of the list (``sphjax.reorder``), so that a row's neighbours lie near it in

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from sphjax import eos
-from sphjax.physics.strategy import Strategy, by_rows  # noqa: F401 (by_rows re-exported)
+from sphjax.physics.strategy import Strategy
 from sphjax.physics.terms import Contribution, Fields, Group, Stage, combine, fold
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, Particles

@@ -193,20 +193,26 @@ class Evaluation:
     def set_fields(self, group: Group, fields: Fields, c: Contribution, eos_pressure):
         """Fields with the group's rows set from ``c``; a new density without a pressure
         gets the pressure ``eos_pressure(density)`` (every particle)."""
-        p = self.particles
-        d = p.position.shape[1]
-        defaults = {"viscous_velocity": p.velocity,
-                    "stress": jnp.zeros((self.n, d, d), p.position.dtype)}
         new = {}
         for name in Fields._fields:
             value = getattr(c, name)
             if value is not None:
                 base = getattr(fields, name)
-                new[name] = self._put(group, defaults[name] if base is None else base, value)
+                new[name] = self._put(group, self._unset(name) if base is None else base,
+                                      value)
         fields = fields._replace(**new)
         if c.density is not None and c.pressure is None:
             fields = fields._replace(pressure=eos_pressure(fields.density))
         return fields
+
+    def _unset(self, name: str):
+        """A field's value on rows no term sets: the velocity for the viscous velocity,
+        zero stress (walls, inflow and outflow particles carry none)."""
+        p = self.particles
+        if name == "viscous_velocity":
+            return p.velocity
+        d = p.position.shape[1]
+        return jnp.zeros((self.n, d, d), p.position.dtype)
 
     def replace_outflow(self, mobile: Contribution, outflow: Contribution) -> Contribution:
         """The mobile rows' rates with the outflow particles' replaced by ``outflow``'s."""
