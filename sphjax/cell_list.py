@@ -15,7 +15,11 @@ build finds the same pairs with a bounded, linear cost:
    cells that the sphere of radius cut-off + skin reaches in that row: rows whose nearest
    face is beyond the reach are dropped, and the others keep the cells within
    sqrt(reach^2 - gap^2) along the last axis;
-3. a particle's stretches are laid end to end in ``width`` candidate slots (the list's
+3. with ``neighbors.pairs = "once"`` (``NeighborSpec.once``) a pair is listed in one of
+   its rows only, that of the particle behind (``ahead``: the first coordinate on which
+   the two differ decides), so each row holds a half sphere of neighbours and the
+   stencil keeps only its rows at or ahead of the own cell along the first axis;
+4. a particle's stretches are laid end to end in ``width`` candidate slots (the list's
    ``cell_list_capacity``, sized from the most candidates any particle has at
    allocation), distances tested, and the pairs within reach packed into the K slots of
    its row; blocks of ``neighbors.block_rows`` particles at a time (``lax.map``), in
@@ -52,6 +56,10 @@ SUBDIVISION = 3
 #: headroom of the candidate slots over the most any particle had at allocation (the
 #: count over the trimmed stencil, ~2x the reach sphere's volume, varies less than a row's)
 CANDIDATE_MARGIN = 1.1
+#: the same for a list with each pair once, whose stretches are also trimmed to the
+#: half space ahead, so vary more with a particle's place in its cell: the 31^3
+#: Taylor-Green box needed 1.13x its lattice's candidates by step 40 (measured)
+CANDIDATE_MARGIN_ONCE = 1.25
 
 
 def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
@@ -102,12 +110,41 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     # the stencil's rows: offsets on every axis but the last, which the stretches cover
     rows_off = np.array(list(itertools.product(range(-s, s + 1), repeat=dim - 1)),
                         np.int32).reshape(-1, dim - 1)
+    once = bool(spec.once)
+    # the direction that splits each pair's two ends: irrational ratios, so that no
+    # lattice vector is perpendicular to it and a near-lattice row splits about evenly
+    split = np.array([1.0, 1.618034, 2.618034][-dim:]) / np.linalg.norm([1.0, 1.618034,
+                                                                      2.618034][-dim:])
+
+    if once:
+        # d_k < (o_k + 1) cell_k on the row's axes and |d| < reach along the stretch:
+        # a row whose every separation projects below zero holds no neighbour ahead
+        ahead_bound = (rows_off + 1) @ (split[:-1] * cell_size[:-1])  # (R,) m
+        keep = ahead_bound + split[-1] * reach > 0
+        rows_off, ahead_bound = rows_off[keep], ahead_bound[keep]
     displacement, _ = make_space(domain)
     block = int(spec.block_rows)
     reach2 = reach**2
     reach2_pad = (reach * (1 + 1e-5)) ** 2  # the trimming errs on the side of keeping
     g = grid.astype(np.int32)
     cells_of = cell_index(box, grid)
+
+    def ahead(xi, xj, ri, rj):
+        """Whether j is ahead of i, for a list that holds each pair once: the separation
+        x_j - x_i (across a periodic seam where the two are more than half the box
+        apart) has a positive projection on ``split``, or, at zero, j is later in the
+        sorted order. Computed so that the projection for (j, i) is exactly minus that
+        for (i, j) (the rounding of a negated sum is negated), so of any two particles
+        exactly one is ahead of the other."""
+        diff = xj - xi
+        side = jnp.asarray(box, xi.dtype)
+        wrap = jnp.asarray(periodic) & (jnp.abs(diff) > side / 2)
+        diff = jnp.where(wrap, jnp.where(diff > 0, diff - side, diff + side), diff)
+        u = jnp.asarray(split, xi.dtype)
+        proj = diff[..., 0] * u[0]
+        for k in range(1, dim):
+            proj = proj + diff[..., k] * u[k]
+        return (proj > 0) | ((proj == 0) & (rj > ri))
 
     def stretches(x, c, start, count):
         """(first, length), each (B, 2R): the stretches of the sorted order a particle at
@@ -131,6 +168,9 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         xl = x[:, None, -1]
         lo = jnp.floor((xl - half) / size[-1]).astype(jnp.int32)
         hi = jnp.floor((xl + half) / size[-1]).astype(jnp.int32)
+        if once:  # ahead needs d_last > -ahead_bound / split_last
+            back = jnp.asarray(ahead_bound / split[-1] + 1e-5 * reach, dtype)
+            lo = jnp.maximum(lo, jnp.floor((xl - back) / size[-1]).astype(jnp.int32))
         last = int(g[-1])
         if periodic[-1]:
             # the padded reach may span one cell more than 2s + 1: never a cell twice
@@ -201,6 +241,8 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             d = displacement(x[:, None, :], pos_s[j])
             near = (ok & (jnp.sum(d**2, axis=-1) < reach2) & (j != rank[rows][:, None])
                     & real[:, None])
+            if once:
+                near = near & ahead(x[:, None, :], pos_s[j], rank[rows][:, None], j)
             most = jnp.max(jnp.sum(near, axis=1, dtype=jnp.int32))
             if mode == "count":
                 return most, most_candidates
@@ -243,7 +285,8 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     def allocate(position, extra_capacity: int = 0, **_):
         position = jnp.asarray(position)
         most_candidates = int(build_jit(position, 1, 1, "size"))
-        width = max(int(most_candidates * CANDIDATE_MARGIN + extra_capacity), 1)
+        margin = CANDIDATE_MARGIN_ONCE if once else CANDIDATE_MARGIN
+        width = max(int(most_candidates * margin + extra_capacity), 1)
         _, most, _ = build_jit(position, 1, width, "count")
         # sized as jax-md sizes its rows, so the two builds give the same shapes
         max_neighbors = max(int(int(most) * spec.capacity_multiplier + extra_capacity), 1)

@@ -88,6 +88,7 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         "source": source,
         "overrides": list(overrides),
         "max_occupancy": int(nbrs.max_occupancy),
+        "pairs_once": bool(runner.spec.neighbors.once),
         "cell_list_capacity": (None if nbrs.cell_list_capacity is None
                                else int(nbrs.cell_list_capacity)),
         "extra_capacity": int(runner.extra_capacity),
@@ -140,6 +141,7 @@ def load(directory: str | Path) -> Checkpoint:
             "error": arrays["neighbors.error"],
             "max_occupancy": meta["max_occupancy"],
             "cell_list_capacity": meta["cell_list_capacity"],
+            "once": meta.get("pairs_once", False),
         }
         n_acc = meta.get("acc_leaves", 0)
         acc = tuple(jnp.asarray(arrays[f"acc.{i}"]) for i in range(n_acc)) if n_acc else None

@@ -52,7 +52,11 @@ class NeighborSpec:
     reorder: inside a chunk, permute the mobile particle slots into cell order at every
     rebuild of the list (``sphjax.reorder``), so that a row's neighbours lie near it in
     memory; the results equal the unordered ones to round-off and every state leaving a
-    chunk is in the original slot order."""
+    chunk is in the original slot order.
+    once: each pair is listed in one of its two rows (``sphjax.cell_list``), and the
+    rates add a pair's share to both ends (``sphjax.physics.strategy``): half the slots
+    and half the gathers. Only the sorted-cell build makes such lists; ``Spec`` sets it
+    from ``neighbors.pairs`` where every term of the scene can run on it."""
 
     cutoff: float
     skin: float
@@ -62,6 +66,7 @@ class NeighborSpec:
     block_rows: int = 4096
     build: str = "cells"
     reorder: bool = False
+    once: bool = False
 
 
 def make_space(domain: Domain):
@@ -101,6 +106,10 @@ def neighbor_fn(domain: Domain, spec: NeighborSpec):
 
         if cell_list.grid_for(domain, spec.cutoff + spec.skin) is not None:
             return cell_list.sorted_neighbor_fn(domain, spec)
+    if spec.once:
+        raise ValueError("a list with each pair once needs the sorted-cell build "
+                         "(neighbors.build = \"cells\", dense format, a periodic box at "
+                         "least 2.5 cut-offs + skins long); set neighbors.pairs = \"both\"")
     box = jnp.asarray(domain.box)
     if any(domain.periodic):
         disp, _ = space.periodic(box)

@@ -305,11 +305,16 @@ class Runner:
     def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
         """Rebuild the neighbour list a checkpoint saved (``sphjax.checkpoint``): same
         capacity, same pairs and the same reference positions, so the resumed run
-        rebuilds the list at exactly the steps the uninterrupted run would have."""
+        rebuilds the list at exactly the steps the uninterrupted run would have. A list
+        saved with the other pair layout (``neighbors.pairs``; checkpoints before it
+        existed hold both ends) is built afresh from the saved reference positions."""
         self.extra_capacity = int(extra_capacity)
         self.reallocations = int(reallocations)
         ref = jnp.asarray(saved["reference_position"])
         fresh = self.neighbor_fn.allocate(ref, extra_capacity=self.extra_capacity)
+        if bool(saved.get("once", False)) != bool(self.spec.neighbors.once):
+            self.neighbors = fresh
+            return fresh
         self.neighbors = fresh.set(
             idx=jnp.asarray(saved["idx"]),
             reference_position=ref,

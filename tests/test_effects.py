@@ -32,9 +32,14 @@ def assert_only_with(effect: str, with_it, without):
     assert effect not in term_names(without), effect
 
 
+# the equation counts compare like with like: both scenes with every pair in both rows
+# (``neighbors.pairs = "once"`` adds the other ends' shares, so more equations)
+BOTH = 'neighbors.pairs="both"'
+
+
 def test_absent_effects_are_not_traced():
-    full = load("taylor_green")  # viscosity + shifting + periodic
-    bare = load("taylor_green", 'scene.effects=["periodic"]')
+    full = load("taylor_green", BOTH)  # viscosity + shifting + periodic
+    bare = load("taylor_green", 'scene.effects=["periodic"]', BOTH)
     text_full, n_full = lowered_text(full)
     text_bare, n_bare = lowered_text(bare)
     for effect in ("viscosity", "shifting"):
@@ -73,8 +78,9 @@ def test_density_diffusion_is_traced_only_when_named():
 
 def test_gradient_correction_is_traced_only_when_named():
     with_it = load("taylor_green_re10k", 'scene.effects=["periodic", "gradient_correction"]',
-                   "geometry.resolution=12")
-    without = load("taylor_green_re10k", 'scene.effects=["periodic"]', "geometry.resolution=12")
+                   "geometry.resolution=12", BOTH)
+    without = load("taylor_green_re10k", 'scene.effects=["periodic"]', "geometry.resolution=12",
+                   BOTH)
     assert_only_with("gradient_correction", with_it, without)
     text_with, n_with = lowered_text(with_it)
     text_without, n_without = lowered_text(without)

@@ -199,7 +199,10 @@ def test_periodic_box_reordered_equals_unordered_and_names_the_same_failing_part
     assert int(failed[True].fail_particle) == int(failed[False].fail_particle) >= 0
     for a, b in zip(jax.tree.leaves(failed[False]), jax.tree.leaves(failed[True]),
                     strict=True):
-        np.testing.assert_array_equal(a, b)  # the last good state: the start, as given
+        # the last good state: the start, as given, but for the kernel-sum density of
+        # its first step: each pair is listed once here (neighbors.pairs = "auto"), and
+        # the order of the other ends' scatter-add follows the slots (1e-16 measured)
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=0)
 
 
 def test_the_particle_setting_a_collapsing_dt_is_named_by_its_original_slot():

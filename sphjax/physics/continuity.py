@@ -81,9 +81,10 @@ class Continuity(Term):
     """Eq. 9 on the mobile rows."""
 
     name: ClassVar[str] = "continuity"
+    once: ClassVar[bool] = True
 
     def pair(self, ctx, params):
-        return Contribution(density_rate=ctx.sum(density_rate(ctx, params)))
+        return Contribution(density_rate=ctx.sum_of(lambda c: density_rate(c, params), +1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +93,7 @@ class WallContinuity(Continuity):
 
     name: ClassVar[str] = "walls"
     stage: ClassVar[Stage] = Stage.WALLS
+    once: ClassVar[bool] = False  # its rows are the wall rows, not the whole list
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,12 +123,17 @@ class SummedDensity(Term):
     dim: int = 3
     name: ClassVar[str] = "summation_density"
     stage: ClassVar[Stage] = Stage.DENSITY
+    once: ClassVar[bool] = True
 
     def pair(self, ctx, params):
         p = ctx.particles
-        w = jnp.where(ctx.mask & (ctx.r < self.h), kernels.w(ctx.r, self.h, self.dim), 0.0)
+
+        def mass_weight(c):
+            return jnp.where(c.mask & (c.r < self.h), kernels.w(c.r, self.h, self.dim),
+                             0.0) * c.m_b
+
         w0 = kernels.w(jnp.zeros((), ctx.r.dtype), self.h, self.dim)
-        rho = ctx.sum(w * ctx.m_b) + w0 * ctx.own(p.mass)
+        rho = ctx.sum_of(mass_weight, +1) + w0 * ctx.own(p.mass)
         rho = rho / lattice_kernel_sum(self.h / self.dx, self.dim)
         return Contribution(density=jnp.where(ctx.own(p.kind) == Kind.FLUID, rho,
                                               ctx.own(p.density)))

@@ -42,7 +42,8 @@ class DensityDiffusion(Term):
 
     name: ClassVar[str] = "density_diffusion"
     reads_kind: ClassVar[bool] = True
+    once: ClassVar[bool] = True
 
     def pair(self, ctx, params):
-        return Contribution(density_rate=ctx.sum(density_rate(ctx, params, ctx.kind_a,
-                                                              ctx.kind_b)))
+        return Contribution(density_rate=ctx.sum_of(
+            lambda c: density_rate(c, params, c.kind_a, c.kind_b)))

@@ -58,6 +58,7 @@ class Pressure(PairwiseTerm):
     """The symmetric pressure gradient of eq. 10 (every scene)."""
 
     name: ClassVar[str] = "pressure"
+    parity: ClassVar[int | None] = -1  # the pair force is antisymmetric
 
     def per_pair(self, ctx, params):
         return Contribution(acceleration=acceleration(ctx, params))
@@ -72,6 +73,7 @@ class ArtificialStress(PairwiseTerm):
     h: float = 0.0
     dim: int = 3
     name: ClassVar[str] = "artificial_stress"
+    parity: ClassVar[int | None] = -1  # the pair force is antisymmetric
 
     def per_pair(self, ctx, params):
         return Contribution(acceleration=artificial_stress(ctx, params, self.dx, self.h,

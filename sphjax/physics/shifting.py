@@ -20,22 +20,23 @@ from typing import ClassVar
 import jax.numpy as jnp
 
 from sphjax import open_boundary
-from sphjax.neighbors import Pairs, pair_sum
 from sphjax.physics.context import PairContext
 from sphjax.physics.terms import Contribution, Term
 from sphjax.spec import OpenSpec
 from sphjax.state import Kind
 
 
-def shift_velocity(ctx: PairContext, pairs: Pairs, params, n: int):
-    """Shifting velocity delta v_a (m/s), shape (N, d)."""
-    near = ctx.within
-    r_safe = jnp.where(near, ctx.r, 1.0)
-    inv_r3 = jnp.where(near, 1.0 / r_safe**3, 0.0)
-    repulsion = pair_sum(inv_r3[..., None] * ctx.x_ab, pairs, n)
-    count = pair_sum(near.astype(ctx.r.dtype), pairs, n)
-    x0 = pair_sum(jnp.where(near, ctx.r, 0.0), pairs, n) / jnp.maximum(count, 1.0)
-    return (params.shift_beta * params.v_max * x0**2)[:, None] * repulsion
+def shift_velocity(ctx: PairContext, params):
+    """Shifting velocity delta v_a (m/s) of the rows, shape (R, d)."""
+    def repulsion(c):  # antisymmetric: x_ab changes sign
+        inv_r3 = jnp.where(c.within, 1.0 / jnp.where(c.within, c.r, 1.0)**3, 0.0)
+        return inv_r3[..., None] * c.x_ab
+
+    count = ctx.sum_of(lambda c: c.within.astype(c.r.dtype), +1, mass=False)
+    x0 = ctx.sum_of(lambda c: jnp.where(c.within, c.r, 0.0), +1, mass=False)
+    x0 = x0 / jnp.maximum(count, 1.0)
+    return (params.shift_beta * params.v_max * x0**2)[:, None] * ctx.sum_of(
+        repulsion, -1, mass=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,9 +46,10 @@ class Shifting(Term):
 
     open: OpenSpec | None = None
     name: ClassVar[str] = "shifting"
+    once: ClassVar[bool] = True
 
     def pair(self, ctx, params):
-        return Contribution(shift_velocity=shift_velocity(ctx, ctx.pairs, params, ctx.n))
+        return Contribution(shift_velocity=shift_velocity(ctx, params))
 
     def post(self, params, rows, c):
         if self.open is None:

@@ -11,7 +11,10 @@ neighbours; a ``Strategy`` says *how* the list is walked:
   results are selected by kind;
 * blocked evaluation (``neighbors.blocked``): each pass runs over blocks of
   ``block_rows`` rows (``by_rows``), so no pair temporary spans the whole list;
-  otherwise a group's pairs are gathered once and shared by its passes.
+  otherwise a group's pairs are gathered once and shared by its passes;
+* each pair once (``NeighborSpec.once``, scenes without row groups whose terms all
+  allow it): the list holds a pair in one of its rows, and the terms' ``sum_of`` add
+  its share to the other end from the same gathered values (``PairContext.mirror``).
 
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
@@ -27,7 +30,7 @@ import jax.numpy as jnp
 from sphjax import kernels
 from sphjax.neighbors import gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext
-from sphjax.physics.terms import Contribution, Fields, Group
+from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.state import Kind, Particles
 
 
@@ -61,7 +64,7 @@ def by_rows(fn, idx, lo: int, count: int, block: int):
 
 
 def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: bool,
-                 n: int, final: bool = True) -> PairContext:
+                 n: int, final: bool = True, once: bool = False) -> PairContext:
     """Per-pair quantities of ``pairs``; the neighbour-side values are gathered together
     (one gather), kinds only where ``with_kind``. ``final``: the density, pressure and
     viscous velocity are final (stages from ``Stage.GRADIENT`` on), so they are gathered
@@ -95,14 +98,15 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
         v_ab_viscous=v_ab_viscous, kind_a=kind_a, kind_b=kind_b,
         h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs,
         n=n, rows=slice(None) if pairs.rows is None else pairs.rows, particles=particles,
-        fields=fields)
+        fields=fields, once=once)
 
 
 @dataclasses.dataclass(frozen=True)
 class Strategy:
     """Static evaluation layout of a scene (module docstring). n_wall: wall rows (0 =
     none); outflow_rows: outflow rows gathered by kind (0 = select by kind on every
-    row); with_kind: gather the neighbours' kinds."""
+    row); with_kind: gather the neighbours' kinds; once: the list holds each pair once
+    (whole-list rows, no row groups)."""
 
     spec: object
     dense: bool
@@ -111,16 +115,23 @@ class Strategy:
     n_wall: int
     outflow_rows: int
     with_kind: bool
+    once: bool = False
 
     @classmethod
     def for_spec(cls, spec, terms) -> Strategy:
         dense = spec.neighbors.format == "dense"
         open_ = spec.has("open_boundaries")
+        once = bool(spec.neighbors.once)
+        if once and not (dense and not spec.wall_rows and not open_
+                         and every_term_once(terms)):
+            raise ValueError("neighbors.pairs = \"once\" needs a dense list, no walls or "
+                             "open boundaries, and terms that all sum with sum_of; "
+                             "set neighbors.pairs = \"both\"")
         return cls(spec=spec, dense=dense, blocked=dense and bool(spec.neighbors.blocked),
                    block_rows=spec.neighbors.block_rows,
                    n_wall=spec.wall_rows if dense else 0,
                    outflow_rows=spec.open.outflow_capacity if (open_ and dense) else 0,
-                   with_kind=open_ or any(t.reads_kind for t in terms))
+                   with_kind=open_ or any(t.reads_kind for t in terms), once=once)
 
     def bind(self, particles: Particles, idx) -> Evaluation:
         return Evaluation(self, particles, idx)
@@ -160,7 +171,7 @@ class Evaluation:
 
         def on(pairs):
             return fn(pair_context(s.spec, pairs, self.particles, fields, s.with_kind, n,
-                                   final))
+                                   final, s.once))
 
         if not s.dense:  # one set of pairs for every group
             return on(self._pairs(self.idx, None, key=Group.MOBILE))

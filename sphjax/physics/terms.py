@@ -106,12 +106,14 @@ class Term:
     """Base of every term (module docstring). ``name`` is the effect's name and the
     ``jax.named_scope`` its pair sums are traced under; ``reads_kind``: whether ``pair``
     reads the neighbours' kinds (``ctx.kind_b``), so kinds are gathered only when some
-    term of the scene does."""
+    term of the scene does; ``once``: whether ``pair`` sums its pairs with
+    ``ctx.sum_of`` / ``max_of`` only, so it runs on a list that holds each pair once."""
 
     group: Group = Group.MOBILE
     name: ClassVar[str] = "term"
     stage: ClassVar[Stage] = Stage.RATES
     reads_kind: ClassVar[bool] = False
+    once: ClassVar[bool] = False
 
     def pair(self, ctx: PairContext, params: Params) -> Contribution:
         return Contribution()
@@ -124,13 +126,20 @@ class Term:
 class PairwiseTerm(Term):
     """A term that is a plain sum over each row's pairs: ``per_pair(ctx, params)`` gives
     per-pair values (pairs.shape + ...), ``pair`` their row sums. Several of them can be
-    summed pair by pair before one reduction (``SummedPairs``)."""
+    summed pair by pair before one reduction (``SummedPairs``). ``parity`` (+1, -1 or
+    None): every per-pair value is m_b g(a, b) with g(b, a) = parity g(a, b) (the
+    accelerations of eq. 10 are antisymmetric), so on a list that holds each pair once
+    the other end's share is read off rather than evaluated again
+    (``PairContext.sum_of``)."""
+
+    once: ClassVar[bool] = True
+    parity: ClassVar[int | None] = None
 
     def per_pair(self, ctx: PairContext, params: Params) -> Contribution:
         return Contribution()
 
     def pair(self, ctx, params):
-        return row_sums(ctx, self.per_pair(ctx, params))
+        return row_sums_of(ctx, lambda c: self.per_pair(c, params), self.parity)
 
 
 def row_sums(ctx: PairContext, c: Contribution) -> Contribution:
@@ -138,6 +147,24 @@ def row_sums(ctx: PairContext, c: Contribution) -> Contribution:
     return c._replace(**{name: (ctx.max if name == "signal_speed" else ctx.sum)(value)
                          for name, value in zip(c._fields, c, strict=True)
                          if value is not None and name in RATE_FIELDS})
+
+
+def row_sums_of(ctx: PairContext, per_pair, parity: int | None = None) -> Contribution:
+    """``row_sums`` of ``per_pair(ctx)``, with the other ends' shares where the list
+    holds each pair once (``PairContext.sum_of``; ``parity`` as there)."""
+    values = per_pair(ctx)
+    total = row_sums(ctx, values)
+    if ctx.once:
+        mirror = ctx.mirror()
+        if parity is None:
+            other = per_pair(mirror)
+        else:
+            other = values._replace(**{name: ctx.mirrored(v, parity)
+                                       for name, v in zip(values._fields, values,
+                                                          strict=True)
+                                       if v is not None and name in RATE_FIELDS})
+        total = combine(total, row_sums(mirror, other))
+    return total
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,13 +175,30 @@ class SummedPairs(Term):
 
     parts: tuple[PairwiseTerm, ...] = ()
     name: ClassVar[str] = "momentum"
+    once: ClassVar[bool] = True
+
+    @property
+    def parity(self) -> int | None:
+        """The parts' common parity, or None."""
+        found = {part.parity for part in self.parts}
+        return found.pop() if len(found) == 1 else None
 
     def pair(self, ctx, params):
-        total = Contribution()
-        for part in self.parts:
-            with jax.named_scope(part.name):
-                total = combine(total, part.per_pair(ctx, params))
-        return row_sums(ctx, total)
+        def per_pair(c):
+            total = Contribution()
+            for part in self.parts:
+                with jax.named_scope(part.name):
+                    total = combine(total, part.per_pair(c, params))
+            return total
+
+        return row_sums_of(ctx, per_pair, self.parity)
+
+
+def every_term_once(terms) -> bool:
+    """Whether every term (and every part of a ``SummedPairs``) runs on a list that
+    holds each pair once."""
+    return all(every_term_once(t.parts) if isinstance(t, SummedPairs) else t.once
+               for t in terms)
 
 
 def names(terms) -> set[str]:
@@ -235,11 +279,14 @@ class SignalSpeed(Term):
     """max_b |h x_ab . v_ab / (r^2 + eps^2)| of eq. 20, for the adaptive dt."""
 
     name: ClassVar[str] = "signal_speed"
+    once: ClassVar[bool] = True
 
     def pair(self, ctx, params):
-        xv = (jnp.abs(jnp.sum(ctx.x_ab * ctx.v_ab, axis=-1)) * ctx.h_smooth
-              / (ctx.r**2 + ctx.eps2))
-        return Contribution(signal_speed=ctx.max(jnp.where(ctx.mask, xv, 0.0)))
+        def xv(c):
+            v = jnp.abs(jnp.sum(c.x_ab * c.v_ab, axis=-1)) * c.h_smooth / (c.r**2 + c.eps2)
+            return jnp.where(c.mask, v, 0.0)
+
+        return Contribution(signal_speed=ctx.max_of(xv, symmetric=True))
 
 
 @dataclasses.dataclass(frozen=True)

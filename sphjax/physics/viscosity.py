@@ -27,6 +27,7 @@ class Viscosity(PairwiseTerm):
     """The laminar viscous term of eq. 10."""
 
     name: ClassVar[str] = "viscosity"
+    parity: ClassVar[int | None] = -1  # the pair force is antisymmetric
 
     def per_pair(self, ctx, params):
         return Contribution(acceleration=acceleration(ctx, params))

@@ -1,0 +1,167 @@
+"""Each pair once (``neighbors.pairs``): the sorted-cell build lists every pair within the
+reach in exactly one of its two rows, and the rates add its share to both ends; the
+rates and a run equal those of the list with both ends.
+
+Tolerances: float64 rates to 1e-12 of each field's largest magnitude (the same pairs
+summed in another order: a row sum and a scatter-add instead of two row sums, ~1e-15
+relative); float32 to 2e-5 of the scale (float32 round-off, ~1e-7, times the ~100 terms
+of a sum); a float64 run of 40 steps with its rebuilds to 1e-9 dx in position (the
+round-off differences grow through the steps but stay far below any physics)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sphjax
+from sphjax import config
+from sphjax.neighbors import Domain, NeighborSpec, neighbor_fn
+from sphjax.physics.rates import make_rates
+
+
+def pair_set(idx, n):
+    idx = np.asarray(idx)
+    r, c = np.nonzero(idx < n)
+    return list(zip(r.tolist(), idx[r, c].tolist(), strict=True))
+
+
+@pytest.mark.parametrize("periodic", [(True, True, True), (False, False, False),
+                                      (True, False)])
+def test_each_pair_is_listed_in_exactly_one_of_its_rows(periodic):
+    """The once list with every pair turned round is the both-ends list, pair for pair,
+    and no pair sits in both its rows: random positions (no lattice symmetry), a
+    periodic 3D box (the seams), a closed 3D box, and 2D periodic along one axis."""
+    rng = np.random.default_rng(3)
+    dim = len(periodic)
+    n = 1500 if dim == 3 else 800
+    lo, hi = (0.0, 1.0) if periodic[0] else (0.1, 0.9)
+    pos = jnp.asarray(rng.uniform(lo, hi, (n, dim)), jnp.float32)
+    dom = Domain(box=(1.0,) * dim, periodic=periodic, lower=(0.0,) * dim,
+                 upper=(1.0,) * dim)
+    ns = NeighborSpec(cutoff=0.12 if dim == 3 else 0.06, skin=0.02, block_rows=700)
+    both = neighbor_fn(dom, ns).allocate(pos)
+    once = neighbor_fn(dom, dataclasses.replace(ns, once=True)).allocate(pos)
+    full, half = set(pair_set(both.idx, n)), pair_set(once.idx, n)
+    assert len(half) == len(set(half))  # no pair twice in a row
+    assert not any((b, a) in set(half) for a, b in half)  # nor in both its rows
+    assert set(half) | {(b, a) for a, b in half} == full
+    assert once.idx.shape[1] < 0.8 * both.idx.shape[1]  # measured 0.59-0.71
+
+
+def box_scene(effects, dtype="float64", side=10, **extra):
+    raw = {
+        "scene": {"geometry": "periodic_box", "dimension": 3, "effects": effects},
+        "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0,
+                  "background_pressure": 5.0},
+        "geometry": {"size": [1.0, 1.0, 1.0], "resolution": side},
+        "initial": {"jitter": 0.2},
+        "kernel": {"h_over_dx": 3.0},
+        "time": {"end_time": 0.05},
+        "run": {"dtype": dtype},
+        "artificial_stress": {"epsilon": 0.2},
+        **extra,
+    }
+    return sphjax.from_dict(raw)
+
+
+def perturbed(scene, seed=0):
+    p = scene.particles
+    rng = np.random.default_rng(seed)
+    v = 0.1 * rng.standard_normal(p.velocity.shape)
+    rho = 1.0 + 0.01 * rng.standard_normal(p.n)
+    return p._replace(velocity=jnp.asarray(v, p.velocity.dtype),
+                      density=jnp.asarray(rho, p.density.dtype))
+
+
+def with_pairs(spec, once):
+    return dataclasses.replace(spec, neighbors=dataclasses.replace(spec.neighbors,
+                                                                   once=once))
+
+
+def rates_of(spec, params, p):
+    if "diffusion" in str(sorted(spec.effects)):
+        spec = dataclasses.replace(spec, time=dataclasses.replace(spec.time, fixed_dt=1e-3))
+    nbrs = neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
+    return jax.jit(make_rates(spec))(params, p, nbrs.idx)
+
+
+SETS = {
+    "kernel sum, artificial stress, adaptive dt": ["viscosity", "summation_density",
+                                                   "artificial_stress", "periodic"],
+    "eq. 9 with diffusion and shifting, fixed dt": ["viscosity", "density_diffusion",
+                                                     "shifting", "periodic"],
+}
+
+
+@pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-5)])
+@pytest.mark.parametrize("label", list(SETS))
+def test_rates_on_a_once_list_equal_both_ends(label, dtype, tol):
+    sc = box_scene(SETS[label], dtype)
+    assert sc.spec.neighbors.once  # "auto" picks it for this scene
+    p = perturbed(sc)
+    got = rates_of(sc.spec, sc.params, p)
+    want = rates_of(with_pairs(sc.spec, False), sc.params, p)
+    fields = {"density_rate", "acceleration", "pressure", "density"}
+    if "summation_density" in SETS[label]:
+        fields ^= {"density_rate", "signal_speed"}  # the kernel sum has no eq. 9 rate
+    if "shifting" in SETS[label]:
+        fields.add("shift_velocity")
+    for name in fields:
+        a, b = (np.asarray(getattr(r, name), np.float64) for r in (got, want))
+        scale = np.max(np.abs(b))
+        assert scale > 0, name  # the field is exercised
+        assert np.max(np.abs(a - b)) <= tol * scale, name
+
+
+def test_a_run_on_a_once_list_equals_both_ends():
+    """40 steps with the adaptive dt and the list's rebuilds, from a perturbed state."""
+    sc = box_scene(SETS["kernel sum, artificial stress, adaptive dt"])
+    state = sc.initial_state()
+    state = state._replace(particles=perturbed(sc, 1))
+    out = {}
+    for once in (True, False):
+        runner = sphjax.Runner(with_pairs(sc.spec, once), chunk_steps=40)
+        out[once] = runner.advance(sc.params, state, 1e9)
+    assert int(out[True].step) == int(out[False].step) == 40
+    dx = sc.spec.dx
+    x1, x0 = (np.asarray(out[k].particles.position) for k in (True, False))
+    assert np.max(np.abs(x1 - x0)) < 1e-9 * dx
+    assert np.max(np.abs(x1 - np.asarray(state.particles.position))) > 1e-3 * dx  # moved
+
+
+def test_float32_gradient_through_a_once_list_equals_both_ends():
+    """d(kinetic energy after 10 steps)/d nu in float32, the users' mode: the two layouts
+    agree to 1e-3 relative (float32 round-off through 10 steps of the adjoint)."""
+    sc = box_scene(["viscosity", "summation_density", "periodic"], "float32", side=10,
+                   time={"end_time": 1.0, "dt": 2e-3})
+    state = sc.initial_state()
+    state = state._replace(particles=perturbed(sc, 2))
+    grads = []
+    for once in (True, False):
+        spec = with_pairs(sc.spec, once)
+        fns = neighbor_fn(spec.domain, spec.neighbors)
+        nbrs = fns.allocate(state.particles.position)
+
+        def energy(nu, spec=spec, fns=fns, nbrs=nbrs):
+            params = sc.params._replace(nu=nu)
+            final, _ = sphjax.simulate(spec, fns, params, state, nbrs, 10)
+            v = final.particles.velocity
+            return 0.5 * jnp.sum(final.particles.mass * jnp.sum(v * v, axis=-1))
+
+        grads.append(float(jax.grad(energy)(jnp.float32(sc.params.nu))))
+    assert grads[1] < 0  # more viscosity, less kinetic energy
+    assert abs(grads[0] - grads[1]) <= 1e-3 * abs(grads[1])
+
+
+def test_auto_picks_both_ends_where_a_scene_has_rows_of_its_own():
+    walled = sphjax.load("configs/couette.toml")
+    assert not walled.spec.neighbors.once
+    with pytest.raises(config.ConfigError, match=r"neighbors\.pairs: 'once' is not "
+                       r"possible here: walls and open boundaries"):
+        sphjax.load("configs/couette.toml", ['neighbors.pairs="once"'])
+    les = box_scene(["viscosity", "les", "periodic"])
+    assert not les.spec.neighbors.once  # the LES gradient sums its own rows
+    assert not box_scene(SETS["eq. 9 with diffusion and shifting, fixed dt"],
+                         neighbors={"pairs": "both"}).spec.neighbors.once
