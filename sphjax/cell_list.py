@@ -173,9 +173,10 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             # cells, so along the stretch d_last > -(that projection) / split_last
             top = jnp.sum((off + 1 - f) * (size[:-1] * jnp.asarray(split[:-1], dtype)),
                           axis=-1)  # (B, R) m
-            back = top / split[-1] + 1e-5 * reach  # the trimming errs on the side of keeping
+            u_last = jnp.asarray(split[-1], dtype)
+            back = top / u_last + 1e-5 * reach  # the trimming errs on the side of keeping
             lo = jnp.maximum(lo, jnp.floor((xl - back) / size[-1]).astype(jnp.int32))
-            live = live & (top + split[-1] * half > 0)
+            live = live & (top + u_last * half > 0)
         last = int(g[-1])
         if periodic[-1]:
             # the padded reach may span one cell more than 2s + 1: never a cell twice
