@@ -116,7 +116,11 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     split = np.array([1.0, 1.618034, 2.618034][-dim:]) / np.linalg.norm([1.0, 1.618034,
                                                                       2.618034][-dim:])
 
-    if once:
+    # trim the stencil to the half space ahead only where every row axis is periodic: on
+    # a closed axis a particle beyond the box is clipped into an edge cell, where the
+    # bound on its separation below does not hold (such a particle has escaped anyway)
+    trim = once and bool(np.all(periodic[:-1]))
+    if trim:
         # d_k < (o_k + 1) cell_k on the row's axes and |d| < reach along the stretch:
         # a row whose every separation projects below zero holds no neighbour ahead
         ahead_bound = (rows_off + 1) @ (split[:-1] * cell_size[:-1])  # (R,) m
@@ -168,15 +172,18 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         xl = x[:, None, -1]
         lo = jnp.floor((xl - half) / size[-1]).astype(jnp.int32)
         hi = jnp.floor((xl + half) / size[-1]).astype(jnp.int32)
-        if once:
+        if trim:
             # ahead needs d . split > 0; on the row's axes d_k is below (o_k + 1 - f_k)
             # cells, so along the stretch d_last > -(that projection) / split_last
             top = jnp.sum((off + 1 - f) * (size[:-1] * jnp.asarray(split[:-1], dtype)),
                           axis=-1)  # (B, R) m
             u_last = jnp.asarray(split[-1], dtype)
-            back = top / u_last + 1e-5 * reach  # the trimming errs on the side of keeping
+            # the trimming errs on the side of keeping, by more than the rounding of a
+            # position in cells (about eps times the cells along an axis)
+            slack = reach * (1e-5 + 8 * float(jnp.finfo(dtype).eps) * float(g.max()))
+            back = top / u_last + slack
             lo = jnp.maximum(lo, jnp.floor((xl - back) / size[-1]).astype(jnp.int32))
-            live = live & (top + u_last * half > 0)
+            live = live & (top + u_last * half + slack > 0)
         last = int(g[-1])
         if periodic[-1]:
             # the padded reach may span one cell more than 2s + 1: never a cell twice

@@ -94,6 +94,9 @@ def neighbour_stats(spec: Spec, particles, idx) -> dict:
     within = pairs.mask & (pairs.r < spec.h)
     per_particle = within.sum(axis=1) if dense else jax.ops.segment_sum(
         within.astype(jnp.int32), pairs.a, num_segments=particles.n)
+    if dense and spec.neighbors.once:  # each pair in one row: count it at its other end
+        per_particle = per_particle + jax.ops.segment_sum(
+            within.astype(jnp.int32).ravel(), pairs.b.ravel(), num_segments=particles.n)
     per_particle = np.asarray(per_particle)
     active = np.asarray(particles.kind) != Kind.PARKED
     return {

@@ -28,16 +28,22 @@ def pair_set(idx, n):
 
 
 @pytest.mark.parametrize("periodic", [(True, True, True), (False, False, False),
-                                      (True, False)])
+                                      (True, False), (False, True)])
 def test_each_pair_is_listed_in_exactly_one_of_its_rows(periodic):
     """The once list with every pair turned round is the both-ends list, pair for pair,
     and no pair sits in both its rows: random positions (no lattice symmetry), a
-    periodic 3D box (the seams), a closed 3D box, and 2D periodic along one axis."""
+    periodic 3D box (the seams), a closed 3D box, 2D periodic along one axis, and 2D
+    closed along the first with particles beyond both ends of the box (clipped into
+    its edge cells)."""
     rng = np.random.default_rng(3)
     dim = len(periodic)
     n = 1500 if dim == 3 else 800
     lo, hi = (0.0, 1.0) if periodic[0] else (0.1, 0.9)
-    pos = jnp.asarray(rng.uniform(lo, hi, (n, dim)), jnp.float32)
+    x = rng.uniform(lo, hi, (n, dim))
+    if periodic == (False, True):
+        x[:, 0] = rng.uniform(0.0, 1.0, n)
+        x[:20, 0] = np.r_[rng.uniform(-0.03, 0.0, 10), rng.uniform(1.0, 1.03, 10)]
+    pos = jnp.asarray(x, jnp.float32)
     dom = Domain(box=(1.0,) * dim, periodic=periodic, lower=(0.0,) * dim,
                  upper=(1.0,) * dim)
     ns = NeighborSpec(cutoff=0.12 if dim == 3 else 0.06, skin=0.02, block_rows=700)

@@ -296,6 +296,7 @@ class BodyForce(Term):
 
     skip_outflow: bool = False
     name: ClassVar[str] = "body_force"
+    once: ClassVar[bool] = True  # no pair sums
 
     def post(self, params, rows, c):
         from sphjax.state import Kind
