@@ -16,9 +16,10 @@ build finds the same pairs with a bounded, linear cost:
    face is beyond the reach are dropped, and the others keep the cells within
    sqrt(reach^2 - gap^2) along the last axis;
 3. with ``neighbors.pairs = "once"`` (``NeighborSpec.once``) a pair is listed in one of
-   its rows only, that of the particle behind (``ahead``: the first coordinate on which
-   the two differ decides), so each row holds a half sphere of neighbours and the
-   stencil keeps only its rows at or ahead of the own cell along the first axis;
+   its rows only, that of the particle behind (``ahead``: the separation's projection on
+   a fixed direction decides), so each row holds a half sphere of neighbours; where the
+   row axes are periodic the stencil drops the rows and the stretch ends that can hold
+   nothing ahead;
 4. a particle's stretches are laid end to end in ``width`` candidate slots (the list's
    ``cell_list_capacity``, sized from the most candidates any particle has at
    allocation), distances tested, and the pairs within reach packed into the K slots of
@@ -120,12 +121,11 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     # a closed axis a particle beyond the box is clipped into an edge cell, where the
     # bound on its separation below does not hold (such a particle has escaped anyway)
     trim = once and bool(np.all(periodic[:-1]))
+    split_m = split[:-1] * cell_size[:-1]  # the row axes' weights of a cell offset (m)
     if trim:
         # d_k < (o_k + 1) cell_k on the row's axes and |d| < reach along the stretch:
         # a row whose every separation projects below zero holds no neighbour ahead
-        ahead_bound = (rows_off + 1) @ (split[:-1] * cell_size[:-1])  # (R,) m
-        keep = ahead_bound + split[-1] * reach > 0
-        rows_off, ahead_bound = rows_off[keep], ahead_bound[keep]
+        rows_off = rows_off[(rows_off + 1) @ split_m + split[-1] * reach > 0]
     displacement, _ = make_space(domain)
     block = int(spec.block_rows)
     reach2 = reach**2
@@ -175,8 +175,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         if trim:
             # ahead needs d . split > 0; on the row's axes d_k is below (o_k + 1 - f_k)
             # cells, so along the stretch d_last > -(that projection) / split_last
-            top = jnp.sum((off + 1 - f) * (size[:-1] * jnp.asarray(split[:-1], dtype)),
-                          axis=-1)  # (B, R) m
+            top = jnp.sum((off + 1 - f) * jnp.asarray(split_m, dtype), axis=-1)  # (B, R) m
             u_last = jnp.asarray(split[-1], dtype)
             # the trimming errs on the side of keeping, by more than the rounding of a
             # position in cells (about eps times the cells along an axis)

@@ -332,31 +332,14 @@ def build(cfg: dict, source: str = "") -> Scene:
     return Scene(cfg, spec, params, particles, layout, source, stations)
 
 
-def pairs_once_allowed(spec: Spec) -> str | None:
-    """Why this scene cannot list each pair once (``neighbors.pairs``), or None."""
-    from sphjax import cell_list
-    from sphjax.physics.terms import every_term_once
-
-    nb = spec.neighbors
-    if nb.format != "dense" or nb.build != "cells":
-        return "it needs the sorted-cell build of a dense list"
-    if cell_list.grid_for(spec.domain, nb.cutoff + nb.skin) is None:
-        return "the periodic box is too short for the sorted-cell build"
-    if nb.blocked:
-        return "the rates are blocked (neighbors.blocked)"
-    if spec.wall_rows or spec.has("open_boundaries"):
-        return "walls and open boundaries have rows of their own"
-    if not every_term_once(spec.terms):
-        return "a term of the scene sums both ends itself (LES, shifting, walls, ...)"
-    return None
-
-
 def _with_pairs(cfg: dict, spec: Spec) -> Spec:
     """``spec`` with ``neighbors.once`` from ``neighbors.pairs``."""
     mode = cfg["neighbors"]["pairs"]
     if mode == "both":
         return spec
-    why = pairs_once_allowed(spec)
+    from sphjax.physics.strategy import why_not_once
+
+    why = why_not_once(spec)
     if why is not None:
         if mode == "once":
             raise config_mod.ConfigError(f"neighbors.pairs: 'once' is not possible here: "

@@ -101,6 +101,24 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
         fields=fields, once=once)
 
 
+def why_not_once(spec) -> str | None:
+    """Why this scene's list cannot hold each pair once (``neighbors.pairs``), or None."""
+    from sphjax import cell_list
+
+    nb = spec.neighbors
+    if nb.format != "dense" or nb.build != "cells":
+        return "it needs the sorted-cell build of a dense list"
+    if cell_list.grid_for(spec.domain, nb.cutoff + nb.skin) is None:
+        return "the periodic box is too short for the sorted-cell build"
+    if nb.blocked:
+        return "the rates are blocked (neighbors.blocked)"
+    if spec.wall_rows or spec.has("open_boundaries"):
+        return "walls and open boundaries have rows of their own"
+    if not every_term_once(spec.terms):
+        return "a term of the scene sums both ends itself (LES, gradient correction, walls, ...)"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class Strategy:
     """Static evaluation layout of a scene (module docstring). n_wall: wall rows (0 =
@@ -122,10 +140,9 @@ class Strategy:
         dense = spec.neighbors.format == "dense"
         open_ = spec.has("open_boundaries")
         once = bool(spec.neighbors.once)
-        if once and not (dense and not spec.wall_rows and not open_
-                         and every_term_once(terms)):
-            raise ValueError("neighbors.pairs = \"once\" needs a dense list, no walls or "
-                             "open boundaries, and terms that all sum with sum_of; "
+        why = why_not_once(spec) if once else None
+        if why is not None:
+            raise ValueError(f"neighbors.pairs = \"once\" is not possible here: {why}; "
                              "set neighbors.pairs = \"both\"")
         return cls(spec=spec, dense=dense, blocked=dense and bool(spec.neighbors.blocked),
                    block_rows=spec.neighbors.block_rows,
