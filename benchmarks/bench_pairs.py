@@ -1,13 +1,16 @@
 """Each pair once against both ends, in the engine (``neighbors.pairs``, issue 27).
 
     python benchmarks/bench_pairs.py [--side 31] [--steps 60] [--rounds 3]
+        [--layouts once both once:blocked both:blocked] [--block-rows 16384]
 
 On ``bench_paired``'s periodic Taylor-Green box (viscosity + summation_density +
 periodic, support 3 dx, fixed dt; float32, x64 off, as users run), one process:
 
-1. ``--steps``-step chunks from the lattice, list rebuilds included, with
-   ``neighbors.pairs = "once"`` and ``"both"`` alternated ``--rounds`` times (compile and
-   the first chunk timed apart): s/step and the median once / both ratio with its range;
+1. ``--steps``-step chunks from the lattice, list rebuilds included, with each of the
+   ``--layouts`` (``neighbors.pairs = "once"`` or ``"both"``, ``:blocked`` for the rates
+   in blocks of ``--block-rows`` rows; default: once and both, whole-list) alternated
+   ``--rounds`` times (compile and the first chunk timed apart): s/step and the median
+   ratio of each layout to the first with its range;
 2. on the state those steps reach (disordered, as a run is), a fresh list of each kind:
    its row width K, the fullest and the mean row, the candidate slots, and the median
    time of one rates pass and of one forced rebuild, alternated.
@@ -27,9 +30,18 @@ os.environ.setdefault("JAX_ENABLE_X64", "0")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def with_pairs(spec, once: bool):
-    return dataclasses.replace(spec, neighbors=dataclasses.replace(spec.neighbors,
-                                                                   once=once))
+def with_pairs(spec, once: bool, blocked: bool = False, block_rows: int = 16384):
+    return dataclasses.replace(spec, neighbors=dataclasses.replace(
+        spec.neighbors, once=once, blocked=blocked, block_rows=block_rows))
+
+
+def layout(spec, name: str, block_rows: int):
+    """The spec of a layout name: "once" or "both", optionally ":blocked"."""
+    pairs, _, blocked = name.partition(":")
+    if pairs not in ("once", "both") or blocked not in ("", "blocked"):
+        raise SystemExit(f"--layouts: {name!r}; accepted: once, both, once:blocked, "
+                         "both:blocked")
+    return with_pairs(spec, pairs == "once", blocked == "blocked", block_rows)
 
 
 def timed(fn, *args):
@@ -53,13 +65,16 @@ def main(argv=None):
     ap.add_argument("--side", type=int, default=31)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--layouts", nargs="+", default=["once", "both"])
+    ap.add_argument("--block-rows", type=int, default=16384)
     a = ap.parse_args(argv)
     scene, state = _box(sphjax, a.side)
     params = scene.params
-    kinds = {"once": True, "both": False}
+    kinds = {name: layout(scene.spec, name, a.block_rows) for name in a.layouts}
+    first_kind = a.layouts[0]
     runners, last = {}, None
-    for name, once in kinds.items():
-        runner = sphjax.Runner(with_pairs(scene.spec, once), chunk_steps=a.steps)
+    for name, spec in kinds.items():
+        runner = sphjax.Runner(spec, chunk_steps=a.steps)
         t0 = time.perf_counter()
         last = runner.advance(params, state, 1e9)
         jax.block_until_ready(last)
@@ -70,21 +85,23 @@ def main(argv=None):
     for _ in range(a.rounds):
         for name, runner in runners.items():
             per_step[name].append(timed(runner.advance, params, state, 1e9) / a.steps)
-    ratios = [o / b for o, b in zip(per_step["once"], per_step["both"], strict=True)]
     print(f"\n{state.particles.n:,} particles, {a.steps}-step chunks with their rebuilds")
     for name, t in per_step.items():
         print(f"{name}: median {statistics.median(t):.4f} s/step "
               f"({', '.join(f'{x:.4f}' for x in t)})")
-    print(f"once / both per step: {statistics.median(ratios):.3f} "
-          f"({min(ratios):.3f}-{max(ratios):.3f})")
+    for name in kinds:
+        if name != first_kind:
+            ratios = [o / b for o, b in zip(per_step[name], per_step[first_kind],
+                                            strict=True)]
+            print(f"{name} / {first_kind} per step: {statistics.median(ratios):.3f} "
+                  f"({min(ratios):.3f}-{max(ratios):.3f})")
 
     p = last.particles  # the disordered state after the first chunk
     n = p.n
     passes = {}
     print("\n| pairs | K | fullest row | mean row | candidate slots |")
     print("| --- | --- | --- | --- | --- |")
-    for name, once in kinds.items():
-        spec = with_pairs(scene.spec, once)
+    for name, spec in kinds.items():
         fns = neighbor_fn(spec.domain, spec.neighbors)
         nbrs = fns.allocate(p.position)
         counts = jnp.sum(nbrs.idx < n, axis=1)
@@ -106,8 +123,12 @@ def main(argv=None):
     for name in kinds:
         r, b = (statistics.median(t[(name, w)]) for w in ("rates", "rebuild"))
         print(f"| {name} | {r:.4f} | {b:.4f} | {b / r:.2f} |")
-    r = [o / b for o, b in zip(t[("once", "rates")], t[("both", "rates")], strict=True)]
-    print(f"once / both rates pass: {statistics.median(r):.3f} ({min(r):.3f}-{max(r):.3f})")
+    for name in kinds:
+        if name != first_kind:
+            r = [o / b for o, b in zip(t[(name, "rates")], t[(first_kind, "rates")],
+                                       strict=True)]
+            print(f"{name} / {first_kind} rates pass: {statistics.median(r):.3f} "
+                  f"({min(r):.3f}-{max(r):.3f})")
 
 
 if __name__ == "__main__":

@@ -44,9 +44,10 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
 
+from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, make_space
+from sphjax.safe import small_sum
 
 PEC = partition.PartitionErrorCode
 
@@ -61,6 +62,34 @@ CANDIDATE_MARGIN = 1.1
 #: half space ahead, so vary more with a particle's place in its cell: the 31^3
 #: Taylor-Green box needed 1.13x its lattice's candidates by step 40 (measured)
 CANDIDATE_MARGIN_ONCE = 1.25
+
+
+def row_cumsum(x, bound: int):
+    """Inclusive cumulative sum along axis 1 of an integer (B, W) array, exact, for
+    partial sums of magnitude below ``bound`` (static). As float32 products with
+    triangular matrices of ones over chunks of about sqrt(W) slots and then over the
+    chunks' totals: XLA's cumulative sum (a reduce-window) is several times slower on
+    a CPU, and a rebuild of the 31^3 box with both of a block's cumulative sums so
+    took 0.82 of the time (0.79-0.88, 7 alternations in one process). Float32 holds integers exactly below 2^24; larger partial sums
+    are split into a high and a low part of 12 bits, summed apart."""
+    b, w = x.shape
+    if bound >= 2**35:
+        raise ValueError(f"row_cumsum: bound {bound} beyond 2^35")
+    if bound >= 2**24:
+        hi = jnp.right_shift(x, 12)  # floor(x / 4096)
+        lo = x - hi * 4096  # 0 .. 4095
+        return row_cumsum(hi, -(-bound // 4096) + w) * 4096 + row_cumsum(lo, 4096 * w)
+    c = max(int(np.ceil(np.sqrt(w))), 1)
+    chunks = -(-w // c)
+    xp = jnp.pad(x, ((0, 0), (0, chunks * c - w))).reshape(b, chunks, c)
+    xp = xp.astype(jnp.float32)
+    high = jax.lax.Precision.HIGHEST  # no reduced-precision products (TF32 on a GPU)
+    inner = jnp.matmul(xp, jnp.triu(jnp.ones((c, c), jnp.float32)), precision=high)
+    before = jnp.matmul(inner[:, :, -1], jnp.triu(jnp.ones((chunks, chunks),
+                                                           jnp.float32), 1),
+                        precision=high)  # the totals of the chunks before
+    out = (inner + before[:, :, None]).reshape(b, chunks * c)[:, :w]
+    return out.astype(jnp.int32)
 
 
 def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
@@ -133,21 +162,33 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     g = grid.astype(np.int32)
     cells_of = cell_index(box, grid)
 
-    def ahead(xi, xj, ri, rj):
+    side_np = box.astype(float)
+
+    def separation(xi, xj):
+        """x_j - x_i per axis (a tuple of d arrays), across a periodic seam where the two
+        are more than half the box apart: the exact negative of the same for (j, i)
+        (a negated difference rounds to the negated result), so the distance test and
+        ``ahead`` treat both ends of a pair alike. Components apart: a reduction over a
+        trailing axis of 3 is several times slower on a CPU than two adds."""
+        out = []
+        for k in range(dim):
+            d = xj[..., k] - xi[..., k]
+            if periodic[k]:
+                side, half = float(side_np[k]), 0.5 * float(side_np[k])
+                d = jnp.where(d > half, d - side, jnp.where(d < -half, d + side, d))
+            out.append(d)
+        return tuple(out)
+
+    def ahead(diff, ri, rj):
         """Whether j is ahead of i, for a list that holds each pair once: the separation
-        x_j - x_i (across a periodic seam where the two are more than half the box
-        apart) has a positive projection on ``split``, or, at zero, j is later in the
-        sorted order. Computed so that the projection for (j, i) is exactly minus that
-        for (i, j) (the rounding of a negated sum is negated), so of any two particles
-        exactly one is ahead of the other."""
-        diff = xj - xi
-        side = jnp.asarray(box, xi.dtype)
-        wrap = jnp.asarray(periodic) & (jnp.abs(diff) > side / 2)
-        diff = jnp.where(wrap, jnp.where(diff > 0, diff - side, diff + side), diff)
-        u = jnp.asarray(split, xi.dtype)
-        proj = diff[..., 0] * u[0]
+        ``diff`` = x_j - x_i (``separation``) has a positive projection on ``split``, or,
+        at zero, j is later in the sorted order. The projection for (j, i) is exactly
+        minus that for (i, j) (the rounding of a negated sum is negated), so of any two
+        particles exactly one is ahead of the other."""
+        u = [float(v) for v in split]
+        proj = diff[0] * u[0]
         for k in range(1, dim):
-            proj = proj + diff[..., k] * u[k]
+            proj = proj + diff[k] * u[k]
         return (proj > 0) | ((proj == 0) & (rj > ri))
 
     def stretches(x, c, start, count):
@@ -160,7 +201,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         off = jnp.asarray(rows_off)  # (R, d - 1)
         f = frac[:, None, :-1]
         gap = jnp.maximum(jnp.maximum(off - f, -off - 1 + f), 0.0) * size[:-1]
-        gap2 = jnp.sum(gap**2, axis=-1)  # (B, R): squared distance to the row
+        gap2 = small_sum(gap * gap)  # (B, R): squared distance to the row
         half = jnp.sqrt(jnp.maximum(reach2_pad - gap2, 0.0))  # the reach along the row
         slow = c[:, None, :-1] + off
         per = jnp.asarray(periodic[:-1])
@@ -175,7 +216,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         if trim:
             # ahead needs d . split > 0; on the row's axes d_k is below (o_k + 1 - f_k)
             # cells, so along the stretch d_last > -(that projection) / split_last
-            top = jnp.sum((off + 1 - f) * jnp.asarray(split_m, dtype), axis=-1)  # (B, R) m
+            top = small_sum((off + 1 - f) * jnp.asarray(split_m, dtype))  # (B, R) m
             u_last = jnp.asarray(split[-1], dtype)
             # the trimming errs on the side of keeping, by more than the rounding of a
             # position in cells (about eps times the cells along an axis)
@@ -238,30 +279,41 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":
                 return most_candidates
-            # lay the stretches end to end: slot t belongs to the last stretch starting
-            # at or before t (empty stretches start nowhere)
+            # lay the stretches end to end: slot t of stretch q holds sorted slot
+            # first_q + t - offset_q, i.e. t + D(t) with D piecewise constant, jumping at
+            # each stretch's offset (empty stretches' jumps cancel): a scatter-add of the
+            # jumps and one cumulative sum
             offset = jnp.cumsum(length, axis=-1) - length
             b_ix = jnp.arange(rows.shape[0])[:, None]
-            q = jnp.arange(length.shape[1], dtype=jnp.int32)
-            mark = jnp.full((rows.shape[0], width), -1, jnp.int32).at[
-                b_ix, jnp.where(length > 0, offset, width)].max(q, mode="drop")
-            q_t = jnp.maximum(jax.lax.cummax(mark, axis=1), 0)
-            j = (jnp.take_along_axis(first, q_t, axis=1) + t
-                 - jnp.take_along_axis(offset, q_t, axis=1))
+            shift = first - offset
+            jump = shift - jnp.concatenate([jnp.zeros_like(shift[:, :1]), shift[:, :-1]],
+                                           axis=1)
+            steps = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
+                jump, mode="drop")
+            j = t + row_cumsum(steps, 2 * n)
             ok = t < total[:, None]
             j = jnp.clip(j, 0, n - 1)  # slots of the sorted order
-            d = displacement(x[:, None, :], pos_s[j])
-            near = (ok & (jnp.sum(d**2, axis=-1) < reach2) & (j != rank[rows][:, None])
-                    & real[:, None])
+            xj = pos_s[j]
+            diff = separation(x[:, None, :], xj)
+            d2 = diff[0] * diff[0]
+            for k in range(1, dim):
+                d2 = d2 + diff[k] * diff[k]
+            own = rank[rows][:, None]
+            near = ok & (d2 < reach2) & (j != own) & real[:, None]
             if once:
-                near = near & ahead(x[:, None, :], pos_s[j], rank[rows][:, None], j)
+                near = near & ahead(diff, own, j)
             most = jnp.max(jnp.sum(near, axis=1, dtype=jnp.int32))
             if mode == "count":
                 return most, most_candidates
-            place = jnp.cumsum(near, axis=1) - 1
-            place = jnp.where(near & (place < max_neighbors), place, max_neighbors)
-            out = jnp.full((rows.shape[0], max_neighbors), n, jnp.int32)
-            out = out.at[b_ix, place].set(order[j], mode="drop")
+            # pack the pairs into the row's K slots (one flat scatter of sorted slots;
+            # the particle ids are read for the K kept ones only)
+            place = row_cumsum(near.astype(jnp.int32), width + 1) - 1
+            keep = near & (place < max_neighbors)
+            rows_k = rows.shape[0] * max_neighbors
+            flat = jnp.where(keep, b_ix * max_neighbors + place, rows_k)
+            got = jnp.full(rows_k, n, jnp.int32).at[flat.reshape(-1)].set(
+                j.reshape(-1), mode="drop").reshape(rows.shape[0], max_neighbors)
+            out = jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
             return out, most, most_candidates
 
         if mode != "full":  # sizing passes: blocks padded past N

@@ -225,8 +225,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                        "the Python API keep the original slot order; sphjax.reorder)"),
         "pairs": Key(str, "auto", "'once': the list holds each pair in one of its rows and "
                      "the rates add its share to both ends (half the slots and gathers; "
-                     "sorted-cell build, whole-list rates, scenes without walls or open "
-                     "boundaries); 'both': every pair in both rows; 'auto' = 'once' where "
+                     "sorted-cell build, scenes without walls or open boundaries, whose "
+                     "terms all allow it); 'both': every pair in both rows; 'auto' = 'once' where "
                      "the scene allows it", choices=("auto", "once", "both")),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),

@@ -17,8 +17,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax_md import partition, space
+import numpy as np
 
+from sphjax._jax_md import partition, space
 from sphjax.safe import safe_norm
 
 
@@ -70,12 +71,24 @@ class NeighborSpec:
 
 
 def make_space(domain: Domain):
-    """(displacement, shift) acting on broadcastable arrays of shape (..., d)."""
+    """(displacement, shift) acting on broadcastable arrays of shape (..., d).
+
+    ``displacement(ra, rb)``: ra - rb for two positions in the box, across the seam of a
+    periodic axis where they are more than half its length apart (nearest image), per
+    axis with a compare and a select: exact where no seam is crossed, unlike the
+    ``mod`` form of jax-md's periodic space (``mod(d + L/2, L) - L/2``), which rounds
+    every separation and costs a third of a rates pass on a CPU (measured on the
+    31^3 box). ``shift(r, dr)``: r + dr, wrapped into the box on periodic axes."""
     box = domain.box
-    if any(domain.periodic):
+    periodic = tuple(bool(p) for p in domain.periodic)
+    if any(periodic):
 
         def displacement(ra, rb):
-            return space.periodic_displacement(jnp.asarray(box, ra.dtype), ra - rb)
+            d = ra - rb
+            side = jnp.asarray([b if p else np.inf for b, p in zip(box, periodic,
+                                                                 strict=True)], d.dtype)
+            half = 0.5 * side
+            return jnp.where(d > half, d - side, jnp.where(d < -half, d + side, d))
 
         def shift(r, dr):
             return space.periodic_shift(jnp.asarray(box, r.dtype), r, dr)

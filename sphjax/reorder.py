@@ -102,7 +102,7 @@ def permute_neighbors(neighbors, perm, inv):
     """The list of the state ``permute(state, perm)`` (``inv = inverse(perm)``): row ``i``
     is row ``perm[i]`` with every index ``j`` read as ``inv[j]`` (padding N stays N), the
     reference positions permuted; dense (N, K) or sparse (2, E) lists."""
-    from jax_md import partition
+    from sphjax._jax_md import partition
 
     n = perm.shape[0]
     new_index = jnp.concatenate([inv, jnp.full((1,), n, jnp.int32)])

@@ -44,4 +44,19 @@ def safe_sqrt(x):
 
 def safe_norm(x, axis=-1):
     """Euclidean norm along ``axis``, with a zero gradient at the zero vector."""
-    return safe_sqrt(jnp.sum(x**2, axis=axis))
+    return safe_sqrt(small_sum(x * x, axis))
+
+
+def small_sum(x, axis=-1):
+    """``jnp.sum(x, axis)``; over an axis of at most 4 (the components of a vector) as
+    adds of its slices: XLA's CPU reduction over such a short axis of a pair array is
+    several times slower than the adds (measured: the squared distances of a rates pass,
+    44 ms against ~10 ms on the 31^3 box)."""
+    size = x.shape[axis]
+    if size > 4:
+        return jnp.sum(x, axis=axis)
+    parts = [jnp.take(x, k, axis=axis) for k in range(size)]
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return total

@@ -81,9 +81,14 @@ def perturbed(scene, seed=0):
                       density=jnp.asarray(rho, p.density.dtype))
 
 
-def with_pairs(spec, once):
-    return dataclasses.replace(spec, neighbors=dataclasses.replace(spec.neighbors,
-                                                                   once=once))
+def with_pairs(spec, once, blocked=False):
+    """``spec`` with each pair once or both ends; ``blocked``: the rates in blocks of 300
+    rows, which do not divide the 1,000 particles of a 10^3 box (the last block overlaps
+    the one before it)."""
+    nb = dataclasses.replace(spec.neighbors, once=once)
+    if blocked:
+        nb = dataclasses.replace(nb, blocked=True, block_rows=300)
+    return dataclasses.replace(spec, neighbors=nb)
 
 
 def rates_of(spec, params, p):
@@ -101,13 +106,16 @@ SETS = {
 }
 
 
+@pytest.mark.parametrize("blocked", [False, True], ids=["whole", "blocked"])
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-5)])
 @pytest.mark.parametrize("label", list(SETS))
-def test_rates_on_a_once_list_equal_both_ends(label, dtype, tol):
+def test_rates_on_a_once_list_equal_both_ends(label, dtype, tol, blocked):
+    """Whole-list rates, and rates in blocks of rows (whose blocks only sum, the terms'
+    row-level steps running on the totals), against the whole list with both ends."""
     sc = box_scene(SETS[label], dtype)
     assert sc.spec.neighbors.once  # "auto" picks it for this scene
     p = perturbed(sc)
-    got = rates_of(sc.spec, sc.params, p)
+    got = rates_of(with_pairs(sc.spec, True, blocked), sc.params, p)
     want = rates_of(with_pairs(sc.spec, False), sc.params, p)
     fields = {"density_rate", "acceleration", "pressure", "density"}
     if "summation_density" in SETS[label]:
@@ -138,15 +146,16 @@ def test_a_run_on_a_once_list_equals_both_ends():
 
 
 def test_float32_gradient_through_a_once_list_equals_both_ends():
-    """d(kinetic energy after 10 steps)/d nu in float32, the users' mode: the two layouts
-    agree to 1e-3 relative (float32 round-off through 10 steps of the adjoint)."""
+    """d(kinetic energy after 10 steps)/d nu in float32, the users' mode: each pair once
+    (whole-list and blocked rates) and both ends agree to 1e-3 relative (float32
+    round-off through 10 steps of the adjoint)."""
     sc = box_scene(["viscosity", "summation_density", "periodic"], "float32", side=10,
                    time={"end_time": 1.0, "dt": 2e-3})
     state = sc.initial_state()
     state = state._replace(particles=perturbed(sc, 2))
     grads = []
-    for once in (True, False):
-        spec = with_pairs(sc.spec, once)
+    for once, blocked in ((True, False), (True, True), (False, False)):
+        spec = with_pairs(sc.spec, once, blocked)
         fns = neighbor_fn(spec.domain, spec.neighbors)
         nbrs = fns.allocate(state.particles.position)
 
@@ -157,8 +166,9 @@ def test_float32_gradient_through_a_once_list_equals_both_ends():
             return 0.5 * jnp.sum(final.particles.mass * jnp.sum(v * v, axis=-1))
 
         grads.append(float(jax.grad(energy)(jnp.float32(sc.params.nu))))
-    assert grads[1] < 0  # more viscosity, less kinetic energy
-    assert abs(grads[0] - grads[1]) <= 1e-3 * abs(grads[1])
+    assert grads[-1] < 0  # more viscosity, less kinetic energy
+    for g in grads[:-1]:
+        assert abs(g - grads[-1]) <= 1e-3 * abs(grads[-1])
 
 
 def test_auto_picks_both_ends_where_a_scene_has_rows_of_its_own():
@@ -171,3 +181,6 @@ def test_auto_picks_both_ends_where_a_scene_has_rows_of_its_own():
     assert not les.spec.neighbors.once  # the LES gradient sums its own rows
     assert not box_scene(SETS["eq. 9 with diffusion and shifting, fixed dt"],
                          neighbors={"pairs": "both"}).spec.neighbors.once
+    blocked = box_scene(SETS["eq. 9 with diffusion and shifting, fixed dt"],
+                        neighbors={"blocked": True}).spec.neighbors
+    assert blocked.once and blocked.blocked  # blocked rates list each pair once too

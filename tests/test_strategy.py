@@ -32,7 +32,12 @@ def perturbed_bend(effects: str):
     kind = np.asarray(p.kind)
     rng = np.random.default_rng(1)
     moving = jnp.asarray(kind != Kind.WALL)[:, None]
-    p = p._replace(velocity=p.velocity + 2e-3 * moving * rng.standard_normal(p.velocity.shape),
+    # positions off the lattice by 1e-3 dx: on it, pairs sit exactly at the support
+    # radius, where the shifting's neighbour count (eq. 12, r < h) is decided by the
+    # last bit of r, which another fusion of the same sum rounds the other way
+    jitter = 1e-3 * sc.spec.dx * rng.standard_normal(p.position.shape)
+    p = p._replace(position=p.position + moving * jitter,
+                   velocity=p.velocity + 2e-3 * moving * rng.standard_normal(p.velocity.shape),
                    density=p.density * (1 + 2e-3 * rng.standard_normal(p.n)))
     return sc, p
 

@@ -34,7 +34,9 @@ class PairContext(NamedTuple):
     once: the list holds each pair in one of its two rows (``NeighborSpec.once``), so a
     term sums ``fn(ctx)`` with ``ctx.sum_of(fn)`` (``max_of``), which adds the pair's
     share to the other end too (``mirror``). reverse: this is such a mirror, whose sums
-    go to the neighbour ends.
+    go to the neighbour ends. tape: a ``Tape`` when the rows are one block of a list
+    that holds each pair once (``sphjax.physics.strategy``): the sums go into whole-list
+    accumulators, and the term's row-level step runs once all blocks are summed.
     """
 
     mask: jax.Array
@@ -61,6 +63,7 @@ class PairContext(NamedTuple):
     fields: object = None
     once: bool = False
     reverse: bool = False
+    tape: Tape | None = None
 
     def sum(self, values):
         """Per-row sum over the row's pairs of ``values`` (pairs.shape + ...)."""
@@ -84,26 +87,46 @@ class PairContext(NamedTuple):
         ``parity`` (+1 or -1): ``fn(ctx)`` is m_b g(a, b) with g(b, a) = parity g(a, b)
         (``mass`` False: ``fn(ctx)`` is g(a, b) itself), so b's share is read off,
         parity (m_a / m_b) fn(ctx), not evaluated again."""
+        if self.tape is not None and self.tape.replaying:
+            return self.tape.next()
         values = fn(self)
-        total = self.sum(values)
-        if self.once:
-            mirror = self.mirror()
-            if parity is None:
-                other = fn(mirror)
-            else:
-                other = self.mirrored(values, parity) if mass else parity * values
-            total = total + mirror.sum(other)
-        return total
+        if not self.once:
+            return self.sum(values)
+        mirror = self.mirror()
+        if parity is None:
+            other = fn(mirror)
+        else:
+            other = self.mirrored(values, parity) if mass else parity * values
+        return self.both_ends("sum", values, mirror, other)
 
     def max_of(self, fn, symmetric: bool = False):
         """As ``sum_of``, the maximum of non-negative per-pair values; ``symmetric``:
         ``fn`` is the same seen from either end."""
+        if self.tape is not None and self.tape.replaying:
+            return self.tape.next()
         values = fn(self)
-        top = self.max(values)
-        if self.once:
-            mirror = self.mirror()
-            top = jnp.maximum(top, mirror.max(values if symmetric else fn(mirror)))
-        return top
+        if not self.once:
+            return self.max(values)
+        mirror = self.mirror()
+        return self.both_ends("max", values, mirror, values if symmetric else fn(mirror))
+
+    def both_ends(self, op, values, mirror: PairContext, other):
+        """``op`` ("sum" or "max", or a pytree of them matching ``values``) of per-pair
+        ``values`` over each row plus of ``other`` (the same pairs' values seen from b,
+        ``mirror``) over each neighbour end. Under a tape (one block of rows) both go
+        into the tape's accumulators and the block's own row part is returned (its
+        row-level step is traced but not used)."""
+        def reduce(ctx, o, v):
+            return ctx.sum(v) if o == "sum" else ctx.max(v)
+
+        ops = _ops_like(op, values)
+        rows = jax.tree.map(lambda o, v: reduce(self, o, v), ops, values)
+        if self.tape is not None:
+            self.tape.accumulate(ops, rows, mirror.pairs.b, other)
+            return rows
+        ends = jax.tree.map(lambda o, v: reduce(mirror, o, v), ops, other)
+        return jax.tree.map(lambda o, x, y: x + y if o == "sum" else jnp.maximum(x, y),
+                            ops, rows, ends)
 
     def mirrored(self, values, parity: int):
         """b's share of per-pair ``values`` m_b g(a, b) whose g has ``parity``."""
@@ -132,6 +155,60 @@ class PairContext(NamedTuple):
         nearest-neighbour viscous weight by 8 %; the DualSPHysics meaning (half the
         support) gives 0.15 dx."""
         return (self.eps_factor * self.h_smooth) ** 2
+
+
+def _ops_like(op, values):
+    """``op`` as a pytree of the structure of ``values`` (a string applies to every leaf)."""
+    return jax.tree.map(lambda _: op, values) if isinstance(op, str) else op
+
+
+class Tape:
+    """The pair sums of a once list evaluated in blocks of rows
+    (``sphjax.physics.strategy``). A row's sums are complete only once every block is
+    done (its pairs sit in other blocks' rows too), so the terms run twice:
+
+    * recording, once per block: each ``sum_of`` / ``max_of`` / ``row_sums_of`` adds
+      the block's rows and the pairs' other ends into its whole-list accumulator
+      (``given``: the accumulators so far, in call order; None: start from zero), and
+      the updated ones are ``taken`` out of the block;
+    * replaying, once: the same calls, in the same order, return the totals, and the
+      terms' row-level steps run on every row.
+
+    rows: the block's particles, (B,) int; N marks a row an earlier block did (its
+    sums are dropped)."""
+
+    def __init__(self, given=None, rows=None, n: int = 0, replaying: bool = False):
+        self.given = given
+        self.rows = rows
+        self.n = n
+        self.replaying = replaying
+        self.taken = []
+
+    def next(self):
+        value = self.given[len(self.taken)]
+        self.taken.append(value)
+        return value
+
+    def accumulate(self, ops, rows, b, other):
+        """Add (or take the max of) a block's row results ``rows`` (B, ...) at its rows
+        and of per-pair ``other`` (B, K, ...) at the pairs' other ends ``b``."""
+        i = len(self.taken)
+
+        def add(o, acc, row, pair):
+            if acc is None:
+                acc = jnp.zeros((self.n,) + row.shape[1:], row.dtype)
+            at_rows, at_b = acc.at[self.rows], None
+            acc = at_rows.add(row, mode="drop") if o == "sum" else at_rows.max(
+                row, mode="drop")
+            flat = pair.reshape((b.size,) + pair.shape[b.ndim:])
+            at_b = acc.at[b.reshape(-1)]
+            return at_b.add(flat) if o == "sum" else at_b.max(flat)
+
+        if self.given is None:
+            acc = jax.tree.map(lambda o, row, pair: add(o, None, row, pair), ops, rows, other)
+        else:
+            acc = jax.tree.map(add, ops, self.given[i], rows, other)
+        self.taken.append(acc)
 
 
 def _at_b(segment_op, values, b, n: int):

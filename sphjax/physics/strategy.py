@@ -15,6 +15,8 @@ neighbours; a ``Strategy`` says *how* the list is walked:
 * each pair once (``NeighborSpec.once``, scenes without row groups whose terms all
   allow it): the list holds a pair in one of its rows, and the terms' ``sum_of`` add
   its share to the other end from the same gathered values (``PairContext.mirror``).
+  Blocked, the blocks only sum (into whole-list accumulators) and the terms' row-level
+  steps run once on the totals (``by_blocks_once``).
 
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
@@ -29,7 +31,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.neighbors import gather_pairs, make_space, take_a, take_b
-from sphjax.physics.context import PairContext
+from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.state import Kind, Particles
 
@@ -64,7 +66,8 @@ def by_rows(fn, idx, lo: int, count: int, block: int):
 
 
 def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: bool,
-                 n: int, final: bool = True, once: bool = False) -> PairContext:
+                 n: int, final: bool = True, once: bool = False,
+                 tape: Tape | None = None) -> PairContext:
     """Per-pair quantities of ``pairs``; the neighbour-side values are gathered together
     (one gather), kinds only where ``with_kind``. ``final``: the density, pressure and
     viscous velocity are final (stages from ``Stage.GRADIENT`` on), so they are gathered
@@ -98,7 +101,35 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
         v_ab_viscous=v_ab_viscous, kind_a=kind_a, kind_b=kind_b,
         h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs,
         n=n, rows=slice(None) if pairs.rows is None else pairs.rows, particles=particles,
-        fields=fields, once=once)
+        fields=fields, once=once, tape=tape)
+
+
+def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
+    """``fn(ctx)`` (a term fold) on every row of a list that holds each pair once,
+    evaluated over blocks of ``block`` rows: a pair's share to its other end may fall in
+    any block, so the blocks only sum (``Tape``, recording), and ``fn`` runs on the
+    totals once every block is done (replaying; its row-level steps see whole-list
+    sums). ``block_context(first_row, rows, tape)``: the ``PairContext`` of a block;
+    ``replay_context(tape)``: one with every row and no pairs. The pair temporaries
+    are those of one block; the accumulators are (N, ...) per sum."""
+    rows_a_block = min(block, n)
+    n_blocks = -(-n // rows_a_block)
+
+    def record(i, given):
+        done = (i * rows_a_block).astype(jnp.int32)  # rows of the blocks before
+        first = jnp.minimum(done, n - rows_a_block).astype(jnp.int32)
+        rows = first + jnp.arange(rows_a_block, dtype=jnp.int32)
+        # the last block is shifted back to end at the last row: rows an earlier block
+        # summed are padding here (all their pairs masked, their sums dropped)
+        rows = jnp.where(rows < done, n, rows)
+        tape = Tape(given, rows, n)
+        fn(block_context(first, rows, tape))
+        return tape.taken
+
+    shapes = jax.eval_shape(lambda: record(jnp.int32(0), None))
+    init = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    totals = jax.lax.fori_loop(0, n_blocks, record, init)
+    return fn(replay_context(Tape(totals, replaying=True)))
 
 
 def why_not_once(spec) -> str | None:
@@ -110,8 +141,6 @@ def why_not_once(spec) -> str | None:
         return "it needs the sorted-cell build of a dense list"
     if cell_list.grid_for(spec.domain, nb.cutoff + nb.skin) is None:
         return "the periodic box is too short for the sorted-cell build"
-    if nb.blocked:
-        return "the rates are blocked (neighbors.blocked)"
     if spec.wall_rows or spec.has("open_boundaries"):
         return "walls and open boundaries have rows of their own"
     if not every_term_once(spec.terms):
@@ -196,11 +225,33 @@ class Evaluation:
             rows = self.outflow
             return on(self._pairs(self.idx[jnp.minimum(rows, n - 1)], rows, key=group))
         lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
+        if s.blocked and s.once:  # no row groups: the group is every row
+            return self._blocks_once(fn, fields, final)
         if s.blocked:
             return by_rows(lambda ib, rb: on(self._pairs(ib, rb)), self.idx, lo, count,
                            s.block_rows)
         key = Group.MOBILE if group == Group.OUTFLOW else group
         return on(self._pairs(self.idx[lo:lo + count], jnp.arange(lo, lo + count), key=key))
+
+    def _blocks_once(self, fn, fields: Fields, final: bool) -> Contribution:
+        s, n, p = self.s, self.n, self.particles
+
+        def block_context(first, rows, tape):
+            ib = jax.lax.dynamic_slice_in_dim(self.idx, first, rows.shape[0], axis=0)
+            return pair_context(s.spec, self._pairs(ib, rows), p, fields, s.with_kind, n,
+                                final, True, tape)
+
+        def replay_context(tape):
+            none = jnp.zeros((n, 0), p.position.dtype)  # no pairs: the sums are taped
+            return PairContext(
+                mask=none.astype(bool), within=none.astype(bool), x_ab=none[..., None],
+                r=none, grad_f=none, m_b=none, rho_a=None, rho_b=None, p_a=None,
+                p_b=None, v_ab=none[..., None], v_ab_viscous=none[..., None],
+                kind_a=None, kind_b=None, h_smooth=s.spec.smoothing_length,
+                eps_factor=s.spec.eps_factor, n=n, particles=p, fields=fields,
+                once=True, tape=tape)
+
+        return by_blocks_once(fn, block_context, n, s.block_rows, replay_context)
 
     def _put(self, group: Group, base, values):
         """``base`` with the rows of ``group`` set to ``values`` (R, ...)."""

@@ -152,19 +152,26 @@ def row_sums(ctx: PairContext, c: Contribution) -> Contribution:
 def row_sums_of(ctx: PairContext, per_pair, parity: int | None = None) -> Contribution:
     """``row_sums`` of ``per_pair(ctx)``, with the other ends' shares where the list
     holds each pair once (``PairContext.sum_of``; ``parity`` as there)."""
+    if ctx.tape is not None and ctx.tape.replaying:
+        return ctx.tape.next()
     values = per_pair(ctx)
-    total = row_sums(ctx, values)
-    if ctx.once:
-        mirror = ctx.mirror()
-        if parity is None:
-            other = per_pair(mirror)
-        else:
-            other = values._replace(**{name: ctx.mirrored(v, parity)
-                                       for name, v in zip(values._fields, values,
-                                                          strict=True)
-                                       if v is not None and name in RATE_FIELDS})
-        total = combine(total, row_sums(mirror, other))
-    return total
+    values = values._replace(**{name: None for name in values._fields
+                                if name not in RATE_FIELDS})
+    if not ctx.once:
+        return row_sums(ctx, values)
+    mirror = ctx.mirror()
+    if parity is None:
+        other = per_pair(mirror)
+        other = other._replace(**{name: None for name in other._fields
+                                  if name not in RATE_FIELDS})
+    else:
+        other = values._replace(**{name: ctx.mirrored(v, parity)
+                                   for name, v in zip(values._fields, values, strict=True)
+                                   if v is not None})
+    ops = values._replace(**{name: "max" if name == "signal_speed" else "sum"
+                             for name, v in zip(values._fields, values, strict=True)
+                             if v is not None})
+    return ctx.both_ends(ops, values, mirror, other)
 
 
 @dataclasses.dataclass(frozen=True)
