@@ -1,7 +1,7 @@
 """The neighbour build against one rates pass (a benchmark, not a test).
 
     python benchmarks/bench_neighbors.py [--scene box|bend|both] [--side 31] [--repeats 5]
-        [--builds cells jax_md]
+        [--builds cells cells:both jax_md]
 
 Runs as users run: float32 with x64 off. For each build: the compile time of a forced
 rebuild (apart), the median of ``--repeats`` forced rebuilds and of as many rates passes
@@ -9,7 +9,11 @@ rebuild (apart), the median of ``--repeats`` forced rebuilds and of as many rate
 within the support h, slots per particle (K) and the width of a candidate run. The box
 is issue 27's: a 3D periodic Taylor-Green box, ``--side``^3 particles, support 3 dx,
 effects viscosity + summation_density + periodic. The bend is
-``configs/bend_re43000_cpu.toml``.
+``configs/bend_re43000_cpu.toml``. Builds: ``cells`` (the sorted-cell build with the
+scene's own ``neighbors.pairs``: each pair once on the box, both ends on the bend),
+``cells:both`` (both ends) and ``jax_md`` (jax-md's build, both ends). The yardstick (a
+bare density + pressure + viscosity pass written on the list) runs on lists with both
+ends only: on a once list a bare row sum would do half the physics.
 """
 
 from __future__ import annotations
@@ -102,8 +106,10 @@ def bare_rates(spec, params):
 
 
 def measure(scene, state, build: str, repeats: int) -> dict:
+    build, _, pairs = build.partition(":")
+    once = scene.spec.neighbors.once and build == "cells" and pairs != "both"
     spec = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
-        scene.spec.neighbors, build=build))
+        scene.spec.neighbors, build=build, once=once))
     nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     p = state.particles
     nbrs = nf.allocate(p.position)
@@ -116,7 +122,7 @@ def measure(scene, state, build: str, repeats: int) -> dict:
     rates = jax.jit(make_rates(spec))
     timing = paired(rebuild, (p.position, nbrs), lambda *a: rates(*a).acceleration,
                     (scene.params, p, nbrs.idx), repeats)
-    if spec.domain.periodic[0]:  # the yardstick on the same list, paired with the rates
+    if spec.domain.periodic[0] and not once:  # the yardstick, paired with the rates
         bare = bare_rates(spec, scene.params)
         yard = paired(lambda *a: rates(*a).acceleration, (scene.params, p, nbrs.idx), bare,
                       (p, nbrs.idx), repeats)
@@ -131,8 +137,13 @@ def measure(scene, state, build: str, repeats: int) -> dict:
     per = np.asarray(spec.domain.periodic)
     d = np.where(per, d - box * np.round(d / box), d)
     within = real & (np.sum(d**2, -1) < spec.h**2)
-    return dict(n=n, build=spec.neighbors.build, **timing, pairs_h=float(within.sum()) / n,
-                listed=float(real.sum()) / n, slots=idx.shape[1],
+    if once:  # a pair's other end is in the other row
+        within_h, listed = 2 * within.sum(), 2 * real.sum()
+    else:
+        within_h, listed = within.sum(), real.sum()
+    label = spec.neighbors.build + (" (once)" if once else "")
+    return dict(n=n, build=label, **timing, pairs_h=float(within_h) / n,
+                listed=float(listed) / n, slots=idx.shape[1],
                 width=nbrs.cell_list_capacity)
 
 
@@ -141,7 +152,7 @@ def main(argv=None):
     ap.add_argument("--scene", choices=("box", "bend", "both"), default="both")
     ap.add_argument("--side", type=int, default=31)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--builds", nargs="+", default=["cells", "jax_md"])
+    ap.add_argument("--builds", nargs="+", default=["cells", "cells:both", "jax_md"])
     a = ap.parse_args(argv)
     print(f"devices: {jax.devices()}, x64 {jax.config.jax_enable_x64}; float32")
     print("| scene | build | N | pairs within h | listed | slots K | run width | compile "
@@ -151,7 +162,7 @@ def main(argv=None):
     for name in (("box", "bend") if a.scene == "both" else (a.scene,)):
         for build in a.builds:
             r = measure(*scenes[name](), build, a.repeats)
-            print(f"| {name} | {build} | {r['n']} | {r['pairs_h']:.1f} | {r['listed']:.1f} | "
+            print(f"| {name} | {r['build']} | {r['n']} | {r['pairs_h']:.1f} | {r['listed']:.1f} | "
                   f"{r['slots']} | {r['width']} | {r['compile_build']:.1f} | "
                   f"{r['build_s']:.3f} | {r['rates_s']:.3f} | {r['ratio']:.2f} "
                   f"({r['ratio_lo']:.2f}-{r['ratio_hi']:.2f}) |", flush=True)

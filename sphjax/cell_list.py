@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax._jax_md import partition
-from sphjax.neighbors import Domain, NeighborSpec, make_space
+from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
 
 PEC = partition.PartitionErrorCode
@@ -70,8 +70,9 @@ def row_cumsum(x, bound: int):
     triangular matrices of ones over chunks of about sqrt(W) slots and then over the
     chunks' totals: XLA's cumulative sum (a reduce-window) is several times slower on
     a CPU, and a rebuild of the 31^3 box with both of a block's cumulative sums so
-    took 0.82 of the time (0.79-0.88, 7 alternations in one process). Float32 holds integers exactly below 2^24; larger partial sums
-    are split into a high and a low part of 12 bits, summed apart."""
+    took 0.82 of the time (0.79-0.88, 7 alternations in one process). Float32 holds
+    integers exactly below 2^24; larger partial sums are split into a high and a low
+    part of 12 bits, summed apart."""
     b, w = x.shape
     if bound >= 2**35:
         raise ValueError(f"row_cumsum: bound {bound} beyond 2^35")
@@ -322,8 +323,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             got = jax.lax.map(lambda r: one_block(jnp.minimum(r, n - 1), r < n), blocks)
             return jax.tree.map(jnp.max, got) if mode == "size" else \
                 (None, *jax.tree.map(jnp.max, got))
-        rows_a_block = min(block, n)
-        n_blocks = -(-n // rows_a_block)
+        rows_a_block, n_blocks = even_blocks(n, block)
         real = jnp.ones(rows_a_block, bool)
 
         def body(i, carry):
@@ -375,7 +375,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         sorted_cells = jax.lax.cond(
             stale, sort_by_cell,
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
-        n_blocks = -(-n // min(block, n))
+        n_blocks = even_blocks(n, block)[1]
         idx, most, longest = fill(position, sorted_cells, k, width, "full", nbrs.idx,
                                   jnp.where(stale, n_blocks, 0))
         error = jnp.where(stale, flags(nbrs.error.code, most, longest, k, width).code,

@@ -139,6 +139,15 @@ def neighbor_fn(domain: Domain, spec: NeighborSpec):
     )
 
 
+def even_blocks(count: int, block: int) -> tuple[int, int]:
+    """(rows a block, blocks) for ``count`` rows in blocks of at most ``block``: the
+    fewest blocks, of equal size, so that the last block, shifted back to end at the
+    last row, repeats fewer than one row per block (29,791 rows in blocks of 16,384
+    would repeat 2,977 of them; in two of 14,896, one)."""
+    n_blocks = -(-count // max(min(block, count), 1))
+    return -(-count // n_blocks), n_blocks
+
+
 def capacity(neighbors) -> int:
     """Slots per particle (dense) or in total (sparse)."""
     return int(neighbors.idx.shape[-1])

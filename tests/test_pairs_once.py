@@ -82,12 +82,12 @@ def perturbed(scene, seed=0):
 
 
 def with_pairs(spec, once, blocked=False):
-    """``spec`` with each pair once or both ends; ``blocked``: the rates in blocks of 300
-    rows, which do not divide the 1,000 particles of a 10^3 box (the last block overlaps
-    the one before it)."""
+    """``spec`` with each pair once or both ends; ``blocked``: the rates in blocks of at
+    most 400 rows, i.e. three of 334 for the 1,000 particles of a 10^3 box, the last
+    shifted back over two rows of the one before (which it must not count twice)."""
     nb = dataclasses.replace(spec.neighbors, once=once)
     if blocked:
-        nb = dataclasses.replace(nb, blocked=True, block_rows=300)
+        nb = dataclasses.replace(nb, blocked=True, block_rows=400)
     return dataclasses.replace(spec, neighbors=nb)
 
 

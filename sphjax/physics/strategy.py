@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from sphjax import kernels
-from sphjax.neighbors import gather_pairs, make_space, take_a, take_b
+from sphjax.neighbors import even_blocks, gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.state import Kind, Particles
@@ -41,10 +41,9 @@ def by_rows(fn, idx, lo: int, count: int, block: int):
     rows ``lo .. lo + count - 1`` of ``idx``, evaluated over blocks of ``block`` rows and
     written into (count, ...) results: the pair temporaries are those of one block. The
     blocks are sliced from ``idx`` as it is (no padded or sliced copy of the N x K list);
-    the last block is shifted back to end at the last row, so it recomputes a few rows
-    of the one before (the same values)."""
-    rows_a_block = min(block, count)
-    n_blocks = -(-count // rows_a_block)
+    the blocks are of equal size (``even_blocks``) and the last is shifted back to end
+    at the last row, so it recomputes a few rows of the one before (the same values)."""
+    rows_a_block, n_blocks = even_blocks(count, block)
 
     def first_of(i):  # row offset of block i within the group
         return jnp.minimum(i * rows_a_block, count - rows_a_block).astype(jnp.int32)
@@ -112,8 +111,7 @@ def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
     sums). ``block_context(first_row, rows, tape)``: the ``PairContext`` of a block;
     ``replay_context(tape)``: one with every row and no pairs. The pair temporaries
     are those of one block; the accumulators are (N, ...) per sum."""
-    rows_a_block = min(block, n)
-    n_blocks = -(-n // rows_a_block)
+    rows_a_block, n_blocks = even_blocks(n, block)
 
     def record(i, given):
         done = (i * rows_a_block).astype(jnp.int32)  # rows of the blocks before
