@@ -64,22 +64,17 @@ CANDIDATE_MARGIN = 1.1
 CANDIDATE_MARGIN_ONCE = 1.25
 
 
-def row_cumsum(x, bound: int):
-    """Inclusive cumulative sum along axis 1 of an integer (B, W) array, exact, for
-    partial sums of magnitude below ``bound`` (static). As float32 products with
-    triangular matrices of ones over chunks of about sqrt(W) slots and then over the
-    chunks' totals: XLA's cumulative sum (a reduce-window) is several times slower on
-    a CPU, and a rebuild of the 31^3 box with both of a block's cumulative sums so
-    took 0.82 of the time (0.79-0.88, 7 alternations in one process). Float32 holds
-    integers exactly below 2^24; larger partial sums are split into a high and a low
-    part of 12 bits, summed apart."""
+def row_cumsum(x):
+    """Inclusive cumulative sum along axis 1 of a non-negative integer (B, W) array whose
+    row totals are below 2^24, exact. As float32 products with triangular matrices of
+    ones over chunks of about sqrt(W) slots and then over the chunks' totals: XLA's
+    cumulative sum (a reduce-window) is several times slower on a CPU, and a rebuild of
+    the 31^3 box with both of a block's cumulative sums so took 0.82 of the time
+    (0.79-0.88, 7 alternations in one process). The products add in an order of XLA's
+    choosing; with non-negative terms every partial sum in any order is at most the
+    row's total, so below 2^24 float32 holds each exactly (mixed signs could cancel
+    large partial sums and round)."""
     b, w = x.shape
-    if bound >= 2**35:
-        raise ValueError(f"row_cumsum: bound {bound} beyond 2^35")
-    if bound >= 2**24:
-        hi = jnp.right_shift(x, 12)  # floor(x / 4096)
-        lo = x - hi * 4096  # 0 .. 4095
-        return row_cumsum(hi, -(-bound // 4096) + w) * 4096 + row_cumsum(lo, 4096 * w)
     c = max(int(np.ceil(np.sqrt(w))), 1)
     chunks = -(-w // c)
     xp = jnp.pad(x, ((0, 0), (0, chunks * c - w))).reshape(b, chunks, c)
@@ -281,17 +276,15 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             if mode == "size":
                 return most_candidates
             # lay the stretches end to end: slot t of stretch q holds sorted slot
-            # first_q + t - offset_q, i.e. t + D(t) with D piecewise constant, jumping at
-            # each stretch's offset (empty stretches' jumps cancel): a scatter-add of the
-            # jumps and one cumulative sum
+            # first_q + t - offset_q, q the last stretch starting at or before t (the
+            # count of stretch starts up to t, less one: empty stretches start where the
+            # next one does, so the last of a tie is the one that holds t)
             offset = jnp.cumsum(length, axis=-1) - length
             b_ix = jnp.arange(rows.shape[0])[:, None]
-            shift = first - offset
-            jump = shift - jnp.concatenate([jnp.zeros_like(shift[:, :1]), shift[:, :-1]],
-                                           axis=1)
-            steps = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
-                jump, mode="drop")
-            j = t + row_cumsum(steps, 2 * n)
+            starts = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
+                1, mode="drop")
+            q_t = jnp.maximum(row_cumsum(starts) - 1, 0)
+            j = t + jnp.take_along_axis(first - offset, q_t, axis=1)
             ok = t < total[:, None]
             j = jnp.clip(j, 0, n - 1)  # slots of the sorted order
             xj = pos_s[j]
@@ -308,7 +301,10 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
                 return most, most_candidates
             # pack the pairs into the row's K slots (one flat scatter of sorted slots;
             # the particle ids are read for the K kept ones only)
-            place = row_cumsum(near.astype(jnp.int32), width + 1) - 1
+            if rows.shape[0] * max_neighbors >= 2**31:
+                raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
+                                 f"{max_neighbors} slots exceed int32 indices; lower it")
+            place = row_cumsum(near.astype(jnp.int32)) - 1
             keep = near & (place < max_neighbors)
             rows_k = rows.shape[0] * max_neighbors
             flat = jnp.where(keep, b_ix * max_neighbors + place, rows_k)

@@ -17,7 +17,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sphjax._jax_md import partition, space
 from sphjax.safe import safe_norm
@@ -85,10 +84,11 @@ def make_space(domain: Domain):
 
         def displacement(ra, rb):
             d = ra - rb
-            side = jnp.asarray([b if p else np.inf for b, p in zip(box, periodic,
-                                                                 strict=True)], d.dtype)
+            side = jnp.asarray(box, d.dtype)
+            per = jnp.asarray(periodic)  # closed axes: the plain difference
             half = 0.5 * side
-            return jnp.where(d > half, d - side, jnp.where(d < -half, d + side, d))
+            return jnp.where(per & (d > half), d - side,
+                             jnp.where(per & (d < -half), d + side, d))
 
         def shift(r, dr):
             return space.periodic_shift(jnp.asarray(box, r.dtype), r, dr)

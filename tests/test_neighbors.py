@@ -244,3 +244,19 @@ def test_sparse_list_with_summation_density_gives_the_dense_rates():
     scale = float(jnp.max(jnp.abs(out[1].acceleration)))
     np.testing.assert_allclose(out[0].acceleration, out[1].acceleration, atol=1e-10 * scale)
     np.testing.assert_array_equal(out[0].density_rate, 0.0 * out[1].density_rate)
+
+
+def test_row_cumsum_is_exact_for_non_negative_rows_up_to_2_to_the_24():
+    """The sorted-cell build's cumulative sums (float32 products with triangular
+    matrices) equal integer cumulative sums: 0/1 rows as the packing's, small counts as
+    the layout's, and rows whose totals reach 2^24 - 1 (every partial sum below it,
+    whatever order the products add in)."""
+    from sphjax.cell_list import row_cumsum
+
+    rng = np.random.default_rng(5)
+    for width, hi in ((340, 2), (463, 4), (1000, 2**24 // 1000)):
+        x = rng.integers(0, hi, (64, width))
+        x[0] = 0
+        x[1, -1] = 2**24 - 1 - x[1, :-1].sum()  # a row total of exactly 2^24 - 1
+        got = np.asarray(jax.jit(row_cumsum)(jnp.asarray(x, jnp.int32)))
+        np.testing.assert_array_equal(got, np.cumsum(x, axis=1))

@@ -197,7 +197,7 @@ class Tape:
         def add(o, acc, row, pair):
             if acc is None:
                 acc = jnp.zeros((self.n,) + row.shape[1:], row.dtype)
-            at_rows, at_b = acc.at[self.rows], None
+            at_rows = acc.at[self.rows]
             acc = at_rows.add(row, mode="drop") if o == "sum" else at_rows.max(
                 row, mode="drop")
             flat = pair.reshape((b.size,) + pair.shape[b.ndim:])

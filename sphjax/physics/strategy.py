@@ -127,7 +127,12 @@ def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
     shapes = jax.eval_shape(lambda: record(jnp.int32(0), None))
     init = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     totals = jax.lax.fori_loop(0, n_blocks, record, init)
-    return fn(replay_context(Tape(totals, replaying=True)))
+    tape = Tape(totals, replaying=True)
+    out = fn(replay_context(tape))
+    if len(tape.taken) != len(totals):  # a term summed outside sum_of / max_of
+        raise ValueError(f"a once term's sums were recorded {len(totals)} times and "
+                         f"replayed {len(tape.taken)} times")
+    return out
 
 
 def why_not_once(spec) -> str | None:
