@@ -4,7 +4,7 @@
 flax, scipy.signal, sympy), ``rigid_body`` (4 s of its own), ``simulate``, ... although
 sphjax uses only ``partition`` and ``space`` (whose own imports are ``util``,
 ``dataclasses``, jraph and absl). Measured on the shared, loaded 2-core development
-machine (``python -c``, median of 3, user CPU; runs/jax_md_import.md)::
+machine (``python -c``, median of 3; docs/install.md)::
 
     import jax, jax.numpy      3.2-3.5 s wall   2.6-2.8 s CPU
     import jax_md             15.4-20 s wall   12.9-13.9 s CPU

@@ -158,22 +158,13 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     g = grid.astype(np.int32)
     cells_of = cell_index(box, grid)
 
-    side_np = box.astype(float)
-
     def separation(xi, xj):
-        """x_j - x_i per axis (a tuple of d arrays), across a periodic seam where the two
-        are more than half the box apart: the exact negative of the same for (j, i)
-        (a negated difference rounds to the negated result), so the distance test and
-        ``ahead`` treat both ends of a pair alike. Components apart: a reduction over a
-        trailing axis of 3 is several times slower on a CPU than two adds."""
-        out = []
-        for k in range(dim):
-            d = xj[..., k] - xi[..., k]
-            if periodic[k]:
-                side, half = float(side_np[k]), 0.5 * float(side_np[k])
-                d = jnp.where(d > half, d - side, jnp.where(d < -half, d + side, d))
-            out.append(d)
-        return tuple(out)
+        """x_j - x_i per axis (a tuple of d arrays), the nearest periodic image
+        (``make_space``'s displacement): the exact negative of the same for (j, i) (a
+        negated difference rounds to the negated result), so the distance test and
+        ``ahead`` treat both ends of a pair alike."""
+        d = displacement(xj, xi)
+        return tuple(d[..., k] for k in range(dim))
 
     def ahead(diff, ri, rj):
         """Whether j is ahead of i, for a list that holds each pair once: the separation

@@ -76,8 +76,8 @@ def make_space(domain: Domain):
     periodic axis where they are more than half its length apart (nearest image), per
     axis with a compare and a select: exact where no seam is crossed, unlike the
     ``mod`` form of jax-md's periodic space (``mod(d + L/2, L) - L/2``), which rounds
-    every separation and costs a third of a rates pass on a CPU (measured on the
-    31^3 box). ``shift(r, dr)``: r + dr, wrapped into the box on periodic axes."""
+    every separation and was the largest op of a rates pass on a CPU.
+    ``shift(r, dr)``: r + dr, wrapped into the box on periodic axes."""
     box = domain.box
     periodic = tuple(bool(p) for p in domain.periodic)
     if any(periodic):

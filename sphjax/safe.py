@@ -50,8 +50,8 @@ def safe_norm(x, axis=-1):
 def small_sum(x, axis=-1):
     """``jnp.sum(x, axis)``; over an axis of at most 4 (the components of a vector) as
     adds of its slices: XLA's CPU reduction over such a short axis of a pair array is
-    several times slower than the adds (measured: the squared distances of a rates pass,
-    44 ms against ~10 ms on the 31^3 box)."""
+    several times slower than the adds (``benchmarks/bench_ops.py`` lists a rates
+    pass's ops)."""
     size = x.shape[axis]
     if size > 4:
         return jnp.sum(x, axis=axis)

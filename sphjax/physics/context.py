@@ -65,6 +65,11 @@ class PairContext(NamedTuple):
     reverse: bool = False
     tape: Tape | None = None
 
+    @property
+    def replaying(self) -> bool:
+        """Whether the sums are read off a ``Tape`` (the totals of a blocked once list)."""
+        return self.tape is not None and self.tape.replaying
+
     def sum(self, values):
         """Per-row sum over the row's pairs of ``values`` (pairs.shape + ...)."""
         if self.reverse:
@@ -87,7 +92,7 @@ class PairContext(NamedTuple):
         ``parity`` (+1 or -1): ``fn(ctx)`` is m_b g(a, b) with g(b, a) = parity g(a, b)
         (``mass`` False: ``fn(ctx)`` is g(a, b) itself), so b's share is read off,
         parity (m_a / m_b) fn(ctx), not evaluated again."""
-        if self.tape is not None and self.tape.replaying:
+        if self.replaying:
             return self.tape.next()
         values = fn(self)
         if not self.once:
@@ -102,7 +107,7 @@ class PairContext(NamedTuple):
     def max_of(self, fn, symmetric: bool = False):
         """As ``sum_of``, the maximum of non-negative per-pair values; ``symmetric``:
         ``fn`` is the same seen from either end."""
-        if self.tape is not None and self.tape.replaying:
+        if self.replaying:
             return self.tape.next()
         values = fn(self)
         if not self.once:

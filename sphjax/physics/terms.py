@@ -152,7 +152,7 @@ def row_sums(ctx: PairContext, c: Contribution) -> Contribution:
 def row_sums_of(ctx: PairContext, per_pair, parity: int | None = None) -> Contribution:
     """``row_sums`` of ``per_pair(ctx)``, with the other ends' shares where the list
     holds each pair once (``PairContext.sum_of``; ``parity`` as there)."""
-    if ctx.tape is not None and ctx.tape.replaying:
+    if ctx.replaying:
         return ctx.tape.next()
     values = per_pair(ctx)
     values = values._replace(**{name: None for name in values._fields
