@@ -31,6 +31,7 @@ nav:
   - Getting started:
       - Install and test: install.md
       - Running scenes: running.md
+      - Several devices: multi_device.md
       - Outputs: outputs.md
       - Config keys: config.md
       - Notebooks: notebooks.md

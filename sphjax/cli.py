@@ -46,7 +46,7 @@ def _checkpoint_error():
 
 #: keys a resumed run may change; anything else would not continue the same run
 RESUME_MAY_CHANGE = {("time", "end_time"), ("output", "every_steps"),
-                     ("output", "checkpoint_every_steps")}
+                     ("output", "checkpoint_every_steps"), ("run", "devices")}
 
 
 #: what a run writes into its --out directory (an --overwrite removes these, nothing else);
@@ -451,6 +451,7 @@ def _runner_for(sc, ck=None):
     if stations is not None and ck is not None and ck.acc is not None:
         observed["acc"] = diagnostics.Accumulators(*ck.acc)
     return Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
+                  devices=sc.config["run"]["devices"],
                   max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
 
 

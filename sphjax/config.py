@@ -250,6 +250,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "run": {
         "dtype": Key(str, "float32", "floating-point precision", choices=("float32", "float64")),
         "chunk_steps": Key(int, 100, "steps per scanned, jitted chunk", lo=1, hi=100000),
+        "devices": Key((int, str), 1, "devices the neighbour list's rows are split over "
+                       "(an integer or \"all\"; docs/multi_device.md)", lo=1),
     },
     "output": {
         "every_steps": Key(int, 500, "snapshot interval (steps), a multiple of chunk_steps",
@@ -370,6 +372,10 @@ def _check_consistency(cfg: dict, raw: dict):
     if cfg["neighbors"]["blocked"] is True and cfg["neighbors"]["format"] != "dense":
         raise ConfigError("neighbors.blocked: blocks need a dense list; set "
                           "neighbors.format = \"dense\" or neighbors.blocked = false")
+    devices = cfg["run"]["devices"]
+    if isinstance(devices, bool) or (isinstance(devices, str) and devices != "all"):
+        raise ConfigError(f"run.devices: {devices!r}; accepted: a positive integer or "
+                          "\"all\"")
     gkeys = GEOMETRY_KEYS[geom]
     given = set(raw.get("geometry", {}))
     extra = given - gkeys

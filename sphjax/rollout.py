@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax import reorder
+from sphjax import reorder, sharding
 from sphjax.neighbors import capacity
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
@@ -163,7 +163,8 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     (a truncated list) and ``state.status`` (a guard) of the result. With
     ``spec.neighbors.reorder`` the scan keeps the particles in cell order
     (``sphjax.reorder``); the state and the list returned are in the original slot
-    order, as those given.
+    order, as those given. Traced under ``with sphjax.sharding.on(D):``, the scan (and its
+    gradient) splits the list's rows over D devices.
 
     Parameters
     ----------
@@ -264,6 +265,10 @@ class Runner:
         The diagnostics' running sums, carried between chunks.
     max_reallocations : int
         Re-allocations allowed per chunk before the run stops (NEIGHBOR_OVERFLOW).
+    devices : int or "all"
+        Devices the list's rows are split over (``sphjax.sharding``; the scene's
+        ``run.devices``). The states it returns are the same global arrays, in the
+        original slot order, whatever the count.
 
     Examples
     --------
@@ -285,8 +290,10 @@ class Runner:
     sample_every: int = 1
     acc: object = ()  # the diagnostics' running sums (carried between chunks)
     max_reallocations: int = 8  # per chunk; beyond it the run stops (NEIGHBOR_OVERFLOW)
+    devices: int | str = 1
 
     def __post_init__(self):
+        self.mesh = sharding.mesh_for(self.devices)
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
         # the list is donated: a chunk that overflows is re-run on a fresh allocation
@@ -331,8 +338,10 @@ class Runner:
         t_end = jnp.asarray(t_end, state.time.dtype)
         tries = 0
         while True:
-            new_state, new_neighbors, new_acc = self._chunk(params, state, self.neighbors,
-                                                            self.acc, t_end)
+            with sharding.using(self.mesh):  # traced (once) and run under the mesh
+                new_state, new_neighbors, new_acc = self._chunk(params, state,
+                                                                self.neighbors, self.acc,
+                                                                t_end)
             if not bool(new_neighbors.did_buffer_overflow):
                 break
             if tries >= self.max_reallocations:

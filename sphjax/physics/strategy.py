@@ -18,6 +18,9 @@ neighbours; a ``Strategy`` says *how* the list is walked:
   Blocked, the blocks only sum (into whole-list accumulators) and the terms' row-level
   steps run once on the totals (``by_blocks_once``).
 
+* several devices (``run.devices``, ``sphjax.sharding``): the rows a pass walks are
+  split over the device mesh the step is traced under; XLA's partitioner does the rest.
+
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
 """
@@ -33,6 +36,7 @@ from sphjax import kernels
 from sphjax.neighbors import even_blocks, gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
+from sphjax.sharding import split_rows
 from sphjax.state import Kind, Particles
 
 
@@ -207,6 +211,9 @@ class Evaluation:
     def _pairs(self, idx, rows, key=None):
         if key is not None and key in self.cache:
             return self.cache[key]
+        if self.s.dense:  # a run over several devices splits the rows between them
+            idx = split_rows(idx)
+            rows = None if rows is None else split_rows(rows)
         pairs = gather_pairs(idx, self.particles.position, self.displacement, self.s.dense,
                              rows)
         if key is not None:

@@ -1,0 +1,157 @@
+"""Memory per device and time per step against the device count (``run.devices``).
+
+    python benchmarks/bench_devices.py [--devices 1 2 4] [--cases box:31 bend]
+        [--weak box:20] [--steps 10] [--repeats 3]
+
+Runs in the mode users run (float32, x64 off). On a machine with one device the script
+forces ``max(--devices)`` CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count``)
+before JAX starts; those share the machine's cores, so the times show the overheads of a
+split (the collectives, the parts XLA does not divide), not a speed-up. On several GPUs
+the same command measures the real thing.
+
+For each case and device count: XLA's compile-time memory analysis of the compiled
+chunk on one device (arguments + outputs + temporaries - aliased, as
+``benchmarks/bench_memory.py``) in bytes per particle of the whole scene, the compile
+time, s/step of ``--steps``-step chunks (median of ``--repeats``, after one warm-up
+chunk), and the share of the step's device time in collectives (all-gather, all-reduce,
+collective-permute, all-to-all; from one profiled chunk). ``--weak``: the same box with
+about ``devices`` times the particles on ``devices`` devices.
+Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
+particles) and ``bend`` (``configs/bend_re43000_cpu.toml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))
+
+COLLECTIVES = ("all-gather", "all-reduce", "collective-permute", "all-to-all",
+               "reduce-scatter", "allgather", "allreduce")
+
+
+def _force_devices(argv) -> None:
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
+    a, _ = ap.parse_known_args(argv)
+    os.environ.setdefault("JAX_ENABLE_X64", "0")
+    if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={max(a.devices)}")
+
+
+def scene_for(case: str):
+    from bench_paired import _bend, _box
+
+    import sphjax
+
+    name, _, side = case.partition(":")
+    if name == "box":
+        return _box(sphjax, int(side or 31))
+    if name == "bend":
+        return _bend(sphjax)
+    raise SystemExit(f"--cases: {case!r}; accepted: box:SIDE, bend")
+
+
+def collective_share(runner, params, state, out: Path) -> float:
+    """Fraction of the traced device time of one chunk spent in collectives."""
+    import jax
+
+    with jax.profiler.trace(str(out), create_perfetto_trace=True):
+        jax.block_until_ready(runner.advance(params, state, 1e9))
+    trace = sorted(glob.glob(f"{out}/**/perfetto_trace.json.gz", recursive=True),
+                   key=os.path.getmtime)[-1]
+    events = json.load(gzip.open(trace))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    total = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "Pjit",
+                                                             "np.asarray")):
+            total[e["name"]] += e.get("dur", 0)
+    coll = sum(v for k, v in total.items() if any(c in k for c in COLLECTIVES))
+    return coll / max(sum(total.values()), 1)
+
+
+def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    import sphjax
+    from sphjax import sharding
+    from sphjax.profiling import memory_of
+
+    scene, state = scene_for(case)
+    runner = sphjax.Runner(scene.spec, chunk_steps=steps, devices=devices)
+    runner.allocate(state)
+    t0 = time.perf_counter()
+    with sharding.using(runner.mesh):
+        exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
+                                  jnp.asarray(1e9, state.time.dtype)).compile()
+    compile_s = time.perf_counter() - t0
+    mem = memory_of(exe)
+    warm = runner.advance(scene.params, state, 1e9)  # the jit cache compiles again
+    jax.block_until_ready(warm)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(runner.advance(scene.params, state, 1e9))
+        times.append((time.perf_counter() - t0) / steps)
+    share = collective_share(runner, scene.params, state,
+                             ROOT / "runs" / "bench_devices" / f"{case}_{devices}")
+    n = state.particles.n
+    return {"case": case, "n": n, "devices": devices, "compile_s": compile_s,
+            "s_per_step": statistics.median(times), "spread": (min(times), max(times)),
+            "bytes_per_particle": mem["total"] / n if mem else float("nan"),
+            "temp_per_particle": mem["temp"] / n if mem else float("nan"),
+            "collectives": share}
+
+
+def weak_case(case: str, devices: int) -> str:
+    name, _, side = case.partition(":")
+    if name != "box":
+        raise SystemExit("--weak: box:SIDE only")
+    return f"box:{round(int(side) * devices ** (1 / 3))}"
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    _force_devices(argv)
+    import jax
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--cases", nargs="*", default=["box:31", "bend"])
+    ap.add_argument("--weak", nargs="*", default=[])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args(argv)
+    print(f"{jax.device_count()} {jax.default_backend()} devices "
+          f"({jax.devices()[0].device_kind}); float32, x64 "
+          f"{'on' if jax.config.jax_enable_x64 else 'off'}")
+    print("| case | N | devices | XLA B/particle a device | temporaries | compile (s) | "
+          "s/step (range) | collectives |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = [(c, d) for c in a.cases for d in a.devices]
+    rows += [(weak_case(c, d), d) for c in a.weak for d in a.devices]
+    for c, d in rows:
+        r = measure(c, d, a.steps, a.repeats)
+        lo, hi = r["spread"]
+        print(f"| {r['case']} | {r['n']:,} | {d} | {r['bytes_per_particle']:,.0f} | "
+              f"{r['temp_per_particle']:,.0f} | {r['compile_s']:.1f} | "
+              f"{r['s_per_step']:.4f} ({lo:.4f}-{hi:.4f}) | {100 * r['collectives']:.1f} % |",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()

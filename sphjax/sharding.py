@@ -1,0 +1,78 @@
+"""Runs over several devices: the rows of the neighbour list split over a device mesh.
+
+A run with ``run.devices = D`` (``Runner(devices=D)``, or ``with on(D):`` around
+``simulate`` and its gradients) traces the same step as a one-device run, under a mesh
+of D devices with one axis, ``AXIS``. The strategy (``sphjax.physics.strategy``) puts
+one constraint on the list it walks: its rows are split over that axis
+(``split_rows``). XLA's SPMD partitioner (GSPMD) does the rest: each device evaluates
+the pairs of its N / D rows, the per-pair temporaries (most of a step's memory) are
+divided by D, and the per-particle columns a device's pairs read are gathered from the
+others by collectives XLA inserts. In cell order (``neighbors.reorder``) a device's
+rows are a slab of space.
+
+Every effect, guard, diagnostic and gradient of a one-device run is there unchanged,
+since the program is the same; the states, snapshots and checkpoints are global arrays
+in the original slot order, so a run may resume on another device count. What this is
+not: a halo exchange. The per-particle columns (positions, velocities, densities, a
+few floats a particle) are all-gathered where the pairs read them, so that part of the
+memory and the traffic grows with N, not N / D (docs/multi_device.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+#: the mesh axis the list's rows are split over
+AXIS = "particles"
+
+
+def device_count(value, available: int | None = None) -> int:
+    """The number of devices ``run.devices`` asks for: a positive integer or ``"all"``
+    (every device JAX sees). Raises ``ValueError`` naming the key when it is neither,
+    or asks for more devices than there are."""
+    available = jax.device_count() if available is None else available
+    if value == "all":
+        return available
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"run.devices: {value!r}; accepted: a positive integer or \"all\"")
+    if value > available:
+        raise ValueError(
+            f"run.devices: {value} devices asked, {available} available "
+            f"({jax.default_backend()}); on a CPU, set XLA_FLAGS="
+            f"--xla_force_host_platform_device_count={value} before JAX starts")
+    return value
+
+
+def mesh_for(devices) -> Mesh | None:
+    """A one-axis mesh (``AXIS``) of the first ``devices`` devices, None for one."""
+    count = device_count(devices)
+    if count == 1:
+        return None
+    return Mesh(np.asarray(jax.devices()[:count]), (AXIS,))
+
+
+def using(mesh: Mesh | None):
+    """The context that traces and runs under ``mesh`` (nothing for None)."""
+    return contextlib.nullcontext() if mesh is None else jax.set_mesh(mesh)
+
+
+def on(devices):
+    """``with sharding.on(4): ...``: trace and run ``simulate`` (and its gradients) with
+    the list's rows split over 4 devices."""
+    return using(mesh_for(devices))
+
+
+def split_rows(x):
+    """``x`` with its leading axis (rows of the list, or particles) split over the
+    current mesh's ``AXIS``; ``x`` unchanged outside such a mesh. The split need not be
+    even: the partitioner pads the last device's share."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if AXIS not in mesh.axis_names or mesh.shape[AXIS] == 1:
+        return x
+    return jax.lax.with_sharding_constraint(
+        x, PartitionSpec(AXIS, *([None] * (x.ndim - 1))))
+

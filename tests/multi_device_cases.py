@@ -1,0 +1,202 @@
+"""Runs on 1 and 4 devices, in a process of its own (``tests/test_multi_device.py``).
+
+    python tests/multi_device_cases.py CASE
+
+The process sees 4 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=4``,
+set here before JAX starts), so the rest of the suite keeps one. Each case prints one
+JSON line of measured numbers; the test decides what they must be. x64 is as the caller's
+``JAX_ENABLE_X64`` says: on for the float64 cases (float32 runs are still created in
+float32, ``run.dtype``), off for ``gradient_float32``, the mode users run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                           " --xla_force_host_platform_device_count=4").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import sphjax  # noqa: E402
+from sphjax import sharding  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TG = ["geometry.resolution=32", "time.end_time=0.1", "run.chunk_steps=20"]
+
+
+def run(config, overrides, devices, state=None, **runner):
+    scene = sphjax.load(CONFIGS / config, list(overrides))
+    r = sphjax.Runner(scene.spec, chunk_steps=scene.config["run"]["chunk_steps"],
+                      devices=devices, **runner)
+    start = scene.initial_state() if state is None else state(scene)
+    return scene, r, r.run(scene.params, start, scene.end_time)
+
+
+def spread(a, b, dx):
+    """Largest per-particle distance between two position arrays, in dx."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    return float(np.max(np.linalg.norm(d, axis=-1)) / dx)
+
+
+def taylor_green():
+    """The 2D Taylor-Green vortex (res 32, t = 0.1): float64 on 1 and 4 devices; float32
+    on 1 and 4 devices against the float64 run (float32's own round-off)."""
+    out, pos = {}, {}
+    for dtype in ("float64", "float32"):
+        for devices in (1, 4):
+            scene, r, end = run("taylor_green.toml", TG + [f'run.dtype="{dtype}"'], devices)
+            pos[(dtype, devices)] = end.particles.position
+            out[f"steps_{dtype}_{devices}"] = int(end.step)
+            out[f"sharded_{dtype}_{devices}"] = len(end.particles.position.sharding.device_set)
+    dx = scene.spec.dx
+    out["float64_4_vs_1"] = spread(pos[("float64", 4)], pos[("float64", 1)], dx)
+    out["float32_1_vs_float64"] = spread(pos[("float32", 1)], pos[("float64", 1)], dx)
+    out["float32_4_vs_float64"] = spread(pos[("float32", 4)], pos[("float64", 1)], dx)
+    out["float32_4_vs_1"] = spread(pos[("float32", 4)], pos[("float32", 1)], dx)
+    return out
+
+
+def open_ends(config, overrides):
+    """A scene with open boundaries on 1 and 4 devices (float32): kinds, positions, the
+    inflow and outflow bookings."""
+    ends = {}
+    for devices in (1, 4):
+        scene, r, ends[devices] = run(config, overrides, devices)
+    a, b = ends[1], ends[4]
+    kind_a, kind_b = np.asarray(a.particles.kind), np.asarray(b.particles.kind)
+    return {"steps": [int(a.step), int(b.step)], "same_kinds": bool((kind_a == kind_b).all()),
+            "kinds_changed": int((kind_a != np.asarray(scene.particles.kind)).sum()),
+            "positions": spread(a.particles.position, b.particles.position, scene.spec.dx),
+            "mass_in": [float(a.mass_in), float(b.mass_in)],
+            "mass_out": [float(a.mass_out), float(b.mass_out)]}
+
+
+def bend():
+    """The Re 500 bend (``bend_re500_cpu`` at resolution 6) to t = 0.28 s."""
+    return open_ends("bend_re500_cpu.toml", ["time.end_time=0.28", "geometry.resolution=6"])
+
+
+def channel():
+    """The 2D open channel (``channel_open``) to t = 0.4 s: particles enter, leave and are
+    recycled through the reservoir."""
+    return open_ends("channel_open.toml", ["time.end_time=0.4"])
+
+
+def carried():
+    """A float64 Taylor-Green vortex carried diagonally by a uniform (1, 1) m/s flow for
+    1.2 box lengths, the list's rows in cell order (``neighbors.reorder``) and split over 4
+    devices: the vortices move with the flow, so every particle travels 1.2 box lengths
+    less at most one vortex cell (0.5) along each axis, across the periodic seams and the
+    devices' row blocks. Count, mass and momentum against the start (after 688 steps
+    the end differs from a 1-device run's by ~6e-3 dx: round-off grown by the flow's
+    chaos; 7e-14 dx after 57 steps, as ``taylor_green`` checks)."""
+    def moving(scene):
+        p = scene.initial_state().particles
+        return sphjax.SimState.create(p._replace(velocity=p.velocity + 1.0))
+
+    over = ["geometry.resolution=16", "time.end_time=1.2", 'run.dtype="float64"',
+            "neighbors.reorder=true", "fluid.c0=20.0",
+            "fluid.v_max=2.0", "run.chunk_steps=50"]
+    scene, r, end = run("taylor_green.toml", over, 4, state=moving)
+    start, p = moving(scene).particles, end.particles
+
+    def momentum(q):
+        return np.asarray(q.mass)[:, None] * np.asarray(q.velocity)
+
+    return {"steps": int(end.step), "time": float(end.time), "n": [int(start.n), int(p.n)],
+            "sharded": len(p.position.sharding.device_set),
+            "mass": [float(np.sum(np.asarray(start.mass))), float(np.sum(np.asarray(p.mass)))],
+            "momentum": [momentum(start).sum(0).tolist(), momentum(p).sum(0).tolist()],
+            "momentum_scale": float(np.abs(momentum(start)).sum()),
+            "finite": bool(np.isfinite(np.asarray(p.position)).all()),
+            "distinct": int(np.unique(np.asarray(p.position), axis=0).shape[0])}
+
+
+def overflow():
+    """A compression that overflows the list (as ``tests/test_rollout.py``), on 4
+    devices: recovered by re-allocation, equal to a 4-device run allocated large."""
+    over = ['run.dtype="float64"', 'initial.velocity="rest"', "geometry.resolution=24",
+            'scene.effects=["periodic"]', "time.dt=0.002", "neighbors.capacity_multiplier=1.0",
+            "neighbors.skin_over_dx=0.3", "run.chunk_steps=20", "time.end_time=0.12"]
+
+    def converging(scene):
+        x = np.asarray(scene.particles.position)
+        v = -1.5 * np.sin(2 * np.pi * (x - 0.5)) / (2 * np.pi) * 2
+        return sphjax.SimState.create(scene.particles._replace(velocity=jnp.asarray(v)))
+
+    scene, small, a = run("taylor_green.toml", over, 4, state=converging)
+    _, large, b = run("taylor_green.toml", over, 4, state=converging, extra_capacity=40)
+    return {"reallocations": [small.reallocations, large.reallocations],
+            "small_vs_large": spread(a.particles.position, b.particles.position,
+                                     scene.spec.dx),
+            "density_max": float(a.particles.density.max())}
+
+
+def gradient(dtype="float64"):
+    """d(kinetic energy after 10 steps)/d(nu, shift_beta) of the Taylor-Green vortex
+    (res 16) through ``simulate``, on 1 and 4 devices."""
+    scene = sphjax.load(CONFIGS / "taylor_green.toml",
+                        ["geometry.resolution=16", f'run.dtype="{dtype}"'])
+    nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
+    state = scene.initial_state()
+    nbrs = nf.allocate(state.particles.position)
+
+    def energy(theta):
+        end, _ = sphjax.simulate(scene.spec, nf, scene.params._replace(**theta), state,
+                                 nbrs, 10)
+        p = end.particles
+        return 0.5 * jnp.sum(p.mass * jnp.sum(p.velocity**2, axis=-1))
+
+    theta = {k: getattr(scene.params, k) for k in ("nu", "shift_beta")}
+    out = {"x64": bool(jax.config.jax_enable_x64)}
+    for devices in (1, 4):
+        with sharding.on(devices):
+            g = jax.jit(jax.grad(energy))(theta)
+        out[str(devices)] = {k: float(v) for k, v in g.items()}
+        out["dtype"] = str(g["nu"].dtype)
+    return out
+
+
+def gradient_float32():
+    """``gradient`` in float32 (run with x64 off)."""
+    return gradient("float32")
+
+
+def resume():
+    """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on 1 device to
+    t = 0.1; against an uninterrupted 1-device run (float64)."""
+    from sphjax import checkpoint, cli
+
+    over = [*TG, 'run.dtype="float64"', "output.every_steps=20"]
+    sets = [a for o in over for a in ("--set", o)]
+    cfg = str(CONFIGS / "taylor_green.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        split, whole = Path(tmp) / "split", Path(tmp) / "whole"
+        rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
+                        "--max-steps", "40", "--no-progress"])]
+        at = int(checkpoint.load(split).state.step)
+        rc.append(cli.main(["run", "--resume", str(split), "--set", "run.devices=1",
+                            "--no-progress"]))
+        rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
+        a, b = checkpoint.load(split).state, checkpoint.load(whole).state
+        scene = sphjax.load(CONFIGS / "taylor_green.toml", over)
+        return {"rc": rc, "checkpoint_step": at, "steps": [int(a.step), int(b.step)],
+                "positions": spread(a.particles.position, b.particles.position,
+                                    scene.spec.dx),
+                "velocity": float(np.abs(np.asarray(a.particles.velocity)
+                                         - np.asarray(b.particles.velocity)).max())}
+
+
+CASES = {f.__name__: f for f in (taylor_green, bend, channel, carried, overflow, gradient,
+                                  gradient_float32, resume)}
+
+if __name__ == "__main__":
+    assert jax.device_count() == 4, jax.devices()
+    print(json.dumps(CASES[sys.argv[1]]()))

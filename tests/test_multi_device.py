@@ -1,0 +1,127 @@
+"""The same result on 1 and 4 devices (``run.devices``, ``sphjax.sharding``; issue 29).
+
+Each case runs in a process of its own that sees 4 CPU devices
+(``tests/multi_device_cases.py``), so the rest of the suite keeps one. On 4 devices the
+neighbour list's rows are split between them and XLA's partitioner gathers what a
+device's pairs read from the others; the arithmetic of a pair is the same, so float64
+results agree to round-off of a different order of adds (measured: 2e-13 dx after 60
+Taylor-Green steps). Float32 differs in its last bits from the first step and chaotic
+flows grow that, so a float32 run is held to float32's own round-off: its distance to
+the float64 run, as the 1-device float32 run's.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).with_name("multi_device_cases.py")
+
+
+def case(name: str, x64: bool = True) -> dict:
+    env = dict(os.environ, JAX_ENABLE_X64="1" if x64 else "0")
+    out = subprocess.run([sys.executable, str(SCRIPT), name], env=env, capture_output=True,
+                         text=True, timeout=900, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_taylor_green_on_4_devices_equals_1_device():
+    got = case("taylor_green")
+    for dtype in ("float64", "float32"):  # the runs were split, and ran to the end
+        assert got[f"sharded_{dtype}_4"] == 4 and got[f"sharded_{dtype}_1"] == 1
+        assert got[f"steps_{dtype}_4"] == got[f"steps_{dtype}_1"] == 60
+    # float64: round-off of a different order of adds (measured 2e-13 dx); the issue's
+    # bound is 1e-3 dx
+    assert got["float64_4_vs_1"] < 1e-9
+    # float32: as close to the float64 run as the 1-device float32 run is (both ~2e-3 dx
+    # after 60 steps, measured); a wrong sum over a device's rows would be O(1) dx
+    assert got["float32_4_vs_float64"] < 1.5 * got["float32_1_vs_float64"] + 1e-4
+    assert got["float32_4_vs_1"] < 1e-2
+
+
+def test_open_channel_on_4_devices_keeps_kinds_and_bookings():
+    got = case("channel")
+    assert got["steps"][0] == got["steps"][1]
+    assert got["kinds_changed"] > 50  # particles did enter, leave and get recycled
+    assert got["same_kinds"]  # every slot the same kind: none lost or doubled
+    assert got["mass_in"][0] > 0 and got["mass_out"][0] > 0
+    assert got["mass_in"][0] == got["mass_in"][1]  # sums of whole particle masses:
+    assert got["mass_out"][0] == got["mass_out"][1]  # the same crossings, exactly
+    assert got["positions"] < 1e-2  # float32 (measured 4e-4 dx after 579 steps)
+
+
+@pytest.mark.slow  # compiling the bend for 4 devices takes ~2 min on 2 cores
+def test_bend_on_4_devices_keeps_kinds_and_positions():
+    got = case("bend")
+    assert got["steps"][0] == got["steps"][1] > 10
+    assert got["same_kinds"]
+    assert got["mass_in"][0] == got["mass_in"][1]
+    assert got["mass_out"][0] == got["mass_out"][1]
+    assert got["positions"] < 1e-2  # float32 (measured 8e-6 dx after 16 steps)
+
+
+def test_flow_across_every_row_block_conserves_mass_and_momentum():
+    got = case("carried")
+    assert got["sharded"] == 4 and got["time"] == pytest.approx(1.2)
+    assert got["n"][0] == got["n"][1] == got["distinct"]  # no slot lost or doubled
+    assert got["mass"][1] == pytest.approx(got["mass"][0], rel=1e-14)
+    # pairwise antisymmetric forces in a periodic box: momentum to float64 round-off of
+    # ~700 steps of sums of 256 terms
+    for p0, p1 in zip(got["momentum"][0], got["momentum"][1], strict=True):
+        assert abs(p1 - p0) < 1e-12 * got["momentum_scale"]
+
+
+def test_overflow_on_4_devices_is_recovered_and_matches_large_allocation():
+    got = case("overflow")
+    assert got["reallocations"][0] >= 1 and got["reallocations"][1] == 0
+    assert got["density_max"] > 1.05  # the particles did pile up
+    assert got["small_vs_large"] < 1e-9  # float64, only the padded slots differ
+
+
+def test_gradient_on_4_devices_equals_1_device():
+    f64 = case("gradient")
+    f32 = case("gradient_float32", x64=False)  # the mode users run
+    assert f64["x64"] and f64["dtype"] == "float64"
+    assert not f32["x64"] and f32["dtype"] == "float32"
+    for name in ("nu", "shift_beta"):
+        one, four = f64["1"][name], f64["4"][name]
+        assert one != 0 and abs(four - one) < 1e-6 * abs(one)  # the issue's bound
+        # float32: both device counts within float32's round-off of the float64
+        # gradient (measured: 4e-7 relative for nu, 3e-6 for shift_beta)
+        for got in (f32["1"][name], f32["4"][name]):
+            assert abs(got - one) < 1e-4 * abs(one)
+
+
+def test_checkpoint_of_4_devices_resumes_on_1_device():
+    got = case("resume")
+    assert got["rc"] == [0, 0, 0]
+    assert got["checkpoint_step"] == 40 and got["steps"] == [60, 60]
+    assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
+
+
+@pytest.mark.parametrize("value, message", [
+    ('"two"', 'run.devices: \'two\'; accepted: a positive integer or "all"'),
+    ("0", "run.devices: must be >= 1, got 0"),
+    ("true", "run.devices: True; accepted"),
+])
+def test_bad_device_count_is_a_one_line_config_error(value, message):
+    import sphjax
+
+    with pytest.raises(sphjax.ConfigError) as info:
+        sphjax.load(SCRIPT.parents[1] / "configs" / "taylor_green.toml",
+                    [f"run.devices={value}"])
+    assert message in str(info.value) and "\n" not in str(info.value)
+
+
+def test_more_devices_than_there_are_says_how_to_get_them():
+    from sphjax import sharding
+
+    assert sharding.device_count("all", available=3) == 3
+    assert sharding.mesh_for(1) is None  # one device: no mesh, the plain program
+    with pytest.raises(ValueError, match="run.devices: 4 devices asked, 1 available.*"
+                       "xla_force_host_platform_device_count=4"):
+        sharding.device_count(4, available=1)
