@@ -48,6 +48,7 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
+from sphjax.sharding import map_rows, row_devices
 
 PEC = partition.PartitionErrorCode
 
@@ -233,6 +234,13 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         return (jnp.concatenate([a_first, b_first], -1),
                 jnp.concatenate([a_len, b_len], -1))
 
+    def block_rows_for(n: int) -> tuple[int, int]:
+        """(rows a block, blocks) of a full build: ``even_blocks``, the rows a block
+        rounded up to a multiple of the devices the rows are split over."""
+        rows_a_block, n_blocks = even_blocks(n, block)
+        d = row_devices()
+        return min(-(-rows_a_block // d) * d, n), n_blocks
+
     def build(position, max_neighbors: int, width: int, mode: str = "full", into=None):
         """mode "size": the most candidates of a particle; "count": (None, most pairs of a
         row, most candidates); "full": (idx (N, K), most pairs, most candidates), written
@@ -258,8 +266,9 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         c, order, rank, count, start, pos_s = sorted_cells
         t = jnp.arange(width, dtype=jnp.int32)
 
-        def one_block(rows, real):
+        def one_block(rows, real, position=position, sorted_cells=sorted_cells):
             """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding."""
+            c, order, rank, count, start, pos_s = sorted_cells
             x = position[rows]
             first, length = stretches(x, c[rows], start, count)  # (B, 2R)
             total = jnp.sum(length, axis=-1)
@@ -310,14 +319,16 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             got = jax.lax.map(lambda r: one_block(jnp.minimum(r, n - 1), r < n), blocks)
             return jax.tree.map(jnp.max, got) if mode == "size" else \
                 (None, *jax.tree.map(jnp.max, got))
-        rows_a_block, n_blocks = even_blocks(n, block)
+        rows_a_block, n_blocks = block_rows_for(n)
         real = jnp.ones(rows_a_block, bool)
 
         def body(i, carry):
             idx, most, longest = carry
             first_row = jnp.minimum(i * rows_a_block, n - rows_a_block).astype(jnp.int32)
             rows = first_row + jnp.arange(rows_a_block, dtype=jnp.int32)
-            out, m, lng = one_block(rows, real)
+            # on several devices (``sphjax.sharding``) each builds its share of the rows
+            out, m, lng = map_rows(one_block, (rows, real), (position, sorted_cells),
+                                   maxima=2)
             idx = jax.lax.dynamic_update_slice(idx, out, (first_row, jnp.int32(0)))
             return idx, jnp.maximum(most, m), jnp.maximum(longest, lng.astype(jnp.int32))
 
@@ -362,7 +373,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         sorted_cells = jax.lax.cond(
             stale, sort_by_cell,
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
-        n_blocks = even_blocks(n, block)[1]
+        n_blocks = block_rows_for(n)[1]
         idx, most, longest = fill(position, sorted_cells, k, width, "full", nbrs.idx,
                                   jnp.where(stale, n_blocks, 0))
         error = jnp.where(stale, flags(nbrs.error.code, most, longest, k, width).code,

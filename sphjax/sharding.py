@@ -76,3 +76,31 @@ def split_rows(x):
     return jax.lax.with_sharding_constraint(
         x, PartitionSpec(AXIS, *([None] * (x.ndim - 1))))
 
+
+
+def row_devices() -> int:
+    """Devices the current mesh splits rows over (1 outside such a mesh)."""
+    mesh = jax.sharding.get_abstract_mesh()
+    return int(mesh.shape[AXIS]) if AXIS in mesh.axis_names else 1
+
+
+def map_rows(fn, rows: tuple, shared: tuple = (), maxima: int = 0):
+    """``fn(*rows, *shared)`` for per-row arrays ``rows`` (leading axis B), each device
+    taking B / D of the rows (``jax.shard_map``) and every device all of the arrays
+    ``shared`` (a pytree): the results are per-row arrays split as the rows, except the
+    last ``maxima``, scalars reduced by a maximum over the devices. Outside a mesh, or
+    when D does not divide B, it is ``fn(*rows, *shared)``."""
+    d = row_devices()
+    if d == 1 or rows[0].shape[0] % d:
+        return fn(*rows, *shared)
+    per_row = PartitionSpec(AXIS)
+
+    def local(*args):
+        out = fn(*args)
+        head, tail = out[:len(out) - maxima], out[len(out) - maxima:]
+        return (*head, *(jax.lax.pmax(m, AXIS) for m in tail))
+
+    count = len(jax.eval_shape(fn, *rows, *shared))
+    specs = tuple(per_row if i < count - maxima else PartitionSpec() for i in range(count))
+    in_specs = (per_row,) * len(rows) + jax.tree.map(lambda _: PartitionSpec(), shared)
+    return jax.shard_map(local, in_specs=in_specs, out_specs=specs)(*rows, *shared)

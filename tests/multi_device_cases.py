@@ -11,6 +11,7 @@ float32, ``run.dtype``), off for ``gradient_float32``, the mode users run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -139,11 +140,12 @@ def overflow():
             "density_max": float(a.particles.density.max())}
 
 
-def gradient(dtype="float64"):
+def gradient_float32():
     """d(kinetic energy after 10 steps)/d(nu, shift_beta) of the Taylor-Green vortex
-    (res 16) through ``simulate``, on 1 and 4 devices."""
+    (res 16) through ``simulate`` in float32 (run with x64 off, as users run), on 1 and 4
+    devices."""
     scene = sphjax.load(CONFIGS / "taylor_green.toml",
-                        ["geometry.resolution=16", f'run.dtype="{dtype}"'])
+                        ["geometry.resolution=16", 'run.dtype="float32"'])
     nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
     state = scene.initial_state()
     nbrs = nf.allocate(state.particles.position)
@@ -164,9 +166,24 @@ def gradient(dtype="float64"):
     return out
 
 
-def gradient_float32():
-    """``gradient`` in float32 (run with x64 off)."""
-    return gradient("float32")
+def calibration():
+    """``sphjax.calibrate``'s loss and gradient in log C_s, log C_I (``shear_les``,
+    float64, 6 steps, synthetic data) with ``run.devices`` = 1 and 4."""
+    from sphjax import calibrate as cal
+
+    out = {}
+    for devices in (1, 4):
+        scene = sphjax.load(CONFIGS / "shear_les.toml",
+                            ['run.dtype="float64"', f"run.devices={devices}"])
+        prob = cal.Problem(scene, cal.scene_stations(scene), None, 6)
+        truth = scene.params._replace(les_cs=np.float64(0.12), les_ci=np.float64(0.00066))
+        prob = dataclasses.replace(prob, data=cal.synthetic_data(prob, truth))
+        theta = jnp.log(jnp.asarray([0.16, 0.001]))
+        (value, aux), grad = prob.value_and_grad(("les_cs", "les_ci"))(
+            theta, scene.params, jnp.asarray(prob.data.v))
+        out[str(devices)] = {"loss": float(value), "grad": [float(g) for g in grad],
+                             "overflow": bool(aux["overflow"])}
+    return out
 
 
 def resume():
@@ -194,8 +211,8 @@ def resume():
                                          - np.asarray(b.particles.velocity)).max())}
 
 
-CASES = {f.__name__: f for f in (taylor_green, bend, channel, carried, overflow, gradient,
-                                  gradient_float32, resume)}
+CASES = {f.__name__: f for f in (taylor_green, bend, channel, carried, overflow,
+                                  gradient_float32, calibration, resume)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

@@ -82,18 +82,22 @@ def test_overflow_on_4_devices_is_recovered_and_matches_large_allocation():
     assert got["small_vs_large"] < 1e-9  # float64, only the padded slots differ
 
 
-def test_gradient_on_4_devices_equals_1_device():
-    f64 = case("gradient")
-    f32 = case("gradient_float32", x64=False)  # the mode users run
-    assert f64["x64"] and f64["dtype"] == "float64"
-    assert not f32["x64"] and f32["dtype"] == "float32"
+def test_float32_gradient_on_4_devices_equals_1_device():
+    got = case("gradient_float32", x64=False)  # the mode users run
+    assert not got["x64"] and got["dtype"] == "float32"
     for name in ("nu", "shift_beta"):
-        one, four = f64["1"][name], f64["4"][name]
-        assert one != 0 and abs(four - one) < 1e-6 * abs(one)  # the issue's bound
-        # float32: both device counts within float32's round-off of the float64
-        # gradient (measured: 4e-7 relative for nu, 3e-6 for shift_beta)
-        for got in (f32["1"][name], f32["4"][name]):
-            assert abs(got - one) < 1e-4 * abs(one)
+        one, four = got["1"][name], got["4"][name]
+        # float32 round-off of 10 steps (measured 3e-7 relative or less)
+        assert one != 0 and abs(four - one) < 1e-4 * abs(one)
+
+
+def test_calibration_loss_and_gradient_on_4_devices_equal_1_device():
+    got = case("calibration")
+    one, four = got["1"], got["4"]
+    assert not one["overflow"] and not four["overflow"] and one["loss"] > 0
+    assert abs(four["loss"] - one["loss"]) < 1e-9 * one["loss"]  # float64 round-off
+    for g1, g4 in zip(one["grad"], four["grad"], strict=True):  # the issue's bound for
+        assert g1 != 0 and abs(g4 - g1) < 1e-6 * abs(g1)  # a rollout's float64 gradient
 
 
 def test_checkpoint_of_4_devices_resumes_on_1_device():

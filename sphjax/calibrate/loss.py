@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax import diagnostics, neighbors, rollout
+from sphjax import diagnostics, neighbors, rollout, sharding
 from sphjax.calibrate.data import ProfileData, data_from_profiles
 from sphjax.calibrate.loop import _check_aux, from_theta, to_theta
 from sphjax.diagnostics import Accumulators, StationSpec
@@ -210,9 +210,17 @@ class Problem:
         key = self._baked(names)
         if key not in self._compiled:
             loss = make_loss(self)
-            self._compiled[key] = jax.jit(jax.value_and_grad(
+            fn = jax.jit(jax.value_and_grad(
                 lambda th, base, target: loss(from_theta(th, base, names), target),
                 has_aux=True))
+            mesh = sharding.mesh_for(self.scene.config["run"]["devices"])
+            if mesh is not None:  # run.devices: traced and run with the rows split
+                jitted = fn
+
+                def fn(th, base, target):
+                    with sharding.using(mesh):
+                        return jitted(th, base, target)
+            self._compiled[key] = fn
         return self._compiled[key]
 
     def _baked(self, names: tuple) -> tuple:
@@ -236,7 +244,8 @@ def spin_up(scene, steps: int, state=None):
     if steps <= 0:
         return state
     chunk = math.gcd(int(steps), int(scene.config["run"]["chunk_steps"]))
-    runner = rollout.Runner(scene.spec, chunk_steps=chunk)
+    runner = rollout.Runner(scene.spec, chunk_steps=chunk,
+                            devices=scene.config["run"]["devices"])
     return runner.run(scene.params, state, float("inf"), max_steps=int(steps))
 
 
