@@ -17,7 +17,9 @@ chunk), and the share of the step's device time in collectives (all-gather, all-
 collective-permute, all-to-all; from one profiled chunk). ``--weak``: the same box with
 about ``devices`` times the particles on ``devices`` devices.
 Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
-particles) and ``bend`` (``configs/bend_re43000_cpu.toml``).
+particles), ``bend`` (``configs/bend_re43000_cpu.toml``) and ``bend:blocked`` (the same
+with its rates in blocks of 4,096 rows, the layout ``neighbors.blocked = "auto"`` takes
+for the paper's 4 M particles).
 """
 
 from __future__ import annotations
@@ -59,9 +61,13 @@ def scene_for(case: str):
     name, _, side = case.partition(":")
     if name == "box":
         return _box(sphjax, int(side or 31))
-    if name == "bend":
-        return _bend(sphjax)
-    raise SystemExit(f"--cases: {case!r}; accepted: box:SIDE, bend")
+    if name == "bend" and side in ("", "blocked"):
+        if not side:
+            return _bend(sphjax)
+        scene = sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml",
+                            ["neighbors.blocked=true", "neighbors.block_rows=4096"])
+        return scene, scene.initial_state()
+    raise SystemExit(f"--cases: {case!r}; accepted: box:SIDE, bend, bend:blocked")
 
 
 def collective_share(runner, params, state, out: Path) -> float:
@@ -94,6 +100,8 @@ def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     scene, state = scene_for(case)
     runner = sphjax.Runner(scene.spec, chunk_steps=steps, devices=devices)
     runner.allocate(state)
+    n = state.particles.n
+    state = runner.place(state)  # laid out as the chunk's outputs
     t0 = time.perf_counter()
     with sharding.using(runner.mesh):
         exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
@@ -109,7 +117,6 @@ def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
         times.append((time.perf_counter() - t0) / steps)
     share = collective_share(runner, scene.params, state,
                              ROOT / "runs" / "bench_devices" / f"{case}_{devices}")
-    n = state.particles.n
     return {"case": case, "n": n, "devices": devices, "compile_s": compile_s,
             "s_per_step": statistics.median(times), "spread": (min(times), max(times)),
             "bytes_per_particle": mem["total"] / n if mem else float("nan"),

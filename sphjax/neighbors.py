@@ -182,6 +182,10 @@ def gather_pairs(idx, position, displacement, dense: bool = True, rows=None) -> 
     from them must be multiplied by (or selected with) the mask.
     """
     n = position.shape[0]
+
+    def take(i):  # indices >= 0 (N reads the last row): no negative-index wrap
+        return position.at[i].get(mode="clip", wrap_negative_indices=False)
+
     if dense:
         rows = jnp.arange(idx.shape[0]) if rows is None else rows
         mask = (idx < n) & (rows < n)[:, None]
@@ -189,13 +193,13 @@ def gather_pairs(idx, position, displacement, dense: bool = True, rows=None) -> 
         a = jnp.broadcast_to(rows[:, None], idx.shape)
         b = jnp.where(mask, idx, a)
         # the receiving side of a dense row is a broadcast, not a gather
-        x_ab = displacement(position[rows][:, None, :], position[b])
+        x_ab = displacement(take(rows)[:, None, :], take(b))
     else:
         a, b = idx[0], idx[1]
         mask = (a < n) & (b < n)
         a = jnp.where(mask, a, 0)
         b = jnp.where(mask, b, a)
-        x_ab = displacement(position[a], position[b])
+        x_ab = displacement(take(a), take(b))
         rows = None
     r = safe_norm(x_ab)  # self and padded slots have r = 0, where sqrt' is infinite
     return Pairs(a, b, mask, x_ab, r, rows)
@@ -218,11 +222,14 @@ def take_b(pairs: Pairs, *values):
     pairs.shape + trailing. All are gathered in one pass over stacked columns (one
     gather of F columns is several times cheaper than F gathers on a CPU); integer
     arrays travel as floats of the first array's dtype, exact for small integers such
-    as ``Particles.kind``."""
+    as ``Particles.kind``. A padding index N (a masked slot) reads the last particle."""
     dtype = next(v.dtype for v in values if jnp.issubdtype(v.dtype, jnp.floating))
     n = values[0].shape[0]
     cols = [v.reshape(n, -1).astype(dtype) for v in values]
-    got = jnp.concatenate(cols, axis=1)[pairs.b]
+    # XLA's gather clamps its indices itself ("clip"), so there is no negative-index wrap
+    # or bounds handling per element
+    got = jnp.concatenate(cols, axis=1).at[pairs.b].get(mode="clip",
+                                                        wrap_negative_indices=False)
     out, start = [], 0
     for v, c in zip(values, cols, strict=True):
         part = got[..., start:start + c.shape[1]].reshape(pairs.b.shape + v.shape[1:])

@@ -337,6 +337,7 @@ class Runner:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
         tries = 0
+        state = self.place(state)
         while True:
             with sharding.using(self.mesh):  # traced (once) and run under the mesh
                 new_state, new_neighbors, new_acc = self._chunk(params, state,
@@ -358,6 +359,21 @@ class Runner:
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
         self.acc = new_acc
         return new_state
+
+    def place(self, state: SimState) -> SimState:
+        """On several devices (``devices``), ``state`` and the runner's list and sums laid
+        out as the chunk's outputs are (``sharding.place``), so that the chunk compiles
+        once; ``state`` itself on one device."""
+        if self.mesh is None:
+            return state
+        n = state.particles.n
+        # blocked rates slice the list's rows block by block, which a list split over
+        # the devices would have to gather whole: it stays whole on each (measured,
+        # docs/multi_device.md)
+        rows = None if self.spec.neighbors.blocked else n
+        self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
+        self.acc = sharding.place(self.acc, self.mesh, n)
+        return sharding.place(state, self.mesh, n)
 
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report

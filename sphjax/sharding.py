@@ -104,3 +104,24 @@ def map_rows(fn, rows: tuple, shared: tuple = (), maxima: int = 0):
     specs = tuple(per_row if i < count - maxima else PartitionSpec() for i in range(count))
     in_specs = (per_row,) * len(rows) + jax.tree.map(lambda _: PartitionSpec(), shared)
     return jax.shard_map(local, in_specs=in_specs, out_specs=specs)(*rows, *shared)
+
+
+def place(tree, mesh: Mesh | None, n: int | None):
+    """The arrays of ``tree`` on ``mesh``: those with ``n`` rows split by rows where the
+    devices divide ``n`` (JAX places only even splits), the rest (all for ``n`` None)
+    whole on every device. A run places its state and list so before its first chunk,
+    the layout the chunk's outputs have, so that the chunk compiles once."""
+    if mesh is None:
+        return tree
+    from jax.sharding import NamedSharding
+
+    even = n is not None and n % mesh.shape[AXIS] == 0
+
+    def put(a):
+        if not isinstance(a, jax.Array):
+            return a
+        split = even and a.ndim >= 1 and a.shape[0] == n
+        spec = PartitionSpec(AXIS) if split else PartitionSpec()
+        return jax.device_put(a, NamedSharding(mesh, spec))
+
+    return jax.tree.map(put, tree)

@@ -184,3 +184,44 @@ def test_auto_picks_both_ends_where_a_scene_has_rows_of_its_own():
     blocked = box_scene(SETS["eq. 9 with diffusion and shifting, fixed dt"],
                         neighbors={"blocked": True}).spec.neighbors
     assert blocked.once and blocked.blocked  # blocked rates list each pair once too
+
+
+@pytest.mark.parametrize("final", [False, True], ids=["density", "final"])
+def test_a_block_context_equals_the_pair_context_on_its_pairs(final):
+    """The blocks' context (``strategy.block_pair_context``: the list's own indices as
+    the other ends, padding N included, and one gather of every neighbour column) has
+    the values of ``pair_context`` on every pair of a block, padding rows (N, the
+    shifted last block) and padded slots masked alike, and finite values where masked
+    (they are multiplied by the mask)."""
+    from sphjax.neighbors import gather_pairs, make_space
+    from sphjax.physics.strategy import block_pair_context, pair_context
+    from sphjax.physics.terms import Fields
+
+    sc = box_scene(SETS["kernel sum, artificial stress, adaptive dt"])
+    spec = with_pairs(sc.spec, True, True)
+    p = perturbed(sc)
+    n = p.n
+    idx = neighbor_fn(spec.domain, spec.neighbors).allocate(p.position).idx
+    assert bool(jnp.any(idx[-40:] == n))  # the block has padded slots
+    rho = p.density * 1.01
+    v_visc = p.velocity + 0.01
+    fields = Fields(rho, 2.0 * rho, v_visc if final else None)
+    first = n - 40
+    rows = jnp.arange(first, n, dtype=jnp.int32).at[:3].set(n)  # 3 padding rows
+    ib = idx[first:]
+    displacement, _ = make_space(spec.domain)
+    got = block_pair_context(spec, ib, rows, p, fields, displacement, False, n, final,
+                             None)
+    want = pair_context(spec, gather_pairs(ib, p.position, displacement, True, rows), p,
+                        fields, False, n, final, True)
+    mask = np.asarray(want.mask)
+    assert np.array_equal(np.asarray(got.mask), mask) and 0 < mask.sum() < mask.size
+    assert np.array_equal(np.asarray(got.rows), np.asarray(want.pairs.rows))
+    names = ["x_ab", "r", "grad_f", "m_b", "v_ab", "v_ab_viscous", "v_b", "within"]
+    names += ["rho_a", "rho_b", "p_a", "p_b"] if final else []
+    for name in names:
+        a, b = (np.broadcast_to(np.asarray(getattr(c, name)), mask.shape
+                                + np.shape(getattr(c, name))[2:]) for c in (got, want))
+        assert np.all(np.isfinite(a)), name
+        assert np.array_equal(a[mask], b[mask]), name
+    assert np.array_equal(np.asarray(got.pairs.b)[mask], np.asarray(want.pairs.b)[mask])

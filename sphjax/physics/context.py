@@ -196,18 +196,21 @@ class Tape:
 
     def accumulate(self, ops, rows, b, other):
         """Add (or take the max of) a block's row results ``rows`` (B, ...) at its rows
-        and of per-pair ``other`` (B, K, ...) at the pairs' other ends ``b``."""
+        and of per-pair ``other`` (B, K, ...) at the pairs' other ends ``b`` (N, a
+        padded slot, is dropped)."""
         i = len(self.taken)
 
         def add(o, acc, row, pair):
             if acc is None:
                 acc = jnp.zeros((self.n,) + row.shape[1:], row.dtype)
             at_rows = acc.at[self.rows]
-            acc = at_rows.add(row, mode="drop") if o == "sum" else at_rows.max(
-                row, mode="drop")
+            acc = at_rows.add(row, mode="drop", wrap_negative_indices=False) \
+                if o == "sum" else at_rows.max(row, mode="drop", wrap_negative_indices=False)
+            # a padded slot's other end is N: its (masked) share is dropped
             flat = pair.reshape((b.size,) + pair.shape[b.ndim:])
             at_b = acc.at[b.reshape(-1)]
-            return at_b.add(flat) if o == "sum" else at_b.max(flat)
+            kw = dict(mode="drop", wrap_negative_indices=False)
+            return at_b.add(flat, **kw) if o == "sum" else at_b.max(flat, **kw)
 
         if self.given is None:
             acc = jax.tree.map(lambda o, row, pair: add(o, None, row, pair), ops, rows, other)

@@ -33,9 +33,10 @@ import jax
 import jax.numpy as jnp
 
 from sphjax import kernels
-from sphjax.neighbors import even_blocks, gather_pairs, make_space, take_a, take_b
+from sphjax.neighbors import Pairs, even_blocks, gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
+from sphjax.safe import safe_norm
 from sphjax.sharding import split_rows
 from sphjax.state import Kind, Particles
 
@@ -105,6 +106,53 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
         h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs,
         n=n, rows=slice(None) if pairs.rows is None else pairs.rows, particles=particles,
         fields=fields, once=once, tape=tape)
+
+
+def block_pair_context(spec, idx, rows, particles: Particles, fields: Fields,
+                       displacement, with_kind: bool, n: int, final: bool,
+                       tape: Tape) -> PairContext:
+    """``pair_context`` of one block of a list that holds each pair once (no walls, no
+    open boundaries: ``why_not_once``), ``idx`` its (B, K) slice and ``rows`` its
+    particles (N for a padding row), built for the blocks' loop, where XLA would
+    otherwise recompute the neighbour indices inside every gather and scatter that
+    reads them: the pairs' other ends are ``idx`` itself, padding N included (a padded
+    slot reads the last particle, is masked, and its shares are dropped by the tape's
+    scatters), and every neighbour-side column, positions included, comes in one
+    gather. Every unmasked value equals ``pair_context``'s, and masked ones are
+    finite, so the sums are the same."""
+    mask = (idx < n) & (rows < n)[:, None]
+    own = jnp.minimum(rows, n - 1)
+    v_visc = fields.viscous_velocity if final else None
+    cols = [particles.position, particles.mass, particles.velocity]
+    if final:
+        cols += [fields.density, fields.pressure]
+    if v_visc is not None:
+        cols.append(v_visc)
+    if with_kind:
+        cols.append(particles.kind)
+    pairs = Pairs(jnp.broadcast_to(own[:, None], idx.shape), idx, mask, None, None, own)
+    if final:
+        got = take_b(pairs, *cols)
+    else:  # the velocities apart: a kernel sum reads none, and XLA drops their gather
+        got = take_b(pairs, *cols[:2], *cols[3:])
+        got = got[:2] + take_b(pairs, cols[2]) + got[2:]
+    x_b, m_b, v_b = got[:3]
+    rho_b, p_b = got[3:5] if final else (None, None)
+    kind_b = got[-1] if with_kind else None
+    x_ab = displacement(take_a(pairs, particles.position), x_b)
+    r = safe_norm(x_ab)  # the last row's padded slots have r = 0, where sqrt' is infinite
+    pairs = pairs._replace(x_ab=x_ab, r=r)
+    v_ab = take_a(pairs, particles.velocity) - v_b
+    v_ab_viscous = v_ab if v_visc is None else take_a(pairs, v_visc) - got[5]
+    return PairContext(
+        mask=mask, within=mask & (r < spec.h), x_ab=x_ab, r=r,
+        grad_f=kernels.grad_factor(r, spec.h, spec.dim), m_b=m_b,
+        rho_a=take_a(pairs, fields.density) if final else None, rho_b=rho_b,
+        p_a=take_a(pairs, fields.pressure) if final else None, p_b=p_b, v_ab=v_ab,
+        v_ab_viscous=v_ab_viscous, kind_a=take_a(pairs, particles.kind) if with_kind
+        else None, kind_b=kind_b, h_smooth=spec.smoothing_length,
+        eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs, n=n, rows=own,
+        particles=particles, fields=fields, once=True, tape=tape)
 
 
 def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
@@ -248,8 +296,10 @@ class Evaluation:
 
         def block_context(first, rows, tape):
             ib = jax.lax.dynamic_slice_in_dim(self.idx, first, rows.shape[0], axis=0)
-            return pair_context(s.spec, self._pairs(ib, rows), p, fields, s.with_kind, n,
-                                final, True, tape)
+            # as self._pairs, a run over several devices splits the rows between them
+            ib, rows = split_rows(ib), split_rows(rows)
+            return block_pair_context(s.spec, ib, rows, p, fields, self.displacement,
+                                      s.with_kind, n, final, tape)
 
         def replay_context(tape):
             none = jnp.zeros((n, 0), p.position.dtype)  # no pairs: the sums are taped
