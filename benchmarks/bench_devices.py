@@ -25,10 +25,6 @@ for the paper's 4 M particles).
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
-import gzip
-import json
 import os
 import statistics
 import sys
@@ -73,18 +69,11 @@ def scene_for(case: str):
 def collective_share(runner, params, state, out: Path) -> float:
     """Fraction of the traced device time of one chunk spent in collectives."""
     import jax
+    from bench_ops import op_times
 
     with jax.profiler.trace(str(out), create_perfetto_trace=True):
         jax.block_until_ready(runner.advance(params, state, 1e9))
-    trace = sorted(glob.glob(f"{out}/**/perfetto_trace.json.gz", recursive=True),
-                   key=os.path.getmtime)[-1]
-    events = json.load(gzip.open(trace))
-    events = events["traceEvents"] if isinstance(events, dict) else events
-    total = collections.Counter()
-    for e in events:
-        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "Pjit",
-                                                             "np.asarray")):
-            total[e["name"]] += e.get("dur", 0)
+    total = op_times(out)
     coll = sum(v for k, v in total.items() if any(c in k for c in COLLECTIVES))
     return coll / max(sum(total.values()), 1)
 

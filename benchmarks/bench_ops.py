@@ -38,6 +38,20 @@ def timed(fn, *args):
     return time.perf_counter() - t0
 
 
+def op_times(out: Path) -> collections.Counter:
+    """Microseconds per XLA op (name) in the newest profiler trace under ``out``."""
+    trace = sorted(glob.glob(f"{out}/**/perfetto_trace.json.gz", recursive=True),
+                   key=os.path.getmtime)[-1]
+    events = json.load(gzip.open(trace))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    total = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(
+                ("$", "ThunkExecutor", "Pjit", "np.asarray")):
+            total[e["name"]] += e.get("dur", 0)
+    return total
+
+
 def top_ops(fn, args, hlo: str, out: Path, calls: int, top: int):
     """(name, ms per call, op_name) of the ``top`` slowest XLA ops of ``fn(*args)``."""
     import jax
@@ -45,14 +59,7 @@ def top_ops(fn, args, hlo: str, out: Path, calls: int, top: int):
     with jax.profiler.trace(str(out), create_perfetto_trace=True):
         for _ in range(calls):
             jax.block_until_ready(fn(*args))
-    trace = sorted(glob.glob(f"{out}/**/perfetto_trace.json.gz", recursive=True),
-                   key=os.path.getmtime)[-1]
-    events = json.load(gzip.open(trace))
-    events = events["traceEvents"] if isinstance(events, dict) else events
-    total = collections.Counter()
-    for e in events:
-        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "Pjit")):
-            total[e["name"]] += e.get("dur", 0)
+    total = op_times(out)
     source = {}
     for line in hlo.splitlines():
         m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]+)\"", line)

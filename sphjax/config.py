@@ -16,8 +16,11 @@ from typing import Any
 from sphjax.effects import EFFECTS  # jax-free: validating a scene imports no JAX
 
 REQUIRED = object()
-#: neighbors.blocked = "auto" evaluates the rates in blocks above this many particles: the
-#: whole-list rates' temporaries are ~30 KB a particle in 3D (4 GB here), blocked ~2 KB
+#: neighbors.blocked = "auto" evaluates the rates of a list with both ends in blocks above
+#: this many particles: the whole-list rates' temporaries are ~30 KB a particle in 3D (4 GB
+#: here), blocked ~2 KB. A list with each pair once is blocked at any size
+#: (``scene._with_pairs``: as fast as its whole-list rates from 8k particles, at a tenth
+#: of the memory; docs/performance.md)
 AUTO_BLOCKED_ABOVE = 131_072
 
 
@@ -214,8 +217,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      choices=("cells", "jax_md")),
         "blocked": Key((bool, str), "auto", "evaluate the rates in blocks of "
                        "neighbors.block_rows rows (bounded memory: no temporary grows with "
-                       "N; dense only); false = whole-list rates; \"auto\" = blocked above "
-                       f"{AUTO_BLOCKED_ABOVE:,} particles (dense lists)",
+                       "N; dense only); false = whole-list rates; \"auto\" = blocked where "
+                       "the list holds each pair once (neighbors.pairs), and above "
+                       f"{AUTO_BLOCKED_ABOVE:,} particles otherwise (dense lists)",
                        choices=(True, False, "auto")),
         "block_rows": Key(int, 16384, "rows a block of the list build (and of the rates "
                           "when blocked)", lo=1),

@@ -333,7 +333,8 @@ def build(cfg: dict, source: str = "") -> Scene:
 
 
 def _with_pairs(cfg: dict, spec: Spec) -> Spec:
-    """``spec`` with ``neighbors.once`` from ``neighbors.pairs``."""
+    """``spec`` with ``neighbors.once`` from ``neighbors.pairs``, and blocked rates with it
+    where ``neighbors.blocked`` is "auto"."""
     mode = cfg["neighbors"]["pairs"]
     if mode == "both":
         return spec
@@ -345,8 +346,11 @@ def _with_pairs(cfg: dict, spec: Spec) -> Spec:
             raise config_mod.ConfigError(f"neighbors.pairs: 'once' is not possible here: "
                                          f"{why}; accepted: 'both' or 'auto'")
         return spec
-    return dataclasses.replace(spec, neighbors=dataclasses.replace(spec.neighbors,
-                                                                   once=True))
+    # blocked rates with each pair once cost what whole-list rates do, in a tenth of the
+    # memory (docs/performance.md): "auto" takes them at every size
+    blocked = spec.neighbors.blocked or cfg["neighbors"]["blocked"] == "auto"
+    return dataclasses.replace(spec, neighbors=dataclasses.replace(
+        spec.neighbors, once=True, blocked=blocked))
 
 
 def _reordered(layout: geometry.Layout, order) -> geometry.Layout:

@@ -78,15 +78,57 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
     too; before that rho_a, rho_b, p_a, p_b are None and v_ab_viscous is v_ab. Pairs with
     a parked end are masked under open boundaries: parked particles neither receive nor
     give anything."""
-    v_visc = fields.viscous_velocity if final else None
+    got = take_b(pairs, *_columns(particles, fields, final, with_kind))
+    rows = slice(None) if pairs.rows is None else pairs.rows
+    return _from_columns(spec, pairs, got, particles, fields, with_kind, n, final, once,
+                         tape, rows)
+
+
+def block_pair_context(spec, idx, rows, particles: Particles, fields: Fields,
+                       displacement, with_kind: bool, n: int, final: bool,
+                       tape: Tape) -> PairContext:
+    """``pair_context`` of one block of a list that holds each pair once (no walls, no
+    open boundaries: ``why_not_once``), ``idx`` its (B, K) slice and ``rows`` its
+    particles (N for a padding row), built for the blocks' loop, where XLA would
+    otherwise recompute the neighbour indices inside every gather and scatter that
+    reads them: the pairs' other ends are ``idx`` itself, padding N included (a padded
+    slot reads the last particle, is masked, and its shares are dropped by the tape's
+    scatters), and every neighbour-side column, positions included, comes in one
+    gather. Every unmasked value equals ``pair_context``'s, and masked ones are
+    finite, so the sums are the same."""
+    mask = (idx < n) & (rows < n)[:, None]
+    own = jnp.minimum(rows, n - 1)
+    cols = _columns(particles, fields, final, with_kind)  # velocity, mass, ...
+    pairs = Pairs(jnp.broadcast_to(own[:, None], idx.shape), idx, mask, None, None, own)
+    if final:
+        x_b, *got = take_b(pairs, particles.position, *cols)
+    else:  # the velocities apart: a kernel sum reads none, and XLA drops their gather
+        x_b, *rest = take_b(pairs, particles.position, *cols[1:])
+        got = take_b(pairs, cols[0]) + rest
+    x_ab = displacement(take_a(pairs, particles.position), x_b)
+    r = safe_norm(x_ab)  # the last row's padded slots have r = 0, where sqrt' is infinite
+    return _from_columns(spec, pairs._replace(x_ab=x_ab, r=r), got, particles, fields,
+                         with_kind, n, final, True, tape, own)
+
+
+def _columns(particles: Particles, fields: Fields, final: bool, with_kind: bool) -> list:
+    """The per-particle columns a pass reads at the neighbour end, in the order
+    ``_from_columns`` takes them."""
     cols = [particles.velocity, particles.mass]
     if final:
         cols += [fields.density, fields.pressure]
-    if v_visc is not None:
-        cols.append(v_visc)
+        if fields.viscous_velocity is not None:
+            cols.append(fields.viscous_velocity)
     if with_kind:
         cols.append(particles.kind)
-    got = take_b(pairs, *cols)
+    return cols
+
+
+def _from_columns(spec, pairs, got, particles: Particles, fields: Fields, with_kind: bool,
+                  n: int, final: bool, once: bool, tape, rows) -> PairContext:
+    """The ``PairContext`` of ``pairs`` from the neighbour-end columns ``got``
+    (``_columns``' order)."""
+    v_visc = fields.viscous_velocity if final else None
     v_b, m_b = got[:2]
     rho_b, p_b = got[2:4] if final else (None, None)
     kind_b = got[-1] if with_kind else None
@@ -104,55 +146,7 @@ def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: b
         p_a=take_a(pairs, fields.pressure) if final else None, p_b=p_b, v_ab=v_ab,
         v_ab_viscous=v_ab_viscous, kind_a=kind_a, kind_b=kind_b,
         h_smooth=spec.smoothing_length, eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs,
-        n=n, rows=slice(None) if pairs.rows is None else pairs.rows, particles=particles,
-        fields=fields, once=once, tape=tape)
-
-
-def block_pair_context(spec, idx, rows, particles: Particles, fields: Fields,
-                       displacement, with_kind: bool, n: int, final: bool,
-                       tape: Tape) -> PairContext:
-    """``pair_context`` of one block of a list that holds each pair once (no walls, no
-    open boundaries: ``why_not_once``), ``idx`` its (B, K) slice and ``rows`` its
-    particles (N for a padding row), built for the blocks' loop, where XLA would
-    otherwise recompute the neighbour indices inside every gather and scatter that
-    reads them: the pairs' other ends are ``idx`` itself, padding N included (a padded
-    slot reads the last particle, is masked, and its shares are dropped by the tape's
-    scatters), and every neighbour-side column, positions included, comes in one
-    gather. Every unmasked value equals ``pair_context``'s, and masked ones are
-    finite, so the sums are the same."""
-    mask = (idx < n) & (rows < n)[:, None]
-    own = jnp.minimum(rows, n - 1)
-    v_visc = fields.viscous_velocity if final else None
-    cols = [particles.position, particles.mass, particles.velocity]
-    if final:
-        cols += [fields.density, fields.pressure]
-    if v_visc is not None:
-        cols.append(v_visc)
-    if with_kind:
-        cols.append(particles.kind)
-    pairs = Pairs(jnp.broadcast_to(own[:, None], idx.shape), idx, mask, None, None, own)
-    if final:
-        got = take_b(pairs, *cols)
-    else:  # the velocities apart: a kernel sum reads none, and XLA drops their gather
-        got = take_b(pairs, *cols[:2], *cols[3:])
-        got = got[:2] + take_b(pairs, cols[2]) + got[2:]
-    x_b, m_b, v_b = got[:3]
-    rho_b, p_b = got[3:5] if final else (None, None)
-    kind_b = got[-1] if with_kind else None
-    x_ab = displacement(take_a(pairs, particles.position), x_b)
-    r = safe_norm(x_ab)  # the last row's padded slots have r = 0, where sqrt' is infinite
-    pairs = pairs._replace(x_ab=x_ab, r=r)
-    v_ab = take_a(pairs, particles.velocity) - v_b
-    v_ab_viscous = v_ab if v_visc is None else take_a(pairs, v_visc) - got[5]
-    return PairContext(
-        mask=mask, within=mask & (r < spec.h), x_ab=x_ab, r=r,
-        grad_f=kernels.grad_factor(r, spec.h, spec.dim), m_b=m_b,
-        rho_a=take_a(pairs, fields.density) if final else None, rho_b=rho_b,
-        p_a=take_a(pairs, fields.pressure) if final else None, p_b=p_b, v_ab=v_ab,
-        v_ab_viscous=v_ab_viscous, kind_a=take_a(pairs, particles.kind) if with_kind
-        else None, kind_b=kind_b, h_smooth=spec.smoothing_length,
-        eps_factor=spec.eps_factor, v_b=v_b, pairs=pairs, n=n, rows=own,
-        particles=particles, fields=fields, once=True, tape=tape)
+        n=n, rows=rows, particles=particles, fields=fields, once=once, tape=tape)
 
 
 def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
