@@ -19,8 +19,8 @@ REQUIRED = object()
 #: neighbors.blocked = "auto" evaluates the rates of a list with both ends in blocks above
 #: this many particles: the whole-list rates' temporaries are ~30 KB a particle in 3D (4 GB
 #: here), blocked ~2 KB. A list with each pair once is blocked at any size
-#: (``scene._with_pairs``: as fast as its whole-list rates from 8k particles, at a tenth
-#: of the memory; docs/performance.md)
+#: (``scene._with_pairs``: as fast as its whole-list rates from 8k to 110k particles on
+#: the CPU, at about an eighth of the host memory; docs/performance.md)
 AUTO_BLOCKED_ABOVE = 131_072
 
 

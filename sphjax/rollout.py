@@ -294,6 +294,7 @@ class Runner:
 
     def __post_init__(self):
         self.mesh = sharding.mesh_for(self.devices)
+        sharding.warn_unsplit(self.spec, sharding.device_count(self.devices))
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
         # the list is donated: a chunk that overflows is re-run on a fresh allocation
@@ -354,6 +355,7 @@ class Runner:
             self.extra_capacity += max(4, per_particle // 2)
             self.reallocations += 1
             self.allocate(state)
+            state = self.place(state)
         self.neighbors = new_neighbors
         if int(new_state.status) != 0:  # the sums keep their last good chunk
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
@@ -362,8 +364,8 @@ class Runner:
 
     def place(self, state: SimState) -> SimState:
         """On several devices (``devices``), ``state`` and the runner's list and sums laid
-        out as the chunk's outputs are (``sharding.place``), so that the chunk compiles
-        once; ``state`` itself on one device."""
+        out as the chunk's outputs are (``sharding.place``; a no-op once they are), so
+        that the chunk compiles once; ``state`` itself on one device."""
         if self.mesh is None:
             return state
         n = state.particles.n

@@ -346,8 +346,9 @@ def _with_pairs(cfg: dict, spec: Spec) -> Spec:
             raise config_mod.ConfigError(f"neighbors.pairs: 'once' is not possible here: "
                                          f"{why}; accepted: 'both' or 'auto'")
         return spec
-    # blocked rates with each pair once cost what whole-list rates do, in a tenth of the
-    # memory (docs/performance.md): "auto" takes them at every size
+    # blocked rates with each pair once cost what whole-list rates do (measured from 8k to
+    # 110k particles), in about an eighth of the memory (docs/performance.md): "auto"
+    # takes them at every size
     blocked = spec.neighbors.blocked or cfg["neighbors"]["blocked"] == "auto"
     return dataclasses.replace(spec, neighbors=dataclasses.replace(
         spec.neighbors, once=True, blocked=blocked))

@@ -4,7 +4,7 @@ A run with ``run.devices = D`` (``Runner(devices=D)``, or ``with on(D):`` around
 ``simulate`` and its gradients) traces the same step as a one-device run, under a mesh
 of D devices with one axis, ``AXIS``. The strategy (``sphjax.physics.strategy``) puts
 one constraint on the list it walks: its rows are split over that axis
-(``split_rows``). XLA's SPMD partitioner (GSPMD) does the rest: each device evaluates
+(``split_rows``). XLA's SPMD partitioner does the rest: each device evaluates
 the pairs of its N / D rows, the per-pair temporaries (most of a step's memory) are
 divided by D, and the per-particle columns a device's pairs read are gathered from the
 others by collectives XLA inserts. In cell order (``neighbors.reorder``) a device's
@@ -21,6 +21,8 @@ memory and the traffic grows with N, not N / D (docs/multi_device.md).
 from __future__ import annotations
 
 import contextlib
+import operator
+import warnings
 
 import jax
 import numpy as np
@@ -32,19 +34,43 @@ AXIS = "particles"
 
 def device_count(value, available: int | None = None) -> int:
     """The number of devices ``run.devices`` asks for: a positive integer or ``"all"``
-    (every device JAX sees). Raises ``ValueError`` naming the key when it is neither,
-    or asks for more devices than there are."""
+    (every device JAX sees). Raises ``ConfigError`` naming the key when it is neither,
+    asks for more devices than there are, or, with several processes
+    (``jax.distributed``), fewer than all of theirs."""
+    from sphjax.config import ConfigError
+
     available = jax.device_count() if available is None else available
     if value == "all":
         return available
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"run.devices: {value!r}; accepted: a positive integer or \"all\"")
-    if value > available:
-        raise ValueError(
-            f"run.devices: {value} devices asked, {available} available "
+    try:
+        count = -1 if isinstance(value, bool) else operator.index(value)
+    except TypeError:
+        count = -1
+    if count < 1:
+        raise ConfigError(f"run.devices: {value!r}; accepted: a positive integer or \"all\"")
+    if count > available:
+        raise ConfigError(
+            f"run.devices: {count} devices asked, {available} available "
             f"({jax.default_backend()}); on a CPU, set XLA_FLAGS="
-            f"--xla_force_host_platform_device_count={value} before JAX starts")
-    return value
+            f"--xla_force_host_platform_device_count={count} before JAX starts")
+    if jax.process_count() > 1 and count != available:
+        raise ConfigError(f"run.devices: {count} of {available} devices over "
+                          f"{jax.process_count()} processes; several processes need them "
+                          "all (\"all\")")
+    return count
+
+
+def warn_unsplit(spec, devices: int) -> None:
+    """Warn that a run over several devices will not split its work: only dense lists
+    are split, and only the sorted-cell build divides its blocks."""
+    nb = spec.neighbors
+    if devices > 1 and nb.format != "dense":
+        warnings.warn("run.devices: a sparse list is not split over the devices; every "
+                      "device does all the work (use neighbors.format = \"dense\")",
+                      stacklevel=3)
+    elif devices > 1 and nb.build != "cells":
+        warnings.warn("run.devices: jax-md's build (neighbors.build = \"jax_md\") is not "
+                      "split over the devices; the rates are", stacklevel=3)
 
 
 def mesh_for(devices) -> Mesh | None:
@@ -109,8 +135,8 @@ def map_rows(fn, rows: tuple, shared: tuple = (), maxima: int = 0):
 def place(tree, mesh: Mesh | None, n: int | None):
     """The arrays of ``tree`` on ``mesh``: those with ``n`` rows split by rows where the
     devices divide ``n`` (JAX places only even splits), the rest (all for ``n`` None)
-    whole on every device. A run places its state and list so before its first chunk,
-    the layout the chunk's outputs have, so that the chunk compiles once."""
+    whole on every device. A run places its state and list so before each chunk (a no-op
+    once they are), the layout the chunk's outputs have, so that the chunk compiles once."""
     if mesh is None:
         return tree
     from jax.sharding import NamedSharding

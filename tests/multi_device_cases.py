@@ -46,21 +46,41 @@ def spread(a, b, dx):
     return float(np.max(np.linalg.norm(d, axis=-1)) / dx)
 
 
+def chunk_temp_bytes(scene, runner, state) -> int:
+    """Temporaries of the runner's compiled chunk on one device (XLA's analysis)."""
+    state = runner.place(state)
+    with sharding.using(runner.mesh):
+        exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
+                                  jnp.asarray(1.0, state.time.dtype)).compile()
+    return int(exe.memory_analysis().temp_size_in_bytes)
+
+
 def taylor_green():
-    """The 2D Taylor-Green vortex (res 32, t = 0.1): float64 on 1 and 4 devices; float32
-    on 1 and 4 devices against the float64 run (float32's own round-off)."""
+    """The 2D Taylor-Green vortex (t = 0.1) on 1 and 4 devices: float64 and float32 at
+    res 32 (N = 1,024, split evenly; the default blocked rates with each pair once),
+    float64 at res 31 (N = 961: the state is held whole on every device) and with
+    whole-list rates (``neighbors.blocked = false``: a list split by rows). The float32
+    runs are compared with the float64 run too (float32's own round-off). Also: whether
+    the 4-device state is split, and the chunk's temporaries a device."""
+    variants = {"float64": [], "float32": ['run.dtype="float32"'],
+                "uneven": ["geometry.resolution=31"], "whole": ["neighbors.blocked=false"]}
     out, pos = {}, {}
-    for dtype in ("float64", "float32"):
+    for name, extra in variants.items():
+        over = TG + ['run.dtype="float64"'] + extra
         for devices in (1, 4):
-            scene, r, end = run("taylor_green.toml", TG + [f'run.dtype="{dtype}"'], devices)
-            pos[(dtype, devices)] = end.particles.position
-            out[f"steps_{dtype}_{devices}"] = int(end.step)
-            out[f"sharded_{dtype}_{devices}"] = len(end.particles.position.sharding.device_set)
-    dx = scene.spec.dx
-    out["float64_4_vs_1"] = spread(pos[("float64", 4)], pos[("float64", 1)], dx)
+            scene, r, end = run("taylor_green.toml", over, devices)
+            pos[(name, devices)] = end.particles.position
+            out[f"steps_{name}_{devices}"] = int(end.step)
+            out[f"split_{name}_{devices}"] = not end.particles.position.sharding \
+                .is_fully_replicated
+            if name in ("float64", "whole"):
+                out[f"temp_{name}_{devices}"] = chunk_temp_bytes(scene, r,
+                                                                 scene.initial_state())
+    dx = 1 / 32
+    for name in variants:
+        out[f"{name}_4_vs_1"] = spread(pos[(name, 4)], pos[(name, 1)], dx)
     out["float32_1_vs_float64"] = spread(pos[("float32", 1)], pos[("float64", 1)], dx)
     out["float32_4_vs_float64"] = spread(pos[("float32", 4)], pos[("float64", 1)], dx)
-    out["float32_4_vs_1"] = spread(pos[("float32", 4)], pos[("float32", 1)], dx)
     return out
 
 

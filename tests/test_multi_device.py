@@ -31,12 +31,21 @@ def case(name: str, x64: bool = True) -> dict:
 
 def test_taylor_green_on_4_devices_equals_1_device():
     got = case("taylor_green")
-    for dtype in ("float64", "float32"):  # the runs were split, and ran to the end
-        assert got[f"sharded_{dtype}_4"] == 4 and got[f"sharded_{dtype}_1"] == 1
-        assert got[f"steps_{dtype}_4"] == got[f"steps_{dtype}_1"] == 60
+    for name in ("float64", "float32", "uneven", "whole"):
+        assert got[f"steps_{name}_4"] == got[f"steps_{name}_1"] > 50, name
+        assert not got[f"split_{name}_1"]
+    # the runs were split: N = 1,024 rows over 4 devices; N = 961 is held whole (JAX
+    # places even splits only), its pair work still divided
+    assert got["split_float64_4"] and got["split_float32_4"] and got["split_whole_4"]
+    assert not got["split_uneven_4"]
+    # and a device's temporaries fell (measured: 0.26 of 1 device's with blocked rates,
+    # 0.20 whole-list): nothing split would keep them
+    for name in ("float64", "whole"):
+        assert got[f"temp_{name}_4"] < 0.6 * got[f"temp_{name}_1"], name
     # float64: round-off of a different order of adds (measured 2e-13 dx); the issue's
     # bound is 1e-3 dx
-    assert got["float64_4_vs_1"] < 1e-9
+    for name in ("float64", "uneven", "whole"):
+        assert got[f"{name}_4_vs_1"] < 1e-9, name
     # float32: as close to the float64 run as the 1-device float32 run is (both ~2e-3 dx
     # after 60 steps, measured); a wrong sum over a device's rows would be O(1) dx
     assert got["float32_4_vs_float64"] < 1.5 * got["float32_1_vs_float64"] + 1e-4
@@ -129,3 +138,26 @@ def test_more_devices_than_there_are_says_how_to_get_them():
     with pytest.raises(ValueError, match="run.devices: 4 devices asked, 1 available.*"
                        "xla_force_host_platform_device_count=4"):
         sharding.device_count(4, available=1)
+
+
+def test_a_list_that_is_not_split_says_so():
+    import dataclasses
+
+    import sphjax
+    from sphjax import sharding
+
+    scene = sphjax.load(SCRIPT.parents[1] / "configs" / "taylor_green.toml")
+    nb = scene.spec.neighbors
+    sparse = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
+        nb, format="sparse", build="jax_md", blocked=False, once=False))
+    with pytest.warns(UserWarning, match="sparse list is not split"):
+        sharding.warn_unsplit(sparse, 4)
+    with pytest.warns(UserWarning, match="jax-md's build"):
+        sharding.warn_unsplit(dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
+            nb, build="jax_md", once=False)), 4)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sharding.warn_unsplit(scene.spec, 4)  # the default list is split: no warning
+        sharding.warn_unsplit(sparse, 1)  # one device: nothing to split

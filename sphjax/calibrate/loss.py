@@ -210,17 +210,9 @@ class Problem:
         key = self._baked(names)
         if key not in self._compiled:
             loss = make_loss(self)
-            fn = jax.jit(jax.value_and_grad(
+            self._compiled[key] = on_devices(self.scene, jax.jit(jax.value_and_grad(
                 lambda th, base, target: loss(from_theta(th, base, names), target),
-                has_aux=True))
-            mesh = sharding.mesh_for(self.scene.config["run"]["devices"])
-            if mesh is not None:  # run.devices: traced and run with the rows split
-                jitted = fn
-
-                def fn(th, base, target):
-                    with sharding.using(mesh):
-                        return jitted(th, base, target)
-            self._compiled[key] = fn
+                has_aux=True)))
         return self._compiled[key]
 
     def _baked(self, names: tuple) -> tuple:
@@ -286,9 +278,23 @@ def window_value_and_grad(problem: Problem, names: Sequence[str]):
     """
     loss = make_loss(problem)
     names = tuple(names)
-    return jax.jit(jax.value_and_grad(
+    return on_devices(problem.scene, jax.jit(jax.value_and_grad(
         lambda th, base, target, state, nbrs: loss(from_theta(th, base, names), target,
-                                                    state, nbrs), has_aux=True))
+                                                    state, nbrs), has_aux=True)))
+
+
+def on_devices(scene, fn):
+    """``fn`` traced and run on the scene's ``run.devices`` (the list's rows split over
+    them, ``sphjax.sharding``); ``fn`` itself on one device."""
+    mesh = sharding.mesh_for(scene.config["run"]["devices"])
+    if mesh is None:
+        return fn
+
+    def on_mesh(*args):
+        with sharding.using(mesh):
+            return fn(*args)
+
+    return on_mesh
 
 
 def synthetic_data(problem: Problem, params: Params, names=("les_cs", "les_ci")):
@@ -330,7 +336,7 @@ def compiled_memory(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"
                     grad: bool = True) -> dict:
     """XLA's memory accounting (bytes) of the compiled loss (``grad=False``) or its
     value-and-grad: temp (scratch: the reverse pass's residuals), args, out, peak = sum.
-    Compiles, does not run."""
+    Compiles, does not run; on one device (``run.devices`` is not applied)."""
     loss = make_loss(problem)
     base = problem.scene.params
 
