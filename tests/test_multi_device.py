@@ -161,3 +161,16 @@ def test_a_list_that_is_not_split_says_so():
         warnings.simplefilter("error")
         sharding.warn_unsplit(scene.spec, 4)  # the default list is split: no warning
         sharding.warn_unsplit(sparse, 1)  # one device: nothing to split
+
+
+def test_sphjax_run_on_more_devices_than_there_are_is_a_one_line_error(tmp_path, capsys):
+    from sphjax import cli
+
+    code = cli.main(["run", str(SCRIPT.parents[1] / "configs" / "taylor_green.toml"),
+                     "--out", str(tmp_path / "run"), "--set", "run.devices=3",
+                     "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert err[-1].startswith("sphjax: invalid scene: run.devices: 3 devices asked, 1 "
+                              "available")
+    assert not (tmp_path / "run" / "run.h5").exists()  # nothing was run or written
