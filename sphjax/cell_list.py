@@ -263,11 +263,11 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         """The blocks of ``build``; ``n_iter`` (traced) blocks of a full build are done
         (all by default; 0 leaves ``into`` as it is)."""
         n = position.shape[0]
-        c, order, rank, count, start, pos_s = sorted_cells
         t = jnp.arange(width, dtype=jnp.int32)
 
         def one_block(rows, real, position=position, sorted_cells=sorted_cells):
-            """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding."""
+            """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding. The
+            arrays it reads whole are arguments, as ``map_rows`` passes them."""
             c, order, rank, count, start, pos_s = sorted_cells
             x = position[rows]
             first, length = stretches(x, c[rows], start, count)  # (B, 2R)

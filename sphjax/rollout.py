@@ -294,7 +294,7 @@ class Runner:
 
     def __post_init__(self):
         self.mesh = sharding.mesh_for(self.devices)
-        sharding.warn_unsplit(self.spec, sharding.device_count(self.devices))
+        sharding.warn_unsplit(self.spec, 1 if self.mesh is None else self.mesh.size)
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
         # the list is donated: a chunk that overflows is re-run on a fresh allocation
