@@ -1,7 +1,7 @@
 """The neighbour build against one rates pass (a benchmark, not a test).
 
     python benchmarks/bench_neighbors.py [--scene box|bend|both] [--side 31] [--repeats 5]
-        [--builds cells cells:both jax_md]
+        [--builds cells cells:both cells:all-walls jax_md]
 
 Runs as users run: float32 with x64 off. For each build: the compile time of a forced
 rebuild (apart), the median of ``--repeats`` forced rebuilds and of as many rates passes
@@ -11,9 +11,10 @@ is issue 27's: a 3D periodic Taylor-Green box, ``--side``^3 particles, support 3
 effects viscosity + summation_density + periodic. The bend is
 ``configs/bend_re43000_cpu.toml``. Builds: ``cells`` (the sorted-cell build with the
 scene's own ``neighbors.pairs``: each pair once on the box, both ends on the bend),
-``cells:both`` (both ends) and ``jax_md`` (jax-md's build, both ends). The yardstick (a
-bare density + pressure + viscosity pass written on the list) runs on lists with both
-ends only: on a once list a bare row sum would do half the physics.
+``cells:both`` (both ends), ``cells:all-walls`` (wall rows listing every neighbour,
+not only the mobile ones: ``neighbors.wall_neighbors = "all"``) and ``jax_md``
+(jax-md's build, both ends). The yardstick (a bare density + pressure + viscosity pass
+written on the list) runs on lists with both ends only: on a once list a bare row sum would do half the physics.
 """
 
 from __future__ import annotations
@@ -106,10 +107,11 @@ def bare_rates(spec, params):
 
 
 def measure(scene, state, build: str, repeats: int) -> dict:
-    build, _, pairs = build.partition(":")
-    once = scene.spec.neighbors.once and build == "cells" and pairs != "both"
+    build, _, variant = build.partition(":")
+    once = scene.spec.neighbors.once and build == "cells" and variant != "both"
+    wall_rows = 0 if variant == "all-walls" else scene.spec.neighbors.wall_rows
     spec = dataclasses.replace(scene.spec, neighbors=dataclasses.replace(
-        scene.spec.neighbors, build=build, once=once))
+        scene.spec.neighbors, build=build, once=once, wall_rows=wall_rows))
     nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     p = state.particles
     nbrs = nf.allocate(p.position)
@@ -119,13 +121,12 @@ def measure(scene, state, build: str, repeats: int) -> dict:
     def rebuild(position, nbrs):  # a reference far away: update must rebuild
         return nf.update(position, nbrs.set(reference_position=far)).idx
 
-    rates = jax.jit(make_rates(spec))
-    timing = paired(rebuild, (p.position, nbrs), lambda *a: rates(*a).acceleration,
-                    (scene.params, p, nbrs.idx), repeats)
+    wall_k = sphjax.neighbors.wall_columns(nbrs)  # the wall rows' columns, as a step has
+    rates = jax.jit(lambda *a: make_rates(spec)(*a, wall_k).acceleration)
+    timing = paired(rebuild, (p.position, nbrs), rates, (scene.params, p, nbrs.idx), repeats)
     if spec.domain.periodic[0] and not once:  # the yardstick, paired with the rates
         bare = bare_rates(spec, scene.params)
-        yard = paired(lambda *a: rates(*a).acceleration, (scene.params, p, nbrs.idx), bare,
-                      (p, nbrs.idx), repeats)
+        yard = paired(rates, (scene.params, p, nbrs.idx), bare, (p, nbrs.idx), repeats)
         timing.update(bare_s=yard["rates_s"], rates_over_bare=yard["ratio"],
                       rates_over_bare_lo=yard["ratio_lo"], rates_over_bare_hi=yard["ratio_hi"])
     idx = np.asarray(nbrs.idx)
@@ -141,10 +142,12 @@ def measure(scene, state, build: str, repeats: int) -> dict:
         within_h, listed = 2 * within.sum(), 2 * real.sum()
     else:
         within_h, listed = within.sum(), real.sum()
-    label = spec.neighbors.build + (" (once)" if once else "")
+    label = spec.neighbors.build + (" (once)" if once else "") + (
+        " (wall rows: mobile neighbours)" if wall_k else "")
+    cap = nbrs.cell_list_capacity
+    width = f"{int(cap)}" + (f"; walls {cap.wall_candidates}, K {wall_k}" if wall_k else "")
     return dict(n=n, build=label, **timing, pairs_h=float(within_h) / n,
-                listed=float(listed) / n, slots=idx.shape[1],
-                width=nbrs.cell_list_capacity)
+                listed=float(listed) / n, slots=idx.shape[1], width=width)
 
 
 def main(argv=None):

@@ -92,12 +92,15 @@ def rates_pass(scene, state, repeats: int):
     """Median (as-is / cell order) time of one rates pass, its range, and the times."""
     spec = scene.spec
     nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
-    rates = jax.jit(lambda p, x, idx: make_rates(spec)(p, x, idx).acceleration)
     perm = reorder.cell_permutation(reorder.cell_key_fn(spec), state.particles.position,
                                     state.particles.n - spec.wall_rows)
     args = {}
     for name, s in (("as_is", state), ("sorted", reorder.permute(state, perm))):
-        args[name] = (scene.params, s.particles, nf.allocate(s.particles.position).idx)
+        nbrs = nf.allocate(s.particles.position)
+        args[name] = (scene.params, s.particles, nbrs.idx)
+    wall_k = sphjax.neighbors.wall_columns(nbrs)  # the wall rows' columns, as a step has
+    rates = jax.jit(lambda p, x, idx: make_rates(spec)(p, x, idx, wall_k).acceleration)
+    for name in args:
         _timed(rates, *args[name])  # compile
     t = {"as_is": [], "sorted": []}
     for _ in range(repeats):

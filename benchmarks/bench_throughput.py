@@ -143,7 +143,6 @@ def memory_breakdown(resolution: int) -> dict:
     the device memory goes (compile only, nothing runs)."""
     import jax
 
-    from sphjax.physics.rates import make_rates
     from sphjax.profiling import memory_of
     from sphjax.rollout import Runner
 
@@ -158,20 +157,29 @@ def memory_breakdown(resolution: int) -> dict:
         return {k: v / n for k, v in mem.items()} if mem else None
 
     out = dict(resolution=resolution, n=n, capacity=int(nbrs.idx.shape[-1]),
-               rates=per_particle(make_rates(scene.spec), scene.params, p, nbrs.idx),
+               rates=per_particle(rates_on(scene.spec, nbrs), scene.params, p, nbrs.idx),
                rebuild=per_particle(runner.neighbor_fn.update, p.position, nbrs))
     for effect in ("les", "no_slip", "summation_density"):
         fewer = scene_for(resolution, effects=[e for e in EFFECTS if e != effect])
-        out[f"rates_without_{effect}"] = per_particle(make_rates(fewer.spec), fewer.params,
+        out[f"rates_without_{effect}"] = per_particle(rates_on(fewer.spec, nbrs), fewer.params,
                                                       p, nbrs.idx)
     return out
+
+
+def rates_on(spec, nbrs):
+    """``make_rates(spec)`` walking the list's wall rows as a step does (their own
+    columns, ``neighbors.wall_columns``)."""
+    from sphjax.neighbors import wall_columns
+    from sphjax.physics.rates import make_rates
+
+    rates, wall_k = make_rates(spec), wall_columns(nbrs)
+    return lambda params, particles, idx: rates(params, particles, idx, wall_k)
 
 
 def profile(resolution: int, repeats: int) -> dict:
     """Median times of jitted parts of one step at one size (dense, float32)."""
     import jax
 
-    from sphjax.physics.rates import make_rates
     from sphjax.rollout import Runner, make_chunk
 
     scene = scene_for(resolution)
@@ -180,7 +188,7 @@ def profile(resolution: int, repeats: int) -> dict:
     state = runner.advance(scene.params, state, 1e9)  # a developed list and state
     nbrs, p = runner.neighbors, state.particles
     update = jax.jit(runner.neighbor_fn.update)
-    rates = jax.jit(make_rates(scene.spec))
+    rates = jax.jit(rates_on(scene.spec, nbrs))
     far = nbrs.set(reference_position=p.position + 1e3)  # every particle "moved": rebuild
 
     def timed(fn, *args):
@@ -199,7 +207,7 @@ def profile(resolution: int, repeats: int) -> dict:
                rates_s=timed(rates, scene.params, p, nbrs.idx))
     for effect in ("les", "no_slip", "summation_density"):  # the same state, one term fewer
         fewer = scene_for(resolution, effects=[e for e in EFFECTS if e != effect])
-        out[f"rates_without_{effect}_s"] = timed(jax.jit(make_rates(fewer.spec)),
+        out[f"rates_without_{effect}_s"] = timed(jax.jit(rates_on(fewer.spec, nbrs)),
                                                  fewer.params, p, nbrs.idx)
     t_end = jax.numpy.asarray(1e9, state.time.dtype)
     chunk = make_chunk(scene.spec, runner.neighbor_fn, 10)  # Runner's donates its list

@@ -39,6 +39,7 @@ recovered as jax-md's is: the host re-allocates with ``extra_capacity`` more slo
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
@@ -87,6 +88,22 @@ def row_cumsum(x):
                         precision=high)  # the totals of the chunks before
     out = (inner + before[:, :, None]).reshape(b, chunks * c)[:, :w]
     return out.astype(jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Widths:
+    """A list's static sizes besides its K columns (``NeighborList.cell_list_capacity``)
+    when its wall rows list only the mobile particles (``NeighborSpec.wall_rows``): the
+    candidate slots of a mobile row and of a wall row, and the columns a wall row fills
+    (its first ``wall_k``; the rest hold the padding N). ``int()`` of it is the mobile
+    rows' candidate slots, what the capacity is for a list without wall rows."""
+
+    candidates: int
+    wall_candidates: int
+    wall_k: int
+
+    def __int__(self) -> int:
+        return self.candidates
 
 
 def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
@@ -138,6 +155,9 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     rows_off = np.array(list(itertools.product(range(-s, s + 1), repeat=dim - 1)),
                         np.int32).reshape(-1, dim - 1)
     once = bool(spec.once)
+    n_wall = int(spec.wall_rows)
+    if once and n_wall:
+        raise ValueError("a list with each pair once has no wall rows of its own")
     # the direction that splits each pair's two ends: irrational ratios, so that no
     # lattice vector is perpendicular to it and a near-lattice row splits about evenly
     split = np.array([1.0, 1.618034, 2.618034][-dim:]) / np.linalg.norm([1.0, 1.618034,
@@ -235,46 +255,67 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
                 jnp.concatenate([a_len, b_len], -1))
 
     def block_rows_for(n: int) -> tuple[int, int]:
-        """(rows a block, blocks) of a full build: ``even_blocks``, the rows a block
-        rounded up to a multiple of the devices the rows are split over."""
+        """(rows a block, blocks) of a full build of ``n`` rows: ``even_blocks``, the rows
+        a block rounded up to a multiple of the devices the rows are split over."""
         rows_a_block, n_blocks = even_blocks(n, block)
         d = row_devices()
         return min(-(-rows_a_block // d) * d, n), n_blocks
 
-    def build(position, max_neighbors: int, width: int, mode: str = "full", into=None):
-        """mode "size": the most candidates of a particle; "count": (None, most pairs of a
-        row, most candidates); "full": (idx (N, K), most pairs, most candidates), written
-        block by block into ``into`` (the previous list, whose buffer the new one reuses:
-        no second N x K array) or a fresh array."""
-        return fill(position, sort_by_cell(position), max_neighbors, width, mode, into)
+    def groups_of(n: int):
+        """(first row, rows, walls) of each group of rows: every row, or the mobile rows
+        and then the wall rows (``NeighborSpec.wall_rows``), whose candidates are the
+        mobile particles only."""
+        if not n_wall:
+            return ((0, n, False),)
+        return ((0, n - n_wall, False), (n - n_wall, n_wall, True))
+
+    def build(position, sizes, mode: str = "full", into=None):
+        """``sizes``: (K, candidate slots) of each group (``groups_of``). mode "size": the
+        most candidates of a particle, per group; "count": (None, most pairs of a row,
+        most candidates), each per group; "full": (idx (N, K), the same), written block
+        by block into ``into`` (the previous list, whose buffer the new one reuses: no
+        second N x K array) or a fresh array."""
+        return fill(position, sort_by_cell(position), sizes, mode, into)
 
     def sort_by_cell(position):
-        """(cells, order, rank, count, start, sorted positions) of a rebuild."""
+        """(cells, rank, runs of every particle[, runs of the mobile ones]) of a rebuild:
+        a particle's cell, its place in the sorted order, and for each sorted order its
+        (order, count, start, sorted positions)."""
         n = position.shape[0]
         c, cid = cells_of(position)
-        order = jnp.argsort(cid).astype(jnp.int32)
-        rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
-        count = jnp.zeros(n_cells, jnp.int32).at[cid].add(1)
-        start = (jnp.cumsum(count) - count).astype(jnp.int32)
-        return c, order, rank, count, start, position[order]
 
-    def fill(position, sorted_cells, max_neighbors, width, mode="full", into=None,
-             n_iter=None):
-        """The blocks of ``build``; ``n_iter`` (traced) blocks of a full build are done
-        (all by default; 0 leaves ``into`` as it is)."""
+        def runs(key):  # a key of n_cells leaves the particle out of every cell
+            order = jnp.argsort(key).astype(jnp.int32)
+            count = jnp.zeros(n_cells + 1, jnp.int32).at[key].add(1)[:n_cells]
+            start = (jnp.cumsum(count) - count).astype(jnp.int32)
+            return order, count, start, position[order]
+
+        every = runs(cid)
+        rank = jnp.zeros(n, jnp.int32).at[every[0]].set(jnp.arange(n, dtype=jnp.int32))
+        if not n_wall:
+            return c, rank, every
+        mobile = jnp.arange(n) < n - n_wall
+        return c, rank, every, runs(jnp.where(mobile, cid, n_cells))
+
+    def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None):
+        """The blocks of ``build``, group by group; ``n_iter`` (traced) set, a full build
+        does all of a group's blocks where it is true and none where false (leaving
+        ``into`` as it is)."""
         n = position.shape[0]
-        t = jnp.arange(width, dtype=jnp.int32)
 
-        def one_block(rows, real, position=position, sorted_cells=sorted_cells):
+        def one_block(rows, real, position, sorted_cells, k, width, walls):
             """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding. The
-            arrays it reads whole are arguments, as ``map_rows`` passes them."""
-            c, order, rank, count, start, pos_s = sorted_cells
+            arrays it reads whole are arguments, as ``map_rows`` passes them. ``walls``:
+            wall rows, whose candidates are the mobile particles (never the row's own)."""
+            c, rank, every = sorted_cells[:3]
+            order, count, start, pos_s = sorted_cells[3] if walls else every
+            t = jnp.arange(width, dtype=jnp.int32)
             x = position[rows]
             first, length = stretches(x, c[rows], start, count)  # (B, 2R)
             total = jnp.sum(length, axis=-1)
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":
-                return most_candidates
+                return (most_candidates,)
             # lay the stretches end to end: slot t of stretch q holds sorted slot
             # first_q + t - offset_q, q the last stretch starting at or before t (the
             # count of stretch starts up to t, less one: empty stretches start where the
@@ -290,93 +331,124 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             xj = pos_s[j]
             diff = separation(x[:, None, :], xj)
             d2 = diff[0] * diff[0]
-            for k in range(1, dim):
-                d2 = d2 + diff[k] * diff[k]
-            own = rank[rows][:, None]
-            near = ok & (d2 < reach2) & (j != own) & real[:, None]
-            if once:
-                near = near & ahead(diff, own, j)
+            for kk in range(1, dim):
+                d2 = d2 + diff[kk] * diff[kk]
+            near = ok & (d2 < reach2) & real[:, None]
+            if not walls:
+                own = rank[rows][:, None]
+                near = near & (j != own)
+                if once:
+                    near = near & ahead(diff, own, j)
             most = jnp.max(jnp.sum(near, axis=1, dtype=jnp.int32))
             if mode == "count":
                 return most, most_candidates
             # pack the pairs into the row's K slots (one flat scatter of sorted slots;
             # the particle ids are read for the K kept ones only)
-            if rows.shape[0] * max_neighbors >= 2**31:
+            if rows.shape[0] * k >= 2**31:
                 raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
-                                 f"{max_neighbors} slots exceed int32 indices; lower it")
+                                 f"{k} slots exceed int32 indices; lower it")
             place = row_cumsum(near.astype(jnp.int32)) - 1
-            keep = near & (place < max_neighbors)
-            rows_k = rows.shape[0] * max_neighbors
-            flat = jnp.where(keep, b_ix * max_neighbors + place, rows_k)
+            keep = near & (place < k)
+            rows_k = rows.shape[0] * k
+            flat = jnp.where(keep, b_ix * k + place, rows_k)
             got = jnp.full(rows_k, n, jnp.int32).at[flat.reshape(-1)].set(
-                j.reshape(-1), mode="drop").reshape(rows.shape[0], max_neighbors)
+                j.reshape(-1), mode="drop").reshape(rows.shape[0], k)
             out = jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
             return out, most, most_candidates
 
-        if mode != "full":  # sizing passes: blocks padded past N
-            n_blocks = -(-n // block)
-            blocks = jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
-            got = jax.lax.map(lambda r: one_block(jnp.minimum(r, n - 1), r < n), blocks)
-            return jax.tree.map(jnp.max, got) if mode == "size" else \
-                (None, *jax.tree.map(jnp.max, got))
-        rows_a_block, n_blocks = block_rows_for(n)
-        real = jnp.ones(rows_a_block, bool)
+        groups = groups_of(n)
+        if mode != "full":  # sizing passes: blocks padded past the group's rows
+            found = []
+            for (lo, count, walls), (k, width) in zip(groups, sizes, strict=True):
+                n_blocks = -(-count // block)
+                rel = jnp.arange(n_blocks * block, dtype=jnp.int32).reshape(n_blocks, block)
+                got = jax.lax.map(lambda r, k=k, width=width, walls=walls, lo=lo,
+                                  count=count: one_block(
+                                      lo + jnp.minimum(r, count - 1), r < count, position,
+                                      sorted_cells, k, width, walls), rel)
+                found.append(jax.tree.map(jnp.max, got))
+            if mode == "size":
+                return tuple(f[0] for f in found)
+            return None, tuple(f[0] for f in found), tuple(f[1] for f in found)
 
-        def body(i, carry):
-            idx, most, longest = carry
-            first_row = jnp.minimum(i * rows_a_block, n - rows_a_block).astype(jnp.int32)
-            rows = first_row + jnp.arange(rows_a_block, dtype=jnp.int32)
-            # on several devices (``sphjax.sharding``) each builds its share of the rows
-            out, m, lng = map_rows(one_block, (rows, real), (position, sorted_cells),
-                                   maxima=2)
-            idx = jax.lax.dynamic_update_slice(idx, out, (first_row, jnp.int32(0)))
-            return idx, jnp.maximum(most, m), jnp.maximum(longest, lng.astype(jnp.int32))
+        idx = jnp.full((n, max(k for k, _ in sizes)), n, jnp.int32) if into is None \
+            else into
+        mosts, longests = [], []
+        for (lo, count, walls), (k, width) in zip(groups, sizes, strict=True):
+            rows_a_block, n_blocks = block_rows_for(count)
+            real = jnp.ones(rows_a_block, bool)
 
-        idx = jnp.full((n, max_neighbors), n, jnp.int32) if into is None else into
-        zero = jnp.zeros((), jnp.int32)
-        return jax.lax.fori_loop(0, n_blocks if n_iter is None else n_iter, body,
-                                 (idx, zero, zero))
+            def body(i, carry, lo=lo, count=count, rows_a_block=rows_a_block, real=real,
+                     k=k, width=width, walls=walls):
+                idx, most, longest = carry
+                first = lo + jnp.minimum(i * rows_a_block, count - rows_a_block)
+                rows = first.astype(jnp.int32) + jnp.arange(rows_a_block, dtype=jnp.int32)
+                # on several devices (``sphjax.sharding``) each builds its share of the rows
+                out, m, lng = map_rows(
+                    lambda r, re, p, sc: one_block(r, re, p, sc, k, width, walls),
+                    (rows, real), (position, sorted_cells), maxima=2)
+                idx = jax.lax.dynamic_update_slice(idx, out, (rows[0], jnp.int32(0)))
+                return idx, jnp.maximum(most, m), jnp.maximum(longest,
+                                                              lng.astype(jnp.int32))
 
-    build_jit = jax.jit(build, static_argnums=(1, 2, 3))  # one compile per capacity
+            zero = jnp.zeros((), jnp.int32)
+            steps = n_blocks if n_iter is None else jnp.where(n_iter, n_blocks, 0)
+            idx, most, longest = jax.lax.fori_loop(0, steps, body, (idx, zero, zero))
+            mosts.append(most)
+            longests.append(longest)
+        return idx, tuple(mosts), tuple(longests)
 
-    def flags(error_code, most, longest, max_neighbors, width):
+    build_jit = jax.jit(build, static_argnums=(1, 2))  # one compile per capacity
+
+    def sizes_of(nbrs):
+        """(K, candidate slots) of each group of a list's rows."""
+        cap = nbrs.cell_list_capacity
+        if not n_wall:
+            return ((nbrs.max_occupancy, int(cap)),)
+        return ((nbrs.max_occupancy, cap.candidates), (cap.wall_k, cap.wall_candidates))
+
+    def flags(error_code, most, longest, sizes):
         err = partition.PartitionError(error_code)
-        err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, most > max_neighbors)
-        return err.update(PEC.CELL_LIST_OVERFLOW, longest > width)
+        for m, lng, (k, width) in zip(most, longest, sizes, strict=True):
+            err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, m > k)
+            err = err.update(PEC.CELL_LIST_OVERFLOW, lng > width)
+        return err
 
     def allocate(position, extra_capacity: int = 0, **_):
         position = jnp.asarray(position)
-        most_candidates = int(build_jit(position, 1, 1, "size"))
+        groups = groups_of(position.shape[0])
+        ones = tuple((1, 1) for _ in groups)
+        most_candidates = build_jit(position, ones, "size")
         margin = CANDIDATE_MARGIN_ONCE if once else CANDIDATE_MARGIN
-        width = max(int(most_candidates * margin + extra_capacity), 1)
-        _, most, _ = build_jit(position, 1, width, "count")
+        widths = [max(int(int(mc) * margin + extra_capacity), 1) for mc in most_candidates]
+        _, most, _ = build_jit(position, tuple((1, w) for w in widths), "count")
         # sized as jax-md sizes its rows, so the two builds give the same shapes
-        max_neighbors = max(int(int(most) * spec.capacity_multiplier + extra_capacity), 1)
-        idx, most, longest = build_jit(position, max_neighbors, width)
+        ks = [max(int(int(m) * spec.capacity_multiplier + extra_capacity), 1) for m in most]
+        k_all = max(ks)  # the list's columns; wall rows fill their first ks[1]
+        sizes = ((k_all, widths[0]),) + tuple(zip(ks[1:], widths[1:], strict=True))
+        idx, most, longest = build_jit(position, sizes)
+        cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1])
         return partition.NeighborList(
             idx=idx, reference_position=position,
-            error=flags(jnp.zeros((), jnp.uint8), most, longest, max_neighbors, width),
-            cell_list_capacity=width, max_occupancy=max_neighbors,
+            error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
+            cell_list_capacity=cap, max_occupancy=k_all,
             format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
             update_fn=update)
 
     def update(position, nbrs, **_):
         """Rebuild when a particle has moved more than half the skin. The rows are
-        rewritten in place, by a loop that runs no block when nothing is stale (a
-        ``cond`` around the whole build would hold a second N x K list); only the sort,
-        O(N), sits in a ``cond``."""
+        rewritten in place, by loops that run no block when nothing is stale (a
+        ``cond`` around the whole build would hold a second N x K list); only the sorts,
+        O(N), sit in a ``cond``."""
         moved = displacement(position, nbrs.reference_position)
         stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
-        k, width = nbrs.max_occupancy, nbrs.cell_list_capacity
-        n = position.shape[0]
+        sizes = sizes_of(nbrs)
         skipped = jax.eval_shape(sort_by_cell, position)
         sorted_cells = jax.lax.cond(
             stale, sort_by_cell,
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
-        n_blocks = block_rows_for(n)[1]
-        idx, most, longest = fill(position, sorted_cells, k, width, "full", nbrs.idx,
-                                  jnp.where(stale, n_blocks, 0))
-        error = jnp.where(stale, flags(nbrs.error.code, most, longest, k, width).code,
+        idx, most, longest = fill(position, sorted_cells, sizes, "full", nbrs.idx, stale)
+        error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes).code,
                           nbrs.error.code)
         reference = jnp.where(stale, position, nbrs.reference_position)
         return nbrs.set(idx=idx, reference_position=reference,

@@ -89,8 +89,7 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         "overrides": list(overrides),
         "max_occupancy": int(nbrs.max_occupancy),
         "pairs_once": bool(runner.spec.neighbors.once),
-        "cell_list_capacity": (None if nbrs.cell_list_capacity is None
-                               else int(nbrs.cell_list_capacity)),
+        "cell_list_capacity": _capacity(nbrs.cell_list_capacity),
         "extra_capacity": int(runner.extra_capacity),
         "reallocations": int(runner.reallocations),
         "acc_leaves": len(acc),
@@ -111,6 +110,16 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
     except OSError:
         pass
     return path
+
+
+def _capacity(cap):
+    """A list's ``cell_list_capacity`` as JSON: None, an int, or the three sizes of a
+    ``cell_list.Widths`` (wall rows of their own) as a list."""
+    if cap is None:
+        return None
+    if hasattr(cap, "wall_k"):
+        return [int(cap.candidates), int(cap.wall_candidates), int(cap.wall_k)]
+    return int(cap)
 
 
 def load(directory: str | Path) -> Checkpoint:

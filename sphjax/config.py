@@ -232,6 +232,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "sorted-cell build, scenes without walls or open boundaries, whose "
                      "terms all allow it); 'both': every pair in both rows; 'auto' = 'once' where "
                      "the scene allows it", choices=("auto", "once", "both")),
+        "wall_neighbors": Key(str, "auto", "what a wall particle's row lists: 'mobile' "
+                              "(the non-wall particles only, in columns of its own width: "
+                              "a pair of walls adds nothing to a wall's terms when every "
+                              "wall moves alike; sorted-cell build of a dense list), "
+                              "'all', or 'auto' = 'mobile' where the scene's walls all "
+                              "have one velocity", choices=("auto", "mobile", "all")),
         "capacity_multiplier": Key(float, 1.25, "initial capacity headroom", lo=1, hi=4),
         "skin_over_dx": Key(float, 0.5, "neighbour-list skin / dx", lo=0, hi=4),
         "max_reallocations": Key(int, 8, "re-allocations of an overflowing list allowed "

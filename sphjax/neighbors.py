@@ -56,7 +56,12 @@ class NeighborSpec:
     once: each pair is listed in one of its two rows (``sphjax.cell_list``), and the
     rates add a pair's share to both ends (``sphjax.physics.strategy``): half the slots
     and half the gathers. Only the sorted-cell build makes such lists; ``Spec`` sets it
-    from ``neighbors.pairs`` where every term of the scene can run on it."""
+    from ``neighbors.pairs`` where every term of the scene can run on it.
+    wall_rows: the last ``wall_rows`` slots are walls that need only their mobile
+    neighbours (``Spec.wall_rows`` of a scene whose walls all move alike, so that a pair
+    of walls adds nothing to a wall's terms): the sorted-cell build lists only those in
+    their rows, in columns of their own width (``cell_list.Widths``), and the rates walk
+    only those columns (``wall_columns``). 0: every row lists every neighbour."""
 
     cutoff: float
     skin: float
@@ -67,6 +72,13 @@ class NeighborSpec:
     build: str = "cells"
     reorder: bool = False
     once: bool = False
+    wall_rows: int = 0
+
+
+def wall_columns(neighbors) -> int | None:
+    """The columns a wall row of ``neighbors`` fills (``NeighborSpec.wall_rows``), or
+    None where its wall rows list every neighbour in all K columns."""
+    return getattr(neighbors.cell_list_capacity, "wall_k", None)
 
 
 def make_space(domain: Domain):

@@ -85,6 +85,17 @@ def check_wall_rows(spec: Spec, particles) -> None:
                              f"{spec.wall_rows} particle slots are not all walls: keep "
                              "wall particles last (as sphjax.scene builds them) or set "
                              "wall_rows=0")
+    if spec.neighbors.wall_rows and not walls_move_alike(spec, particles):
+        raise ValueError("NeighborSpec.wall_rows: the wall rows list only mobile "
+                         "neighbours, which needs every wall particle to have one velocity "
+                         "(a pair of walls then adds nothing to eq. 9); these differ: set "
+                         "neighbors.wall_neighbors = \"all\" (NeighborSpec.wall_rows=0)")
+
+
+def walls_move_alike(spec: Spec, particles) -> bool:
+    """Whether the wall particles (the last ``Spec.wall_rows`` slots) all have one velocity."""
+    v = np.asarray(particles.velocity[particles.n - spec.wall_rows:])
+    return bool(np.all(v == v[:1]))
 
 
 def _observed_body(step, params, t_end, observe, every):
@@ -320,15 +331,20 @@ class Runner:
         self.reallocations = int(reallocations)
         ref = jnp.asarray(saved["reference_position"])
         fresh = self.neighbor_fn.allocate(ref, extra_capacity=self.extra_capacity)
-        if bool(saved.get("once", False)) != bool(self.spec.neighbors.once):
+        cap = saved["cell_list_capacity"]
+        walls = hasattr(fresh.cell_list_capacity, "wall_k")
+        if (bool(saved.get("once", False)) != bool(self.spec.neighbors.once)
+                or isinstance(cap, list) != walls):  # another layout of the rows: the fresh one
             self.neighbors = fresh
             return fresh
+        if walls:
+            cap = type(fresh.cell_list_capacity)(*(int(c) for c in cap))
         self.neighbors = fresh.set(
             idx=jnp.asarray(saved["idx"]),
             reference_position=ref,
             error=type(fresh.error)(jnp.asarray(saved["error"])),
             max_occupancy=int(saved["max_occupancy"]),
-            cell_list_capacity=saved["cell_list_capacity"],
+            cell_list_capacity=cap,
         )
         return self.neighbors
 

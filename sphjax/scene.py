@@ -320,6 +320,7 @@ def build(cfg: dict, source: str = "") -> Scene:
     order = np.argsort(layout.kind == Kind.WALL, kind="stable")
     layout = _reordered(layout, order)
     particles = jax.tree.map(lambda a: a[order], particles)
+    spec = _with_wall_neighbors(cfg, spec, particles)
     if spec.open is not None:
         particles = open_boundary.impose_inflow(spec, params, particles)
     stations = None
@@ -352,6 +353,31 @@ def _with_pairs(cfg: dict, spec: Spec) -> Spec:
     blocked = spec.neighbors.blocked or cfg["neighbors"]["blocked"] == "auto"
     return dataclasses.replace(spec, neighbors=dataclasses.replace(
         spec.neighbors, once=True, blocked=blocked))
+
+
+def _with_wall_neighbors(cfg: dict, spec: Spec, particles) -> Spec:
+    """``spec`` with ``NeighborSpec.wall_rows`` from ``neighbors.wall_neighbors``: wall rows
+    that list the mobile particles only, where a pair of walls adds nothing to a wall's
+    terms (eq. 9 reads v_ab, zero between walls of one velocity; the no-slip and
+    extrapolated-pressure averages read fluid only)."""
+    from sphjax.rollout import walls_move_alike
+
+    mode = cfg["neighbors"]["wall_neighbors"]
+    if mode == "all" or not spec.wall_rows:
+        return spec
+    nb = spec.neighbors
+    why = None
+    if nb.format != "dense" or nb.build != "cells":
+        why = "it needs the sorted-cell build of a dense list"
+    elif not walls_move_alike(spec, particles):
+        why = "the scene's walls do not all have one velocity (a pair of walls adds to eq. 9)"
+    if why is not None:
+        if mode == "mobile":
+            raise config_mod.ConfigError(f"neighbors.wall_neighbors: 'mobile' is not "
+                                         f"possible here: {why}; accepted: 'all' or 'auto'")
+        return spec
+    return dataclasses.replace(spec, neighbors=dataclasses.replace(
+        nb, wall_rows=spec.wall_rows))
 
 
 def _reordered(layout: geometry.Layout, order) -> geometry.Layout:

@@ -180,7 +180,8 @@ class Spec:
     wall_rows: the last ``wall_rows`` slots are wall particles for the whole run (the
       scene puts them there). With a dense neighbour list their rows get only what walls
       need, continuity (eq. 9) and the no-slip extrapolation, not the momentum, LES,
-      shifting or outflow sums; 0 = every row gets every term.
+      shifting or outflow sums; 0 = every row gets every term. ``NeighborSpec.wall_rows``
+      (set to this or 0) has the list hold only their mobile neighbours.
     wall_pressure: 'dynamic' (Crespo et al. 2007, the paper: wall density by eq. 9) or
       'extrapolated' (wall pressure from the neighbouring fluid's, Adami et al. 2012;
       needs ``wall_rows``).
@@ -211,6 +212,10 @@ class Spec:
         if self.wall_pressure == "extrapolated" and not self.wall_rows:
             raise ValueError("wall_pressure = 'extrapolated' needs wall rows (the walls "
                              "effect and a dense neighbour list)")
+        if self.neighbors.wall_rows not in (0, self.wall_rows):
+            raise ValueError(f"NeighborSpec.wall_rows = {self.neighbors.wall_rows}: the "
+                             f"list's wall rows are the scene's, 0 or Spec.wall_rows = "
+                             f"{self.wall_rows}")
         unknown = set(self.effects) - set(EFFECTS)
         if unknown:
             raise ValueError(f"unknown effects {sorted(unknown)}; accepted: {sorted(EFFECTS)}")

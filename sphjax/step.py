@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from sphjax import integrate, open_boundary, reorder
+from sphjax.neighbors import wall_columns
 from sphjax.physics.rates import fluid_mask, make_rates
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status, flowing
@@ -75,7 +76,8 @@ def make_step(spec: Spec, neighbor_fn):
         if spec.has("open_boundaries"):
             state = state._replace(
                 particles=open_boundary.impose_inflow(spec, params, state.particles))
-        rates = rates_fn(params, state.particles, neighbors.idx)
+        wall_k = wall_columns(neighbors)  # static: the list's wall rows' width
+        rates = rates_fn(params, state.particles, neighbors.idx, wall_k)
         replaced = []  # kinds whose density rates set outright instead of eq. 9
         if spec.has("summation_density"):  # the kernel sum for fluid
             replaced.append(Kind.FLUID)
@@ -92,7 +94,7 @@ def make_step(spec: Spec, neighbor_fn):
         if spec.time.scheme == "symplectic":
             new = integrate.advance_symplectic(
                 spec, params, state, rates, dt,
-                lambda particles: rates_fn(params, particles, neighbors.idx))
+                lambda particles: rates_fn(params, particles, neighbors.idx, wall_k))
         else:
             new = integrate.advance(spec, params, state, rates, dt)
         if spec.has("wall_density_floor"):

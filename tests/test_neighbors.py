@@ -119,11 +119,54 @@ def test_sorted_cell_build_lists_the_same_pairs_as_jax_md_on_the_bend():
     rng = np.random.default_rng(3)
     skin = sc.spec.neighbors.skin
     moved = pos + jnp.asarray(rng.uniform(-0.4, 0.4, pos.shape) * skin, pos.dtype)
-    nspec = dataclasses.replace(sc.spec.neighbors, block_rows=333)
+    nspec = dataclasses.replace(sc.spec.neighbors, block_rows=333, wall_rows=0)
     new, b = _same_pairs_as_jax_md(sc.spec.domain, nspec, pos, moved)
     # below half the skin nothing is rebuilt
     still = jax.jit(new.update)(pos + 0.1 * skin, b)
     assert np.array_equal(np.asarray(still.reference_position), np.asarray(pos))
+
+
+def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_columns():
+    """``NeighborSpec.wall_rows`` (the bend's default): a mobile row lists what jax-md's
+    does, a wall row what jax-md's does less the walls, within its first ``wall_k``
+    columns (the rest padding), at allocation and after a rebuild; a wall row or its
+    candidates beyond their own sizes are flagged as overflow, each alone."""
+    import dataclasses
+
+    from helpers import load
+
+    from sphjax import cell_list
+
+    sc = load("bend_re500_cpu", "geometry.resolution=4")
+    n, n_wall = sc.particles.n, sc.spec.wall_rows
+    m = n - n_wall
+    assert sc.spec.neighbors.wall_rows == n_wall > 0
+    pos = sc.particles.position
+    rng = np.random.default_rng(4)
+    skin = sc.spec.neighbors.skin
+    mobile = jnp.asarray(np.arange(n) < m)[:, None]
+    moved = pos + mobile * jnp.asarray(rng.uniform(-0.4, 0.4, pos.shape) * skin, pos.dtype)
+    nspec = dataclasses.replace(sc.spec.neighbors, block_rows=333)
+    ref = neighbors.neighbor_fn(sc.spec.domain, dataclasses.replace(nspec, build="jax_md"))
+    new = neighbors.neighbor_fn(sc.spec.domain, nspec)
+    for a, b in ((ref.allocate(pos), new.allocate(pos)),):
+        for x in (pos, moved):
+            if x is moved:
+                a, b = jax.jit(ref.update)(x, a), jax.jit(new.update)(x, b)
+            assert not bool(b.did_buffer_overflow)
+            cap = b.cell_list_capacity
+            k_w = neighbors.wall_columns(b)
+            assert isinstance(cap, cell_list.Widths) and k_w == cap.wall_k
+            assert k_w < b.idx.shape[1] / 2 and cap.wall_candidates < cap.candidates / 2
+            want, got = neighbour_sets(a.idx, n), neighbour_sets(b.idx, n)
+            assert got[:m] == want[:m]
+            assert got[m:] == [frozenset(j for j in row if j < m) for row in want[m:]]
+            assert np.all(np.asarray(b.idx)[m:, k_w:] == n)
+            assert max(len(r) for r in got[m:]) > 0.6 * k_w  # the columns are sized to fit
+    for small, flag in ((dataclasses.replace(cap, wall_k=8), PEC.NEIGHBOR_LIST_OVERFLOW),
+                        (dataclasses.replace(cap, wall_candidates=8), PEC.CELL_LIST_OVERFLOW)):
+        over = jax.jit(new.update)(pos, b.set(cell_list_capacity=small))
+        assert int(over.error.code) == int(flag), flag
 
 
 @pytest.mark.parametrize("dim, n_side", [(2, 12), (3, 8)])

@@ -46,18 +46,22 @@ def plain(spec):
     """Every term on every row of the whole dense list, in one piece."""
     return dataclasses.replace(
         spec, wall_rows=0, open=dataclasses.replace(spec.open, outflow_capacity=0),
-        neighbors=dataclasses.replace(spec.neighbors, blocked=False))
+        neighbors=dataclasses.replace(spec.neighbors, blocked=False, wall_rows=0))
 
 
 def strategies(spec):
     nb = spec.neighbors
     blocked = dataclasses.replace(nb, blocked=True, block_rows=97)  # several blocks
+    assert nb.wall_rows == spec.wall_rows  # the scene's wall rows list mobile neighbours only
     return {
         "row groups": spec,
         "row groups, blocked": dataclasses.replace(spec, neighbors=blocked),
-        "blocked, no groups": dataclasses.replace(plain(spec), neighbors=blocked),
+        "row groups, wall rows listing every neighbour": dataclasses.replace(
+            spec, neighbors=dataclasses.replace(nb, wall_rows=0)),
+        "blocked, no groups": dataclasses.replace(plain(spec), neighbors=dataclasses.replace(
+            blocked, wall_rows=0)),
         "sparse": dataclasses.replace(plain(spec), neighbors=dataclasses.replace(
-            nb, format="sparse", build="jax_md", blocked=False)),
+            nb, format="sparse", build="jax_md", blocked=False, wall_rows=0)),
         "jax-md dense build": dataclasses.replace(spec, neighbors=dataclasses.replace(
             nb, build="jax_md")),
     }
@@ -65,7 +69,10 @@ def strategies(spec):
 
 def rates_of(spec, params, p):
     nbrs = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
-    return jax.jit(make_rates(spec))(params, p, nbrs.idx)
+    wall_k = sphjax.neighbors.wall_columns(nbrs)  # the wall rows' columns, as a step has
+    assert (wall_k is not None) == bool(spec.neighbors.wall_rows and spec.wall_rows
+                                        and spec.neighbors.build == "cells")
+    return jax.jit(make_rates(spec), static_argnums=3)(params, p, nbrs.idx, wall_k)
 
 
 def assert_same_rates(got, want, kind, label):

@@ -183,3 +183,31 @@ def test_extrapolated_wall_does_not_pull_on_a_lone_fluid_particle():
     assert beside_lone.sum() >= 4 and beside_column.sum() > 20
     assert np.all(p_w[beside_lone] == 0.0), p_w[beside_lone]
     assert np.all(p_w[beside_column] < 0.5 * p_f), p_w[beside_column].max()
+
+
+def test_wall_rows_list_mobile_neighbours_only_where_the_walls_move_alike():
+    """``neighbors.wall_neighbors``: "auto" lists a wall row's mobile neighbours only
+    where every wall has one velocity (the bend), not in a Couette channel, whose top
+    wall moves (a pair of walls of two velocities would add to eq. 9); asking for
+    "mobile" there, or on jax-md's build, is a one-line error naming the key, and a
+    hand-made state with walls of two velocities is refused before it runs."""
+    import dataclasses
+
+    from sphjax.config import ConfigError
+    from sphjax.rollout import Runner
+
+    bend = load("bend_re500_cpu", "geometry.resolution=4")
+    assert bend.spec.neighbors.wall_rows == bend.spec.wall_rows > 0
+    assert load("bend_re500_cpu", "geometry.resolution=4",
+                'neighbors.wall_neighbors="all"').spec.neighbors.wall_rows == 0
+    couette = load("couette", "geometry.resolution=20")
+    assert couette.spec.wall_rows > 0 and couette.spec.neighbors.wall_rows == 0
+    for overrides in (("couette", "geometry.resolution=20"),
+                      ("bend_re500_cpu", "geometry.resolution=4", 'neighbors.build="jax_md"')):
+        with pytest.raises(ConfigError, match=r"^neighbors\.wall_neighbors: 'mobile' is not "
+                                              r"possible here: [^\n]*accepted: 'all'"):
+            load(*overrides, 'neighbors.wall_neighbors="mobile"')
+    spec = dataclasses.replace(couette.spec, neighbors=dataclasses.replace(
+        couette.spec.neighbors, wall_rows=couette.spec.wall_rows))
+    with pytest.raises(ValueError, match="one velocity"):
+        Runner(spec).allocate(couette.initial_state())

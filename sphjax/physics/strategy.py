@@ -5,7 +5,9 @@ neighbours; a ``Strategy`` says *how* the list is walked:
 
 * the list's format: dense (N, K) rows, or sparse (2, E) pairs;
 * row groups (dense only): the mobile rows ``0 .. N - wall_rows - 1``, the wall rows
-  (the last ``Spec.wall_rows`` slots, which get only the walls' terms) and the outflow
+  (the last ``Spec.wall_rows`` slots, which get only the walls' terms, and where the
+  list holds only their mobile neighbours, ``NeighborSpec.wall_rows``, walk only the
+  columns those fill) and the outflow
   particles' rows, gathered by kind into ``open.outflow_capacity`` rows (padded with row
   N, all pairs masked). Without them every group is every row, and the outflow terms'
   results are selected by kind;
@@ -41,9 +43,10 @@ from sphjax.sharding import split_rows
 from sphjax.state import Kind, Particles
 
 
-def by_rows(fn, idx, lo: int, count: int, block: int):
+def by_rows(fn, idx, lo: int, count: int, block: int, columns: int | None = None):
     """``fn(idx_block, rows_block)`` -> per-row results (a pytree of (B, ...)) for the
-    rows ``lo .. lo + count - 1`` of ``idx``, evaluated over blocks of ``block`` rows and
+    rows ``lo .. lo + count - 1`` of ``idx`` (their first ``columns``; all by
+    default), evaluated over blocks of ``block`` rows and
     written into (count, ...) results: the pair temporaries are those of one block. The
     blocks are sliced from ``idx`` as it is (no padded or sliced copy of the N x K list);
     the blocks are of equal size (``even_blocks``) and the last is shifted back to end
@@ -55,7 +58,8 @@ def by_rows(fn, idx, lo: int, count: int, block: int):
 
     def block_out(i):
         rel = first_of(i)
-        ib = jax.lax.dynamic_slice_in_dim(idx, lo + rel, rows_a_block, axis=0)
+        ib = jax.lax.dynamic_slice(idx, (lo + rel, jnp.int32(0)),
+                                   (rows_a_block, idx.shape[1] if columns is None else columns))
         return fn(ib, lo + rel + jnp.arange(rows_a_block, dtype=jnp.int32))
 
     shapes = jax.eval_shape(block_out, jnp.int32(0))
@@ -228,18 +232,21 @@ class Strategy:
                    outflow_rows=spec.open.outflow_capacity if (open_ and dense) else 0,
                    with_kind=open_ or any(t.reads_kind for t in terms), once=once)
 
-    def bind(self, particles: Particles, idx) -> Evaluation:
-        return Evaluation(self, particles, idx)
+    def bind(self, particles: Particles, idx, wall_k: int | None = None) -> Evaluation:
+        return Evaluation(self, particles, idx, wall_k)
 
 
 class Evaluation:
     """A strategy applied to one state and list, inside the trace: runs a fold over the
-    rows of a group (``run``) and writes per-row results back to particles."""
+    rows of a group (``run``) and writes per-row results back to particles. ``wall_k``: the
+    columns the wall rows fill (``neighbors.wall_columns``; None: all)."""
 
-    def __init__(self, strategy: Strategy, particles: Particles, idx):
+    def __init__(self, strategy: Strategy, particles: Particles, idx,
+                 wall_k: int | None = None):
         self.s = strategy
         self.particles = particles
         self.idx = idx
+        self.wall_k = wall_k
         self.n = particles.n
         self.m = self.n - strategy.n_wall  # mobile rows: 0 .. m - 1
         self.displacement, _ = make_space(strategy.spec.domain)
@@ -279,11 +286,13 @@ class Evaluation:
         lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
         if s.blocked and s.once:  # no row groups: the group is every row
             return self._blocks_once(fn, fields, final)
+        columns = self.wall_k if group == Group.WALL else None
         if s.blocked:
             return by_rows(lambda ib, rb: on(self._pairs(ib, rb)), self.idx, lo, count,
-                           s.block_rows)
+                           s.block_rows, columns)
         key = Group.MOBILE if group == Group.OUTFLOW else group
-        return on(self._pairs(self.idx[lo:lo + count], jnp.arange(lo, lo + count), key=key))
+        return on(self._pairs(self.idx[lo:lo + count, :columns], jnp.arange(lo, lo + count),
+                              key=key))
 
     def _blocks_once(self, fn, fields: Fields, final: bool) -> Contribution:
         s, n, p = self.s, self.n, self.particles
