@@ -14,7 +14,8 @@ scene's own ``neighbors.pairs``: each pair once on the box, both ends on the ben
 ``cells:both`` (both ends), ``cells:all-walls`` (wall rows listing every neighbour,
 not only the mobile ones: ``neighbors.wall_neighbors = "all"``) and ``jax_md``
 (jax-md's build, both ends). The yardstick (a bare density + pressure + viscosity pass
-written on the list) runs on lists with both ends only: on a once list a bare row sum would do half the physics.
+written on the list) runs on lists with both ends only: on a once list a bare row sum
+would do half the physics.
 """
 
 from __future__ import annotations
