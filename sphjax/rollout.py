@@ -385,10 +385,10 @@ class Runner:
         if self.mesh is None:
             return state
         n = state.particles.n
-        # blocked rates slice the list's rows block by block, which a list split over
-        # the devices would have to gather whole: it stays whole on each (measured,
-        # docs/multi_device.md)
-        rows = None if self.spec.neighbors.blocked else n
+        # blocked rates with each pair once slice the list's rows block by block, which
+        # a list split over the devices would have to gather whole: it stays whole on
+        # each (measured, docs/multi_device.md); with both ends each device walks its own
+        rows = None if (self.spec.neighbors.blocked and self.spec.neighbors.once) else n
         self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)

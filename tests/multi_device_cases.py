@@ -60,10 +60,14 @@ def taylor_green():
     res 32 (N = 1,024, split evenly; the default blocked rates with each pair once),
     float64 at res 31 (N = 961: the state is held whole on every device) and with
     whole-list rates (``neighbors.blocked = false``: a list split by rows). The float32
-    runs are compared with the float64 run too (float32's own round-off). Also: whether
-    the 4-device state is split, and the chunk's temporaries a device."""
+    runs are compared with the float64 run too (float32's own round-off); and with
+    blocked rates on a list holding both ends (``blocked_both``: each device walks the
+    rows it holds in blocks, ``strategy.by_local_rows``). Also: whether the 4-device
+    state and list are split, and the chunk's temporaries a device."""
     variants = {"float64": [], "float32": ['run.dtype="float32"'],
-                "uneven": ["geometry.resolution=31"], "whole": ["neighbors.blocked=false"]}
+                "uneven": ["geometry.resolution=31"], "whole": ["neighbors.blocked=false"],
+                "blocked_both": ['neighbors.pairs="both"', "neighbors.blocked=true",
+                                 "neighbors.block_rows=100"]}
     out, pos = {}, {}
     for name, extra in variants.items():
         over = TG + ['run.dtype="float64"'] + extra
@@ -73,7 +77,10 @@ def taylor_green():
             out[f"steps_{name}_{devices}"] = int(end.step)
             out[f"split_{name}_{devices}"] = not end.particles.position.sharding \
                 .is_fully_replicated
-            if name in ("float64", "whole"):
+            r.place(end)  # the layout the runner gives the list before a chunk
+            out[f"list_split_{name}_{devices}"] = not r.neighbors.idx.sharding \
+                .is_fully_replicated
+            if name in ("float64", "whole", "blocked_both"):
                 out[f"temp_{name}_{devices}"] = chunk_temp_bytes(scene, r,
                                                                  scene.initial_state())
     dx = 1 / 32
@@ -108,6 +115,14 @@ def channel():
     """The 2D open channel (``channel_open``) to t = 0.4 s: particles enter, leave and are
     recycled through the reservoir."""
     return open_ends("channel_open.toml", ["time.end_time=0.4"])
+
+
+def channel_blocked():
+    """``channel`` with blocked rates in blocks of 97 rows: on 4 devices each walks the
+    rows of each group (mobile, wall, by kind the outflow) it holds, the group edges
+    falling inside devices' parts of the list."""
+    return open_ends("channel_open.toml", ["time.end_time=0.4", "neighbors.blocked=true",
+                                           "neighbors.block_rows=97"])
 
 
 def carried():
@@ -188,21 +203,25 @@ def gradient_float32():
 
 def calibration():
     """``sphjax.calibrate``'s loss and gradient in log C_s, log C_I (``shear_les``,
-    float64, 6 steps, synthetic data) with ``run.devices`` = 1 and 4."""
+    float64, 6 steps, synthetic data) with ``run.devices`` = 1 and 4, whole-list and
+    blocked rates (both ends: LES)."""
     from sphjax import calibrate as cal
 
     out = {}
-    for devices in (1, 4):
+    for devices, layout in ((1, "whole"), (4, "whole"), (1, "blocked"), (4, "blocked")):
+        blocked = ["neighbors.blocked=true", "neighbors.block_rows=100"] \
+            if layout == "blocked" else []
         scene = sphjax.load(CONFIGS / "shear_les.toml",
-                            ['run.dtype="float64"', f"run.devices={devices}"])
+                            ['run.dtype="float64"', f"run.devices={devices}", *blocked])
         prob = cal.Problem(scene, cal.scene_stations(scene), None, 6)
         truth = scene.params._replace(les_cs=np.float64(0.12), les_ci=np.float64(0.00066))
         prob = dataclasses.replace(prob, data=cal.synthetic_data(prob, truth))
         theta = jnp.log(jnp.asarray([0.16, 0.001]))
         (value, aux), grad = prob.value_and_grad(("les_cs", "les_ci"))(
             theta, scene.params, jnp.asarray(prob.data.v))
-        out[str(devices)] = {"loss": float(value), "grad": [float(g) for g in grad],
-                             "overflow": bool(aux["overflow"])}
+        out[f"{layout}_{devices}"] = {"loss": float(value),
+                                      "grad": [float(g) for g in grad],
+                                      "overflow": bool(aux["overflow"])}
     return out
 
 
@@ -231,7 +250,8 @@ def resume():
                                          - np.asarray(b.particles.velocity)).max())}
 
 
-CASES = {f.__name__: f for f in (taylor_green, bend, channel, carried, overflow,
+CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, carried,
+                                  overflow,
                                   gradient_float32, calibration, resume)}
 
 if __name__ == "__main__":

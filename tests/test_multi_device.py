@@ -31,20 +31,24 @@ def case(name: str, x64: bool = True) -> dict:
 
 def test_taylor_green_on_4_devices_equals_1_device():
     got = case("taylor_green")
-    for name in ("float64", "float32", "uneven", "whole"):
+    for name in ("float64", "float32", "uneven", "whole", "blocked_both"):
         assert got[f"steps_{name}_4"] == got[f"steps_{name}_1"] > 50, name
         assert not got[f"split_{name}_1"]
     # the runs were split: N = 1,024 rows over 4 devices; N = 961 is held whole (JAX
     # places even splits only), its pair work still divided
-    assert got["split_float64_4"] and got["split_float32_4"] and got["split_whole_4"]
+    for name in ("float64", "float32", "whole", "blocked_both"):
+        assert got[f"split_{name}_4"], name
     assert not got["split_uneven_4"]
+    # the list too, except where blocked rates walk a list holding each pair once
+    assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
+    assert not got["list_split_float64_4"]
     # and a device's temporaries fell (measured: 0.26 of 1 device's with blocked rates,
     # 0.20 whole-list): nothing split would keep them
-    for name in ("float64", "whole"):
+    for name in ("float64", "whole", "blocked_both"):
         assert got[f"temp_{name}_4"] < 0.6 * got[f"temp_{name}_1"], name
     # float64: round-off of a different order of adds (measured 2e-13 dx); the issue's
     # bound is 1e-3 dx
-    for name in ("float64", "uneven", "whole"):
+    for name in ("float64", "uneven", "whole", "blocked_both"):
         assert got[f"{name}_4_vs_1"] < 1e-9, name
     # float32: as close to the float64 run as the 1-device float32 run is (both ~2e-3 dx
     # after 60 steps, measured); a wrong sum over a device's rows would be O(1) dx
@@ -52,8 +56,9 @@ def test_taylor_green_on_4_devices_equals_1_device():
     assert got["float32_4_vs_1"] < 1e-2
 
 
-def test_open_channel_on_4_devices_keeps_kinds_and_bookings():
-    got = case("channel")
+@pytest.mark.parametrize("name", ["channel", "channel_blocked"])
+def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
+    got = case(name)
     assert got["steps"][0] == got["steps"][1]
     assert got["kinds_changed"] > 50  # particles did enter, leave and get recycled
     assert got["same_kinds"]  # every slot the same kind: none lost or doubled
@@ -102,11 +107,12 @@ def test_float32_gradient_on_4_devices_equals_1_device():
 
 def test_calibration_loss_and_gradient_on_4_devices_equal_1_device():
     got = case("calibration")
-    one, four = got["1"], got["4"]
-    assert not one["overflow"] and not four["overflow"] and one["loss"] > 0
-    assert abs(four["loss"] - one["loss"]) < 1e-9 * one["loss"]  # float64 round-off
-    for g1, g4 in zip(one["grad"], four["grad"], strict=True):  # the bound for
-        assert g1 != 0 and abs(g4 - g1) < 1e-6 * abs(g1)  # a rollout's float64 gradient
+    for layout in ("whole", "blocked"):  # blocked: each device walks its own rows
+        one, four = got[f"{layout}_1"], got[f"{layout}_4"]
+        assert not one["overflow"] and not four["overflow"] and one["loss"] > 0
+        assert abs(four["loss"] - one["loss"]) < 1e-9 * one["loss"]  # float64 round-off
+        for g1, g4 in zip(one["grad"], four["grad"], strict=True):  # the bound for
+            assert g1 != 0 and abs(g4 - g1) < 1e-6 * abs(g1)  # a rollout's f64 gradient
 
 
 def test_checkpoint_of_4_devices_resumes_on_1_device():

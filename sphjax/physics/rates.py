@@ -67,8 +67,8 @@ def make_rates(spec: Spec):
         fields = Fields(particles.density, eos.pressure(particles.density, params))
         out = {}
         for stage, group, selected in passes:
-            c = ev.run(group, lambda ctx, selected=selected: fold(selected, ctx, params),
-                       fields, final=stage >= Stage.GRADIENT)
+            c = ev.run(group, lambda ctx, prm, selected=selected: fold(selected, ctx, prm),
+                       fields, final=stage >= Stage.GRADIENT, params=params)
             fields = ev.set_fields(group, fields, c, lambda rho: eos.pressure(rho, params))
             out[group] = combine(out.get(group, Contribution()), c)
         rows = ev.mobile_rows()

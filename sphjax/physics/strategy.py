@@ -73,6 +73,81 @@ def by_rows(fn, idx, lo: int, count: int, block: int, columns: int | None = None
     return jax.lax.fori_loop(0, n_blocks, body, init)
 
 
+def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
+                  shared: tuple):
+    """``by_rows`` of ``fn(idx_block, rows_block, *shared)`` where the list's rows are
+    split over the devices of the mesh (``sharding.row_devices``; D divides N): each
+    device walks, in blocks, the rows of ``lo .. lo + count - 1`` it holds
+    (``jax.shard_map``), so no device reads another's part of the list, and every
+    device reads all of ``shared`` (the per-particle columns, gathered by XLA). A
+    device's blocks are of ``block`` / D rows (``block`` rows over all the devices, so
+    a device's pair temporaries fall as 1 / D), as many on every device, set by the
+    device holding most of the group's rows; a device holding fewer skips the blocks
+    beyond its rows (``lax.cond``). Off a mesh, or where
+    D does not divide N, it is ``by_rows``."""
+    from sphjax.sharding import AXIS, row_devices
+
+    d, n = row_devices(), idx.shape[0]
+    if d == 1 or n % d:
+        return by_rows(lambda ib, rb: fn(ib, rb, *shared), idx, lo, count, block, columns)
+    local_n = n // d
+    held = [max(0, min(lo + count, (k + 1) * local_n) - max(lo, k * local_n))
+            for k in range(d)]
+    # a block's rows over all the devices, as where each device takes a share of each
+    rows_a_block, n_blocks = even_blocks(max(max(held), 1), -(-block // d))
+    width = idx.shape[1] if columns is None else columns
+
+    def local(idx_l, *shared):
+        k = jax.lax.axis_index(AXIS)
+        first = jnp.clip(lo - k * local_n, 0, local_n).astype(jnp.int32)  # own rows
+        last = jnp.clip(lo + count - k * local_n, 0, local_n).astype(jnp.int32)
+
+        def start_of(i):  # the last block is shifted back to end at the last own row
+            return jnp.clip(jnp.minimum(first + i * rows_a_block, last - rows_a_block), 0,
+                            local_n - rows_a_block).astype(jnp.int32)
+
+        def block_out(i):
+            start = start_of(i)
+            ib = jax.lax.dynamic_slice(idx_l, (start, jnp.int32(0)), (rows_a_block, width))
+            rows = (k * local_n + start + jnp.arange(rows_a_block)).astype(jnp.int32)
+            return fn(ib, rows, *shared)
+
+        shapes = jax.eval_shape(block_out, jnp.int32(0))
+        # per-device buffers: "varying" over the devices, as the loop's outputs are
+        init = jax.tree.map(lambda a: jax.lax.pcast(
+            jnp.zeros((local_n,) + a.shape[1:], a.dtype), (AXIS,), to="varying"), shapes)
+
+        def nothing():
+            return jax.tree.map(lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype),
+                                                        (AXIS,), to="varying"), shapes)
+
+        def body(i, outs):
+            start = start_of(i)
+            at = start + jnp.arange(rows_a_block)
+            # a device holding fewer of the group's rows than the most skips its blocks
+            # beyond them (they would only repeat rows)
+            fresh = i * rows_a_block < last - first
+            own = (at >= first) & (at < last) & fresh  # its rows of the group, new here
+
+            def put(buf, v):
+                old = jax.lax.dynamic_slice_in_dim(buf, start, rows_a_block, axis=0)
+                keep = own.reshape(own.shape + (1,) * (v.ndim - 1))
+                return jax.lax.dynamic_update_slice_in_dim(buf, jnp.where(keep, v, old),
+                                                           start, axis=0)
+
+            return jax.tree.map(put, outs, jax.lax.cond(fresh, block_out, lambda _: nothing(),
+                                                        i))
+
+        return jax.lax.fori_loop(0, n_blocks, body, init)
+
+    from jax.sharding import PartitionSpec
+
+    split, whole = PartitionSpec(AXIS), PartitionSpec()
+    out = jax.shard_map(local, in_specs=(split,) + jax.tree.map(lambda _: whole, shared),
+                        out_specs=split)(idx, *shared)
+    return jax.tree.map(lambda a: a[lo:lo + count], out)
+
+
 def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: bool,
                  n: int, final: bool = True, once: bool = False,
                  tape: Tape | None = None) -> PairContext:
@@ -269,14 +344,16 @@ class Evaluation:
             self.cache[key] = pairs
         return pairs
 
-    def run(self, group: Group, fn, fields: Fields, final: bool = True) -> Contribution:
-        """``fn(ctx) -> Contribution`` on every row of ``group``: per-row results, (R, ...)
-        with R the group's rows (N for a sparse list). ``final``: as ``pair_context``."""
+    def run(self, group: Group, fn, fields: Fields, final: bool = True,
+            params=None) -> Contribution:
+        """``fn(ctx, params) -> Contribution`` on every row of ``group``: per-row results,
+        (R, ...) with R the group's rows (N for a sparse list). ``final``: as
+        ``pair_context``."""
         s, n = self.s, self.n
 
-        def on(pairs):
-            return fn(pair_context(s.spec, pairs, self.particles, fields, s.with_kind, n,
-                                   final, s.once))
+        def on(pairs, particles=self.particles, fields=fields, params=params):
+            return fn(pair_context(s.spec, pairs, particles, fields, s.with_kind, n,
+                                   final, s.once), params)
 
         if not s.dense:  # one set of pairs for every group
             return on(self._pairs(self.idx, None, key=Group.MOBILE))
@@ -285,11 +362,16 @@ class Evaluation:
             return on(self._pairs(self.idx[jnp.minimum(rows, n - 1)], rows, key=group))
         lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
         if s.blocked and s.once:  # no row groups: the group is every row
-            return self._blocks_once(fn, fields, final)
+            return self._blocks_once(lambda ctx: fn(ctx, params), fields, final)
         columns = self.wall_k if group == Group.WALL else None
-        if s.blocked:
-            return by_rows(lambda ib, rb: on(self._pairs(ib, rb)), self.idx, lo, count,
-                           s.block_rows, columns)
+        if s.blocked:  # on several devices each walks the rows it holds
+
+            def block(ib, rb, particles, fields, params):
+                pairs = gather_pairs(ib, particles.position, self.displacement, True, rb)
+                return on(pairs, particles, fields, params)
+
+            return by_local_rows(block, self.idx, lo, count, s.block_rows, columns,
+                                 (self.particles, fields, params))
         key = Group.MOBILE if group == Group.OUTFLOW else group
         return on(self._pairs(self.idx[lo:lo + count, :columns], jnp.arange(lo, lo + count),
                               key=key))
