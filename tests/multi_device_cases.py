@@ -250,8 +250,49 @@ def resume():
                                          - np.asarray(b.particles.velocity)).max())}
 
 
-CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, carried,
-                                  overflow,
+def local_rows():
+    """``strategy.by_local_rows`` on 4 devices against ``by_rows`` on one (float64): a
+    per-row sum over gathered neighbour values, for row groups that start inside a
+    device's part of the list, span several, are smaller than a block, lie within one
+    device, or read their first columns only; and its gradient."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from sphjax.physics.strategy import by_local_rows, by_rows
+
+    n, k = 400, 7  # 100 rows a device
+    rng = np.random.default_rng(0)
+    idx = jnp.asarray(rng.integers(0, n + 1, (n, k)), jnp.int32)  # N: padding
+    x = jnp.asarray(rng.standard_normal(n), jnp.float64)
+
+    def fn(ib, rb, x):
+        xb = jnp.where(ib < n, x[jnp.minimum(ib, n - 1)], 0.0)
+        return {"sum": jnp.sum(xb * x[rb][:, None] ** 2, axis=1), "row": rb}
+
+    groups = {"mid": (30, 290, 64, None), "small": (130, 20, 64, None),
+              "one_device": (210, 80, 32, None), "columns": (50, 330, 48, 3),
+              "all": (0, 400, 1000, None)}
+    mesh = sharding.mesh_for(4)
+    out = {}
+    for name, (lo, count, block, cols) in groups.items():
+        want = by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo, count, block, cols)
+        g_want = jax.grad(lambda x: jnp.sum(by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo,
+                                                    count, block, cols)["sum"] ** 2))(x)
+        with sharding.using(mesh):
+            split = jax.device_put(idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
+            got = jax.jit(lambda i, x: by_local_rows(fn, i, lo, count, block, cols, (x,)))(
+                split, x)
+            g_got = jax.jit(jax.grad(lambda x: jnp.sum(by_local_rows(
+                fn, split, lo, count, block, cols, (x,))["sum"] ** 2)))(x)
+        out[name] = {"rows_equal": bool(np.array_equal(got["row"], want["row"])),
+                     "sum": float(np.max(np.abs(np.asarray(got["sum"]) - want["sum"]))),
+                     "scale": float(np.max(np.abs(want["sum"]))),
+                     "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
+                     "grad_scale": float(np.max(np.abs(g_want)))}
+    return out
+
+
+CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
+                                  carried, overflow,
                                   gradient_float32, calibration, resume)}
 
 if __name__ == "__main__":

@@ -68,6 +68,20 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
     assert got["positions"] < 1e-2  # float32 (measured 4e-4 dx after 579 steps)
 
 
+def test_each_device_walking_its_own_rows_equals_one_device():
+    """``strategy.by_local_rows`` (blocked rates of a list split over the devices) on row
+    groups that start inside a device's rows, are smaller than a block, lie within one
+    device or read their first columns only: the same rows and sums as ``by_rows`` on
+    one device, and the same gradient (float64; the sums add the same values in the
+    same order, so they agree to a few ulps)."""
+    got = case("local_rows")
+    assert len(got) == 5
+    for name, g in got.items():
+        assert g["rows_equal"], name
+        assert g["scale"] > 0 and g["sum"] <= 1e-13 * g["scale"], name
+        assert g["grad_scale"] > 0 and g["grad"] <= 1e-12 * g["grad_scale"], name
+
+
 @pytest.mark.slow  # compiling the bend for 4 devices takes ~2 min on 2 cores
 def test_bend_on_4_devices_keeps_kinds_and_positions():
     got = case("bend")

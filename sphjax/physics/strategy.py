@@ -98,6 +98,10 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
     width = idx.shape[1] if columns is None else columns
 
     def local(idx_l, *shared):
+        # the shared columns made per device here, outside the blocks' conds, so that
+        # a gradient's sum over the devices (the transpose of this cast) runs on every
+        # device, not inside a branch only some take (a collective some skip hangs)
+        shared = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shared)
         k = jax.lax.axis_index(AXIS)
         first = jnp.clip(lo - k * local_n, 0, local_n).astype(jnp.int32)  # own rows
         last = jnp.clip(lo + count - k * local_n, 0, local_n).astype(jnp.int32)
