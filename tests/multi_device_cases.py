@@ -272,23 +272,27 @@ def local_rows():
               "one_device": (210, 80, 32, None), "columns": (50, 330, 48, 3),
               "all": (0, 400, 1000, None)}
     mesh = sharding.mesh_for(4)
-    out = {}
-    for name, (lo, count, block, cols) in groups.items():
-        want = by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo, count, block, cols)
-        g_want = jax.grad(lambda x: jnp.sum(by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo,
-                                                    count, block, cols)["sum"] ** 2))(x)
+
+    def compare(lo, count, block, cols):
+        def one(x):
+            return by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo, count, block, cols)
+
+        def four(i, x):
+            return by_local_rows(fn, i, lo, count, block, cols, (x,))
+
+        want = one(x)
+        g_want = jax.grad(lambda x: jnp.sum(one(x)["sum"] ** 2))(x)
         with sharding.using(mesh):
             split = jax.device_put(idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
-            got = jax.jit(lambda i, x: by_local_rows(fn, i, lo, count, block, cols, (x,)))(
-                split, x)
-            g_got = jax.jit(jax.grad(lambda x: jnp.sum(by_local_rows(
-                fn, split, lo, count, block, cols, (x,))["sum"] ** 2)))(x)
-        out[name] = {"rows_equal": bool(np.array_equal(got["row"], want["row"])),
-                     "sum": float(np.max(np.abs(np.asarray(got["sum"]) - want["sum"]))),
-                     "scale": float(np.max(np.abs(want["sum"]))),
-                     "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
-                     "grad_scale": float(np.max(np.abs(g_want)))}
-    return out
+            got = jax.jit(four)(split, x)
+            g_got = jax.jit(jax.grad(lambda x: jnp.sum(four(split, x)["sum"] ** 2)))(x)
+        return {"rows_equal": bool(np.array_equal(got["row"], want["row"])),
+                "sum": float(np.max(np.abs(np.asarray(got["sum"]) - want["sum"]))),
+                "scale": float(np.max(np.abs(want["sum"]))),
+                "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
+                "grad_scale": float(np.max(np.abs(g_want)))}
+
+    return {name: compare(*g) for name, g in groups.items()}
 
 
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
