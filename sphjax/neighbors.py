@@ -61,7 +61,9 @@ class NeighborSpec:
     neighbours (``Spec.wall_rows`` of a scene whose walls all move alike, so that a pair
     of walls adds nothing to a wall's terms): the sorted-cell build lists only those in
     their rows, in columns of their own width (``cell_list.Widths``), and the rates walk
-    only those columns (``wall_columns``). 0: every row lists every neighbour."""
+    only those columns (``wall_columns``). 0: every row lists every neighbour. A
+    gradient in the walls' velocities misses the wall pairs' terms (zero in value, not
+    in derivative): list every neighbour (0) to differentiate in those."""
 
     cutoff: float
     skin: float

@@ -87,7 +87,9 @@ def timed_runner(spec: Spec, chunk_steps: int, neighbor_fn=None) -> Runner:
 
 def neighbour_stats(spec: Spec, particles, idx) -> dict:
     """Neighbours within the support h per particle (mean over all and over non-parked
-    particles) and the number of distinct pairs (each pair once)."""
+    particles) and the number of distinct pairs (each pair once): the pairs the rates
+    evaluate, so where wall rows list mobile neighbours only (``NeighborSpec.wall_rows``)
+    the pairs of two walls, never evaluated, are not counted."""
     displacement, _ = make_space(spec.domain)
     dense = spec.neighbors.format == "dense"
     pairs = gather_pairs(idx, particles.position, displacement, dense)

@@ -221,6 +221,8 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     ...     return 0.5 * jnp.sum(end.particles.mass * jnp.sum(v**2, -1))
     >>> dke_dnu = jax.grad(kinetic_energy)(scene.params.nu)
     """
+    if not isinstance(state.particles.velocity, jax.core.Tracer):  # a concrete state
+        check_wall_rows(spec, state.particles)
     step = make_step(spec, neighbor_fn)
     t_end = jnp.asarray(t_end, state.time.dtype)
     every = sample_every if observe is not None else 1

@@ -363,11 +363,13 @@ def _with_wall_neighbors(cfg: dict, spec: Spec, particles) -> Spec:
     from sphjax.rollout import walls_move_alike
 
     mode = cfg["neighbors"]["wall_neighbors"]
-    if mode == "all" or not spec.wall_rows:
+    if mode == "all" or (mode == "auto" and not spec.wall_rows):
         return spec
     nb = spec.neighbors
     why = None
-    if nb.format != "dense" or nb.build != "cells":
+    if not spec.wall_rows:
+        why = "the scene has no wall rows (the walls effect and a dense list)"
+    elif nb.format != "dense" or nb.build != "cells":
         why = "it needs the sorted-cell build of a dense list"
     elif not walls_move_alike(spec, particles):
         why = "the scene's walls do not all have one velocity (a pair of walls adds to eq. 9)"

@@ -148,3 +148,37 @@ def test_a_checkpoint_from_before_a_new_key_loads_with_its_default(tmp_path):
     assert ck.config["artificial_stress"] == {"epsilon": 0.2}
     sc = scene.build(ck.config, ck.source)
     assert float(sc.params.artificial_stress) == pytest.approx(0.2)
+
+
+def test_a_walled_scene_resumes_bit_for_bit_with_its_wall_rows_own_columns(tmp_path):
+    """The open channel (walls, inflow, outflow), whose wall rows list their mobile
+    neighbours in columns of their own width: the checkpoint keeps those sizes, the
+    resumed run continues bit for bit; a checkpoint from before they existed (one
+    candidate width) resumes on a fresh list."""
+    cfg = str(CONFIGS / "channel_open.toml")
+    sets = ["--set", "run.chunk_steps=20", "--set", "output.every_steps=40", "--no-progress"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert cli.main(["run", cfg, "--out", str(straight), "--max-steps", "80", *sets]) == 0
+    assert cli.main(["run", cfg, "--out", str(split), "--max-steps", "40", *sets]) == 0
+    old = tmp_path / "old"
+    shutil.copytree(split, old)
+    with np.load(checkpoint.path_in(split)) as data:
+        meta = json.loads(str(data["meta"]))
+    width, wall_width, wall_k = meta["cell_list_capacity"]
+    assert wall_k < meta["max_occupancy"] and wall_width < width
+    assert cli.main(["run", "--resume", str(split), "--max-steps", "40", "--no-progress"]) == 0
+    a, b = arrays(straight), arrays(split)
+    assert int(a["step"]) == int(b["step"]) == 80
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+    # the format before: an int capacity; the list is allocated afresh and the run goes on
+    with np.load(checkpoint.path_in(old)) as data:
+        saved = {k: data[k] for k in data.files}
+    meta["cell_list_capacity"] = width
+    saved["meta"] = np.asarray(json.dumps(meta))
+    with open(checkpoint.path_in(old), "wb") as f:
+        np.savez(f, **saved)
+    assert cli.main(["run", "--resume", str(old), "--max-steps", "40", "--no-progress"]) == 0
+    c = arrays(old)
+    assert int(c["step"]) == 80
+    assert np.allclose(c["particles.position"], a["particles.position"], atol=1e-4)

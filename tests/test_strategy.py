@@ -104,13 +104,16 @@ def test_every_strategy_gives_the_plain_rates(effects):
 
 def test_blocked_rows_give_the_grouped_rates_with_extrapolated_wall_pressure():
     """The walls' extrapolated pressure needs wall rows, so its reference is the grouped
-    whole-list evaluation."""
+    whole-list evaluation, on a list whose wall rows list every neighbour."""
     sc, p = perturbed_bend(EVERY)
     spec = dataclasses.replace(sc.spec, wall_pressure="extrapolated")
     blocked = dataclasses.replace(spec, neighbors=dataclasses.replace(
         spec.neighbors, blocked=True, block_rows=97))
     kind = np.asarray(p.kind)
-    want = rates_of(spec, sc.params, p)
+    # the reference's wall rows list every neighbour; both others only the mobile ones
+    want = rates_of(dataclasses.replace(spec, neighbors=dataclasses.replace(
+        spec.neighbors, wall_rows=0)), sc.params, p)
+    assert_same_rates(rates_of(spec, sc.params, p), want, kind, "wall rows, mobile only")
     assert_same_rates(rates_of(blocked, sc.params, p), want, kind, "blocked")
     wall_p = np.asarray(want.pressure)[kind == Kind.WALL]
     assert np.ptp(wall_p) > 0  # the walls took the fluid's varying pressure
