@@ -16,8 +16,8 @@ time, s/step of ``--steps``-step chunks (median of ``--repeats``, after one warm
 chunk), and the share of the step's device time in collectives (all-gather, all-reduce,
 collective-permute, all-to-all; from one profiled chunk). ``--weak``: the same box with
 about ``devices`` times the particles on ``devices`` devices. ``--split-list``: the
-neighbour list split by rows even where the rates are blocked (the runner holds it whole
-there; this shows why).
+neighbour list split by rows even where blocked rates walk a list with each pair once
+(the runner holds it whole there; this shows why).
 Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
 particles), ``bend`` (``configs/bend_re43000_cpu.toml``) and ``bend:blocked`` (the same
 with its rates in blocks of 4,096 rows, the layout ``neighbors.blocked = "auto"`` takes
@@ -137,8 +137,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--split-list", action="store_true",
-                    help="split the neighbour list by rows even with blocked rates "
-                         "(the runner holds it whole there)")
+                    help="split the neighbour list by rows even where blocked rates "
+                         "walk a list with each pair once (the runner holds it whole "
+                         "there)")
     a = ap.parse_args(argv)
     print(f"{jax.device_count()} {jax.default_backend()} devices "
           f"({jax.devices()[0].device_kind}); float32, x64 "

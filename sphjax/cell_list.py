@@ -27,6 +27,12 @@ build finds the same pairs with a bounded, linear cost:
    cell order, so no temporary grows with N x candidates. At h = 3 dx and a skin of
    0.5 dx in 3D that is ~350 candidates for ~180 pairs (s = 3).
 
+5. with wall rows of their own (``NeighborSpec.wall_rows``: the last slots are walls
+   whose terms read only mobile neighbours) a wall row's candidates come from a second
+   sort, of the mobile particles alone (the walls keyed past the last cell), and its
+   pairs fill the first ``wall_k`` of its K columns; the two groups of rows have their
+   own candidate slots and row widths (``Widths``, the list's ``cell_list_capacity``).
+
 The result is jax-md's ``NeighborList`` (dense format, padding index N) with its
 ``NeighborListFns`` interface: the rest of the engine (rebuild when a particle has moved
 half the skin, overflow flags, re-allocation with extra capacity, checkpoints) uses it

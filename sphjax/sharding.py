@@ -4,8 +4,9 @@ A run with ``run.devices = D`` (``Runner(devices=D)``, or ``with on(D):`` around
 ``simulate`` and its gradients) traces the same step as a one-device run, under a mesh
 of D devices with one axis, ``AXIS``. The strategy (``sphjax.physics.strategy``) puts
 one constraint on the list it walks: its rows are split over that axis
-(``split_rows``). XLA's SPMD partitioner does the rest: each device evaluates
-the pairs of its N / D rows, the per-pair temporaries (most of a step's memory) are
+(``split_rows``), or, for blocked rates on a list with both ends, each device walks the
+rows it holds (``strategy.by_local_rows``). XLA's SPMD partitioner does the rest: each
+device evaluates the pairs of its N / D rows, the per-pair temporaries (most of a step's memory) are
 divided by D, and the per-particle columns a device's pairs read are gathered from the
 others by collectives XLA inserts. In cell order (``neighbors.reorder``) a device's
 rows are a slab of space.

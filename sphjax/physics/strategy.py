@@ -5,12 +5,11 @@ neighbours; a ``Strategy`` says *how* the list is walked:
 
 * the list's format: dense (N, K) rows, or sparse (2, E) pairs;
 * row groups (dense only): the mobile rows ``0 .. N - wall_rows - 1``, the wall rows
-  (the last ``Spec.wall_rows`` slots, which get only the walls' terms, and where the
-  list holds only their mobile neighbours, ``NeighborSpec.wall_rows``, walk only the
-  columns those fill) and the outflow
-  particles' rows, gathered by kind into ``open.outflow_capacity`` rows (padded with row
-  N, all pairs masked). Without them every group is every row, and the outflow terms'
-  results are selected by kind;
+  (the last ``Spec.wall_rows`` slots, which get only the walls' terms; where the list
+  holds only their mobile neighbours, ``NeighborSpec.wall_rows``, only the columns those
+  fill are walked) and the outflow particles' rows, gathered by kind into
+  ``open.outflow_capacity`` rows (padded with row N, all pairs masked). Without them
+  every group is every row, and the outflow terms' results are selected by kind;
 * blocked evaluation (``neighbors.blocked``): each pass runs over blocks of
   ``block_rows`` rows (``by_rows``), so no pair temporary spans the whole list;
   otherwise a group's pairs are gathered once and shared by its passes;
@@ -21,7 +20,9 @@ neighbours; a ``Strategy`` says *how* the list is walked:
   steps run once on the totals (``by_blocks_once``).
 
 * several devices (``run.devices``, ``sphjax.sharding``): the rows a pass walks are
-  split over the device mesh the step is traced under; XLA's partitioner does the rest.
+  split over the device mesh the step is traced under and XLA's partitioner does the
+  rest, except for blocked rates on a list with both ends, where each device walks the
+  rows of the list it holds (``by_local_rows``, a ``shard_map``).
 
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
