@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax.neighbors import gather_pairs, make_space
+from sphjax.neighbors import even_blocks, gather_pairs, make_space
 from sphjax.rollout import Runner
 from sphjax.spec import Spec
 from sphjax.state import Kind
@@ -92,13 +92,33 @@ def neighbour_stats(spec: Spec, particles, idx) -> dict:
     the pairs of two walls, never evaluated, are not counted."""
     displacement, _ = make_space(spec.domain)
     dense = spec.neighbors.format == "dense"
-    pairs = gather_pairs(idx, particles.position, displacement, dense)
-    within = pairs.mask & (pairs.r < spec.h)
-    per_particle = within.sum(axis=1) if dense else jax.ops.segment_sum(
-        within.astype(jnp.int32), pairs.a, num_segments=particles.n)
-    if dense and spec.neighbors.once:  # each pair in one row: count it at its other end
-        per_particle = per_particle + jax.ops.segment_sum(
-            within.astype(jnp.int32).ravel(), pairs.b.ravel(), num_segments=particles.n)
+    n = particles.n
+    if dense:  # in blocks of rows: the paper's 4 M particles' whole pairs need ~20 GB
+        rows_a_block, n_blocks = even_blocks(n, spec.neighbors.block_rows)
+        once = spec.neighbors.once
+
+        def body(i, acc):
+            own, other = acc
+            first = jnp.minimum(i * rows_a_block, n - rows_a_block)
+            rows = first + jnp.arange(rows_a_block)
+            ib = jax.lax.dynamic_slice_in_dim(idx, first, rows_a_block, axis=0)
+            pairs = gather_pairs(ib, particles.position, displacement, True, rows)
+            # the last block is shifted back to end at the last row: count a row once
+            fresh = (rows >= i * rows_a_block)[:, None]
+            within = (pairs.mask & (pairs.r < spec.h) & fresh).astype(jnp.int32)
+            own = own.at[rows].add(within.sum(axis=1))
+            if once:  # each pair in one row: count it at its other end
+                other = other.at[ib.ravel()].add(within.ravel(), mode="drop")
+            return own, other
+
+        zero = jnp.zeros(n, jnp.int32)
+        own, other = jax.jit(lambda: jax.lax.fori_loop(0, n_blocks, body, (zero, zero)))()
+        per_particle = own + other
+    else:
+        pairs = gather_pairs(idx, particles.position, displacement, dense)
+        within = pairs.mask & (pairs.r < spec.h)
+        per_particle = jax.ops.segment_sum(within.astype(jnp.int32), pairs.a,
+                                           num_segments=n)
     per_particle = np.asarray(per_particle)
     active = np.asarray(particles.kind) != Kind.PARKED
     return {

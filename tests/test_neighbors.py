@@ -303,3 +303,45 @@ def test_row_cumsum_is_exact_for_non_negative_rows_up_to_2_to_the_24():
         x[1, -1] = 2**24 - 1 - x[1, :-1].sum()  # a row total of exactly 2^24 - 1
         got = np.asarray(jax.jit(row_cumsum)(jnp.asarray(x, jnp.int32)))
         np.testing.assert_array_equal(got, np.cumsum(x, axis=1))
+
+
+@pytest.mark.parametrize("case", ["box_once", "bend"])
+def test_neighbour_stats_in_blocks_count_every_listed_pair_within_h_once(case):
+    """``profiling.neighbour_stats`` walks the list in blocks of rows (the last shifted
+    back over rows already counted): the same counts as the whole list in numpy, a once
+    list's pairs counted at both ends, the bend's wall pairs not listed."""
+    import dataclasses
+
+    from helpers import load
+
+    from sphjax.profiling import neighbour_stats
+
+    if case == "box_once":
+        sc = load("taylor_green", "geometry.resolution=20")
+        assert sc.spec.neighbors.once
+    else:
+        sc = load("bend_re500_cpu", "geometry.resolution=4")
+    spec = dataclasses.replace(sc.spec, neighbors=dataclasses.replace(
+        sc.spec.neighbors, block_rows=97))  # several blocks, the last shifted back
+    p = sc.particles  # off the lattice, where pairs sit at r = h exactly, decided by
+    rng = np.random.default_rng(2)  # the last bit (float32 here, float64 in numpy)
+    p = p._replace(position=p.position + jnp.asarray(
+        1e-2 * spec.dx * rng.standard_normal(p.position.shape), p.position.dtype))
+    nbrs = neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
+    idx, n = np.asarray(nbrs.idx), p.n
+    x = np.asarray(p.position, np.float64)
+    box, per = np.asarray(spec.domain.box), np.asarray(spec.domain.periodic)
+    d = x[:, None, :] - x[np.minimum(idx, n - 1)]
+    d = np.where(per, d - box * np.round(d / box), d)
+    r = np.sqrt(np.sum(d**2, -1))
+    within = (idx < n) & (r < spec.h)
+    count = within.sum(1)
+    if spec.neighbors.once:
+        np.add.at(count, idx[within], 1)
+    # a pair within float32's rounding of r = h may fall either side
+    tied = int(np.sum((idx < n) & (np.abs(r - spec.h) < 1e-6 * spec.h)))
+    ends = 2 if spec.neighbors.once else 1
+    got = neighbour_stats(spec, p, nbrs.idx)
+    assert abs(got["mean_neighbours"] * n - count.sum()) <= ends * tied + 1e-6 * n
+    assert abs(got["pairs"] - 0.5 * count.sum()) <= 0.5 * ends * tied + 1e-6 * n
+    assert count.mean() > 10 and tied < 1e-3 * count.sum()
