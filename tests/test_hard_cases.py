@@ -200,8 +200,10 @@ def test_dam_break_density_within_one_percent(dam_break):
 @pytest.mark.xfail(strict=False, reason=(
     "one splash particle decides it, and it depends on the summation order: with jax-md's "
     "neighbour order (neighbors.build = \"jax_md\") 1 of 256 reaches +1.07 % at step 2,900 "
-    "(99.6 % within); with the sorted-cell build's order every particle stays within "
-    "(max 0.83 %), measured with this test's run"))
+    "(99.6 % within); with the sorted-cell build's order every particle stayed within "
+    "(max 0.83 %), measured with this test's run, until its wall rows listed their "
+    "mobile neighbours only (neighbors.wall_neighbors): in that order the test fails "
+    "again (the full suite of 2026-12-22, later; the particle's excess not measured)"))
 def test_dam_break_density_needs_the_extrapolated_wall_pressure():
     """With the dynamic boundary's eq. 9 wall density (the paper's walls) the splash on the
     far wall compresses single particles past 1 %: measured at H/16 1 of 256 at +1.1 % at
