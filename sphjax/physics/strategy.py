@@ -117,14 +117,12 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
             rows = (k * local_n + start + jnp.arange(rows_a_block)).astype(jnp.int32)
             return fn(ib, rows, *shared)
 
-        shapes = jax.eval_shape(block_out, jnp.int32(0))
-        # per-device buffers: "varying" over the devices, as the loop's outputs are
-        init = jax.tree.map(lambda a: jax.lax.pcast(
-            jnp.zeros((local_n,) + a.shape[1:], a.dtype), (AXIS,), to="varying"), shapes)
+        def zeros(rows):  # per-device values: "varying" over the devices, as the
+            return jax.tree.map(lambda a: jax.lax.pcast(  # loop's outputs are
+                jnp.zeros((rows,) + a.shape[1:], a.dtype), (AXIS,), to="varying"), shapes)
 
-        def nothing():
-            return jax.tree.map(lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype),
-                                                        (AXIS,), to="varying"), shapes)
+        shapes = jax.eval_shape(block_out, jnp.int32(0))
+        init = zeros(local_n)
 
         def body(i, outs):
             start = start_of(i)
@@ -140,8 +138,8 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
                 return jax.lax.dynamic_update_slice_in_dim(buf, jnp.where(keep, v, old),
                                                            start, axis=0)
 
-            return jax.tree.map(put, outs, jax.lax.cond(fresh, block_out, lambda _: nothing(),
-                                                        i))
+            return jax.tree.map(put, outs, jax.lax.cond(
+                fresh, block_out, lambda _: zeros(rows_a_block), i))
 
         return jax.lax.fori_loop(0, n_blocks, body, init)
 
