@@ -6,7 +6,8 @@ N x candidates array: at h = 3 dx in 3D that is ~2,300 candidates per particle f
 pairs, and its temporaries (~100 KB per particle) set the memory of a whole step. This
 build finds the same pairs with a bounded, linear cost:
 
-1. cells of side >= (cut-off + skin) / s (``SUBDIVISION``) on a row-major grid; one
+1. cells of side >= (cut-off + skin) / s (``SUBDIVISION``) on a row-major grid, finer
+   along the last axis where that adds few cells (``LAST_AXIS_REFINEMENT``); one
    ``argsort`` of the cell ids puts the particles in cell order, and a cell's first
    particle in that order is a cumulative count (two arrays the size of the grid);
 2. along the grid's last axis consecutive cells have consecutive ids, so each row of the
@@ -46,6 +47,7 @@ recovered as jax-md's is: the host re-allocates with ``extra_capacity`` more slo
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 
 import jax
@@ -70,6 +72,25 @@ CANDIDATE_MARGIN = 1.1
 #: half space ahead, so vary more with a particle's place in its cell: the 31^3
 #: Taylor-Green box needed 1.13x its lattice's candidates by step 40 (measured)
 CANDIDATE_MARGIN_ONCE = 1.25
+
+#: finer cells along the last axis (cut-off + skin over s times these): a stretch of the
+#: sorted order is trimmed to whole cells along that axis, so finer cells there test
+#: fewer candidates (at no cost in stencil rows). On the 31^3 Taylor-Green box, each pair
+#: once: 340 candidate slots at 1, 287 at 2, 266 at 4 (252 with the split below);
+#: both ends: 432, 385, 374
+LAST_AXIS_REFINEMENT = (1, 2, 4)
+#: the most cells a particle the refinement may add up to (two int32 arrays a cell per
+#: sorted order): a filled box has about 2.4 at 4; the bends' bounding boxes, mostly
+#: empty, have more than this already and keep the last axis unrefined
+MAX_CELLS_PER_PARTICLE = 4
+
+#: the direction that splits each pair's two ends in a list with each pair once
+#: (``ahead``): close to the last axis, so that the half space ahead trims a stretch
+#: along it to about half; irrational ratios (1 : phi : 20), so that no lattice vector
+#: within 20 spacings is perpendicular to it and a near-lattice row splits about evenly.
+#: The box's once list tests 252 candidate slots with it against 266 with
+#: (1, phi, phi^2), its fullest row 89 pairs against 91
+SPLIT = (1.0, 1.618034, 20.0)
 
 
 def row_cumsum(x):
@@ -112,14 +133,24 @@ class Widths:
         return self.candidates
 
 
-def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION):
+def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION,
+             n: int | None = None):
     """(cells per axis, subdivision s) for a box, or None when a periodic axis is shorter
     than 2s + 1 cells, the distinct cells a stencil needs (then jax-md's build is used:
-    a periodic axis under 2.5 cut-offs + skins long)."""
+    a periodic axis under 2.5 cut-offs + skins long). Cells have side >= reach / s; for
+    ``n`` particles the last axis's are refined (``LAST_AXIS_REFINEMENT``) as far as the
+    grid keeps at most ``MAX_CELLS_PER_PARTICLE`` cells a particle."""
     box = np.asarray(domain.box, float)
     grid = np.maximum(np.floor(box * subdivision / reach).astype(np.int64), 1)
     if np.any(np.asarray(domain.periodic, bool) & (grid < 2 * subdivision + 1)):
         return None
+    if n is not None:
+        for r in LAST_AXIS_REFINEMENT[1:]:
+            finer = grid.copy()
+            finer[-1] = max(int(np.floor(box[-1] * subdivision * r / reach)), 1)
+            if np.prod(finer) > MAX_CELLS_PER_PARTICLE * n:
+                break
+            grid = finer
     return grid, subdivision
 
 
@@ -141,13 +172,33 @@ def cell_index(box, grid):
 
 
 def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.NeighborListFns:
-    """``NeighborListFns`` (allocate, update) of the sorted-cell build (dense format)."""
-    dim = domain.dim
+    """``NeighborListFns`` (allocate, update) of the sorted-cell build (dense format).
+    The grid depends on the particle count (``grid_for``'s refinement), so the build is
+    made once per count."""
     reach = spec.cutoff + spec.skin
-    found = grid_for(domain, reach)
-    if found is None:
+    if grid_for(domain, reach) is None:
         raise ValueError(f"box {domain.box} is too short along a periodic axis for the "
                          f"sorted-cell build (cut-off + skin {reach:g} m)")
+
+    @functools.cache
+    def for_count(n: int) -> partition.NeighborListFns:
+        return _sorted_fns(domain, spec, grid_for(domain, reach, n=n), update)
+
+    def allocate(position, extra_capacity: int = 0, **_):
+        return for_count(int(position.shape[0])).allocate(position, extra_capacity)
+
+    def update(position, nbrs, **_):
+        return for_count(int(position.shape[0])).update(position, nbrs)
+
+    return partition.NeighborListFns(allocate, update)
+
+
+def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
+                ) -> partition.NeighborListFns:
+    """The build on the grid ``found`` (``grid_for``); ``update_fn`` is what the lists it
+    makes call to update (the count's dispatch, ``sorted_neighbor_fn``)."""
+    dim = domain.dim
+    reach = spec.cutoff + spec.skin
     grid, s = found
     box = np.asarray(domain.box, float)
     cell_size = box / grid
@@ -164,10 +215,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     n_wall = int(spec.wall_rows)
     if once and n_wall:
         raise ValueError("a list with each pair once has no wall rows of its own")
-    # the direction that splits each pair's two ends: irrational ratios, so that no
-    # lattice vector is perpendicular to it and a near-lattice row splits about evenly
-    split = np.array([1.0, 1.618034, 2.618034][-dim:]) / np.linalg.norm([1.0, 1.618034,
-                                                                      2.618034][-dim:])
+    split = np.array(SPLIT[-dim:]) / np.linalg.norm(SPLIT[-dim:])  # see SPLIT
 
     # trim the stencil to the half space ahead only where every row axis is periodic: on
     # a closed axis a particle beyond the box is clipped into an edge cell, where the
@@ -331,7 +379,10 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             starts = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
                 1, mode="drop")
             q_t = jnp.maximum(row_cumsum(starts) - 1, 0)
-            j = t + jnp.take_along_axis(first - offset, q_t, axis=1)
+            # a gather from the flat (B x 2R) table: on a CPU, 0.90 of the time of a
+            # rebuild with take_along_axis's two-index gather (the 31^3 box, measured)
+            n_q = first.shape[1]
+            j = t + (first - offset).reshape(-1)[b_ix * n_q + q_t]
             ok = t < total[:, None]
             j = jnp.clip(j, 0, n - 1)  # slots of the sorted order
             xj = pos_s[j]
@@ -439,7 +490,7 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
             cell_list_capacity=cap, max_occupancy=k_all,
             format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
-            update_fn=update)
+            update_fn=update_fn)
 
     def update(position, nbrs, **_):
         """Rebuild when a particle has moved more than half the skin. The rows are

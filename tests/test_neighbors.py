@@ -173,13 +173,16 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
 def test_sorted_cell_build_wraps_periodic_axes(dim, n_side):
     """Periodic boxes, particles on every seam: the stretches along the last axis wrap
     in two parts (the 3D box is 2s + 2 cells wide, so a row of the stencil nearly spans
-    it and most particles' rows wrap)."""
+    it and most particles' rows wrap; its last axis's cells are refined, so a stretch
+    there spans many more cells than 2s + 1)."""
     from sphjax import cell_list
 
     spec, params, particles = random_scene(dim, True, "dense", n_side)
     reach = spec.neighbors.cutoff + spec.neighbors.skin
     grid, s = cell_list.grid_for(spec.domain, reach)
     assert grid.min() >= 2 * s + 1 and (dim == 2 or grid.max() == 2 * s + 2)
+    built, _ = cell_list.grid_for(spec.domain, reach, n=particles.n)  # the build's grid
+    assert np.all(built[:-1] == grid[:-1]) and built[-1] >= 2 * grid[-1]
     pos = particles.position
     rng = np.random.default_rng(5)
     side = np.asarray(spec.domain.box)
