@@ -26,7 +26,8 @@ build finds the same pairs with a bounded, linear cost:
    allocation), distances tested, and the pairs within reach packed into the K slots of
    its row; blocks of ``neighbors.block_rows`` particles at a time (``lax.map``), in
    cell order, so no temporary grows with N x candidates. At h = 3 dx and a skin of
-   0.5 dx in 3D that is ~350 candidates for ~180 pairs (s = 3).
+   0.5 dx in 3D that is ~340 candidates for ~180 pairs (s = 3, the last axis's cells
+   4 times finer), ~200 for ~90 with each pair once.
 
 5. with wall rows of their own (``NeighborSpec.wall_rows``: the last slots are walls
    whose terms read only mobile neighbours) a wall row's candidates come from a second
