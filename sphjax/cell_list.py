@@ -71,7 +71,9 @@ SUBDIVISION = 3
 CANDIDATE_MARGIN = 1.1
 #: the same for a list with each pair once, whose stretches are also trimmed to the
 #: half space ahead, so vary more with a particle's place in its cell: the 31^3
-#: Taylor-Green box needed 1.13x its lattice's candidates by step 40 (measured)
+#: Taylor-Green box needed 1.13x its lattice's candidates by step 40 on the grid and
+#: split before the last axis's refinement; with these its lattice has the most (0.92-0.96
+#: of them after random moves of 0.05-0.5 dx, 0.98-1.02 over 300 steps of its flow)
 CANDIDATE_MARGIN_ONCE = 1.25
 
 #: finer cells along the last axis (cut-off + skin over s times these): a stretch of the
@@ -88,10 +90,13 @@ MAX_CELLS_PER_PARTICLE = 4
 #: the direction that splits each pair's two ends in a list with each pair once
 #: (``ahead``): close to the last axis, so that the half space ahead trims a stretch
 #: along it to about half; irrational ratios (1 : phi : 20), so that no lattice vector
-#: within 20 spacings is perpendicular to it and a near-lattice row splits about evenly.
+#: shorter than 20 spacings is perpendicular to it and a near-lattice row splits about
+#: evenly. Every component must be positive: the trimming to the half space ahead
+#: bounds a projection from the cells' upper edges.
 #: The box's once list tests 252 candidate slots with it against 266 with
 #: (1, phi, phi^2), its fullest row 89 pairs against 91
 SPLIT = (1.0, 1.618034, 20.0)
+assert min(SPLIT) > 0
 
 
 def row_cumsum(x):
@@ -186,10 +191,10 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
         return _sorted_fns(domain, spec, grid_for(domain, reach, n=n), update)
 
     def allocate(position, extra_capacity: int = 0, **_):
-        return for_count(int(position.shape[0])).allocate(position, extra_capacity)
+        return for_count(int(np.shape(position)[0])).allocate(position, extra_capacity)
 
     def update(position, nbrs, **_):
-        return for_count(int(position.shape[0])).update(position, nbrs)
+        return for_count(int(np.shape(position)[0])).update(position, nbrs)
 
     return partition.NeighborListFns(allocate, update)
 
@@ -289,7 +294,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             live = live & (top + u_last * half + slack > 0)
         last = int(g[-1])
         if periodic[-1]:
-            # the padded reach may span one cell more than 2s + 1: never a cell twice
+            # the padded reach may span more cells than the axis has: never a cell twice
             hi = jnp.minimum(hi, lo + last - 1)
             a_lo = lo % last
             a_hi = jnp.minimum(a_lo + hi - lo, last - 1)
@@ -402,7 +407,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                 return most, most_candidates
             # pack the pairs into the row's K slots (one flat scatter of sorted slots;
             # the particle ids are read for the K kept ones only)
-            if rows.shape[0] * k >= 2**31:
+            if rows.shape[0] * max(k, first.shape[1]) >= 2**31:
                 raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
                                  f"{k} slots exceed int32 indices; lower it")
             place = row_cumsum(near.astype(jnp.int32)) - 1

@@ -40,8 +40,9 @@ from sphjax.state import SimState
 
 def cell_key_fn(spec: Spec):
     """``key(position) -> (N,) int32``: the row-major cell of each position (N, d), on the
-    grid of the sorted-cell build (``cell_list.grid_for``; cells of cut-off + skin where
-    that build does not apply), coarsened until the ids fit int32."""
+    grid of the sorted-cell build before its last axis's refinement (``cell_list.grid_for``
+    without a particle count; cells of cut-off + skin where that build does not apply),
+    coarsened until the ids fit int32: the order only has to keep neighbours near."""
     box = np.asarray(spec.domain.box, float)
     reach = spec.neighbors.cutoff + spec.neighbors.skin
     found = cell_list.grid_for(spec.domain, reach)

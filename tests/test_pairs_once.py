@@ -27,17 +27,23 @@ def pair_set(idx, n):
     return list(zip(r.tolist(), idx[r, c].tolist(), strict=True))
 
 
-@pytest.mark.parametrize("periodic", [(True, True, True), (False, False, False),
-                                      (True, False), (False, True)])
-def test_each_pair_is_listed_in_exactly_one_of_its_rows(periodic):
+@pytest.mark.parametrize("periodic, n", [((True, True, True), 1500),
+                                         ((False, False, False), 1500),
+                                         ((True, True, True), 9400),
+                                         ((False, False, False), 9400),
+                                         ((True, False), 800), ((False, True), 800)])
+def test_each_pair_is_listed_in_exactly_one_of_its_rows(periodic, n):
     """The once list with every pair turned round is the both-ends list, pair for pair,
     and no pair sits in both its rows: random positions (no lattice symmetry), a
     periodic 3D box (the seams), a closed 3D box, 2D periodic along one axis, and 2D
     closed along the first with particles beyond both ends of the box (clipped into
-    its edge cells)."""
+    its edge cells). The 3D boxes of 9,400 particles are built on the grid with the
+    last axis's cells 4 times finer (``cell_list.LAST_AXIS_REFINEMENT``), those of
+    1,500 on the unrefined one, the 2D ones 2 times finer."""
+    from sphjax import cell_list
+
     rng = np.random.default_rng(3)
     dim = len(periodic)
-    n = 1500 if dim == 3 else 800
     lo, hi = (0.0, 1.0) if periodic[0] else (0.1, 0.9)
     x = rng.uniform(lo, hi, (n, dim))
     if periodic == (False, True):
@@ -47,12 +53,18 @@ def test_each_pair_is_listed_in_exactly_one_of_its_rows(periodic):
     dom = Domain(box=(1.0,) * dim, periodic=periodic, lower=(0.0,) * dim,
                  upper=(1.0,) * dim)
     ns = NeighborSpec(cutoff=0.12 if dim == 3 else 0.06, skin=0.02, block_rows=700)
+    grid, s = cell_list.grid_for(dom, ns.cutoff + ns.skin)
+    built, _ = cell_list.grid_for(dom, ns.cutoff + ns.skin, n=n)
+    # the last axis: 21 cells unrefined in 3D; 4x (85) at 9,400 particles, none at 1,500;
+    # 37 cells in 2D, 2x (75) at 800 particles (4x would pass 4 cells a particle)
+    assert (grid[-1], built[-1]) == {9400: (21, 85), 1500: (21, 21), 800: (37, 75)}[n]
     both = neighbor_fn(dom, ns).allocate(pos)
     once = neighbor_fn(dom, dataclasses.replace(ns, once=True)).allocate(pos)
     full, half = set(pair_set(both.idx, n)), pair_set(once.idx, n)
-    assert len(half) == len(set(half))  # no pair twice in a row
-    assert not any((b, a) in set(half) for a, b in half)  # nor in both its rows
-    assert set(half) | {(b, a) for a, b in half} == full
+    listed = set(half)
+    assert len(half) == len(listed)  # no pair twice in a row
+    assert not any((b, a) in listed for a, b in half)  # nor in both its rows
+    assert listed | {(b, a) for a, b in half} == full
     assert once.idx.shape[1] < 0.8 * both.idx.shape[1]  # measured 0.59-0.71
 
 
