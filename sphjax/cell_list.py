@@ -72,15 +72,15 @@ CANDIDATE_MARGIN = 1.1
 #: the same for a list with each pair once, whose stretches are also trimmed to the
 #: half space ahead, so vary more with a particle's place in its cell: the 31^3
 #: Taylor-Green box needed 1.13x its lattice's candidates by step 40 on the grid and
-#: split before the last axis's refinement; with these its lattice has the most (0.92-0.96
-#: of them after random moves of 0.05-0.5 dx, 0.98-1.02 over 300 steps of its flow)
+#: split before the last axis's refinement (with these, checked by hand, its lattice had
+#: about the most)
 CANDIDATE_MARGIN_ONCE = 1.25
 
 #: finer cells along the last axis (cut-off + skin over s times these): a stretch of the
 #: sorted order is trimmed to whole cells along that axis, so finer cells there test
-#: fewer candidates (at no cost in stencil rows). On the 31^3 Taylor-Green box, each pair
-#: once: 340 candidate slots at 1, 287 at 2, 266 at 4 (252 with the split below);
-#: both ends: 432, 385, 374
+#: fewer candidates (at no cost in stencil rows). On the 31^3 Taylor-Green box
+#: (``benchmarks/bench_neighbors.py``), each pair once: 340 candidate slots unrefined
+#: with the split before, 252 at 4 with the split below; both ends: 432 and 374
 LAST_AXIS_REFINEMENT = (1, 2, 4)
 #: the most cells a particle the refinement may add up to (two int32 arrays a cell per
 #: sorted order): a filled box has about 2.4 at 4; the bends' bounding boxes, mostly
@@ -93,8 +93,6 @@ MAX_CELLS_PER_PARTICLE = 4
 #: shorter than 20 spacings is perpendicular to it and a near-lattice row splits about
 #: evenly. Every component must be positive: the trimming to the half space ahead
 #: bounds a projection from the cells' upper edges.
-#: The box's once list tests 252 candidate slots with it against 266 with
-#: (1, phi, phi^2), its fullest row 89 pairs against 91
 SPLIT = (1.0, 1.618034, 20.0)
 assert min(SPLIT) > 0
 
@@ -385,8 +383,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             starts = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
                 1, mode="drop")
             q_t = jnp.maximum(row_cumsum(starts) - 1, 0)
-            # a gather from the flat (B x 2R) table: on a CPU, 0.90 of the time of a
-            # rebuild with take_along_axis's two-index gather (the 31^3 box, measured)
+            # a gather from the flat (B x 2R) table: on a CPU, faster than
+            # take_along_axis's two-index gather
             n_q = first.shape[1]
             j = t + (first - offset).reshape(-1)[b_ix * n_q + q_t]
             ok = t < total[:, None]
