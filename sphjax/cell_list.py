@@ -260,7 +260,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
     def stretches(x, c, start, count):
         """(first, length), each (B, 2R): the stretches of the sorted order a particle at
         ``x`` (B, d) in cell ``c`` must test, two per stencil row (the second is the part
-        past a periodic seam, else empty); length 0 for rows out of reach or off the grid."""
+        past the seam of a periodic last axis; (B, R), one a row, where that axis is
+        closed); length 0 for rows out of reach or off the grid."""
         dtype = x.dtype
         size = jnp.asarray(cell_size, dtype)
         frac = x / size - c  # position inside the own cell, in cells
@@ -299,7 +300,6 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             b_hi = a_lo + hi - lo - last  # the wrapped part: cells 0 .. b_hi
         else:
             a_lo, a_hi = jnp.maximum(lo, 0), jnp.minimum(hi, last - 1)
-            b_hi = jnp.full_like(lo, -1)
 
         def stretch(first_cell, last_cell, used):
             i0 = base + jnp.clip(first_cell, 0, last - 1)
@@ -308,6 +308,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return first, jnp.where(used & live, start[i1] + count[i1] - first, 0)
 
         a_first, a_len = stretch(a_lo, a_hi, a_hi >= a_lo)
+        if not periodic[-1]:  # no seam along the stretches: one stretch a row
+            return a_first, a_len
         b_first, b_len = stretch(jnp.zeros_like(b_hi), b_hi, b_hi >= 0)
         return (jnp.concatenate([a_first, b_first], -1),
                 jnp.concatenate([a_len, b_len], -1))
