@@ -211,3 +211,42 @@ def test_wall_rows_list_mobile_neighbours_only_where_the_walls_move_alike():
         couette.spec.neighbors, wall_rows=couette.spec.wall_rows))
     with pytest.raises(ValueError, match="one velocity"):
         Runner(spec).allocate(couette.initial_state())
+
+
+def test_no_slip_depths_read_per_particle_equal_those_at_each_pair(monkeypatch):
+    """Without periodic axes the distance form reads each neighbour's depth from one
+    per-particle evaluation (``Fields.depth``) instead of evaluating it at every pair's
+    image of the neighbour: the rates of a bend (curved surface, walls with rows of their
+    own, open boundaries) are the same to float64 round-off (the image x_a - x_ab is x_b
+    up to the rounding of the two subtractions, exact for particles this close); a
+    periodic box keeps the images."""
+    import dataclasses
+
+    from sphjax.physics import terms as physics_terms
+
+    scene = load("bend_re500_cpu", "geometry.resolution=4", 'run.dtype="float64"')
+    (slip,) = [t for t in scene.spec.terms if isinstance(t, walls.NoSlip)]
+    assert slip.depth_per_particle and slip.surface is not None
+    (periodic,) = [t for t in load("pipe_periodic", "geometry.length=0.6").spec.terms
+                   if isinstance(t, walls.NoSlip)]
+    assert not periodic.depth_per_particle
+    nf = sphjax.neighbors.neighbor_fn(scene.spec.domain, scene.spec.neighbors)
+    p = scene.particles
+    nbrs = nf.allocate(p.position)
+    wall_k = sphjax.neighbors.wall_columns(nbrs)
+    got = {}
+    for per_particle in (True, False):
+        made = physics_terms.terms_for
+
+        def terms_for(spec, made=made, per_particle=per_particle):
+            return tuple(dataclasses.replace(t, depth_per_particle=per_particle)
+                         if isinstance(t, walls.NoSlip) else t for t in made(spec))
+
+        monkeypatch.setattr(physics_terms, "terms_for", terms_for)
+        rates = make_rates(scene.spec)
+        monkeypatch.undo()
+        got[per_particle] = np.asarray(rates(scene.params, p, nbrs.idx, wall_k).acceleration)
+    scale = np.abs(got[False]).max()
+    # measured 0; at most float64 round-off of the images, summed over the wall rows'
+    # pairs. Reading the row's own depth for the neighbour's gives 1.3e-4 of the scale
+    assert scale > 0 and np.abs(got[True] - got[False]).max() <= 1e-12 * scale

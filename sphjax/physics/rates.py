@@ -65,6 +65,8 @@ def make_rates(spec: Spec):
     def rates(params: Params, particles: Particles, idx, wall_k: int | None = None) -> Rates:
         ev = strategy.bind(particles, idx, wall_k)
         fields = Fields(particles.density, eos.pressure(particles.density, params))
+        for term in terms:
+            fields = fields._replace(**term.fields(particles))
         out = {}
         for stage, group, selected in passes:
             c = ev.run(group, lambda ctx, prm, selected=selected: fold(selected, ctx, prm),

@@ -422,7 +422,7 @@ class Evaluation:
         gets the pressure ``eos_pressure(density)`` (every particle)."""
         new = {}
         for name in Fields._fields:
-            value = getattr(c, name)
+            value = getattr(c, name, None)  # fields no stage sets (depth) stay as they are
             if value is not None:
                 base = getattr(fields, name)
                 new[name] = self._put(group, self._unset(name) if base is None else base,

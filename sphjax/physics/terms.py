@@ -93,12 +93,14 @@ def combine(a: Contribution, b: Contribution) -> Contribution:
 class Fields(NamedTuple):
     """Per-particle values (N, ...) the pair terms read at both ends: density (kg/m^3),
     pressure (Pa), viscous_velocity (m/s; None = the velocity), stress (Pa; None
-    without LES)."""
+    without LES), depth (m; the depth below the no-slip surface, where the no_slip
+    term reads it per particle: ``walls.NoSlip``; else None)."""
 
     density: jax.Array
     pressure: jax.Array
     viscous_velocity: jax.Array | None = None
     stress: jax.Array | None = None
+    depth: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +122,11 @@ class Term:
 
     def post(self, params: Params, rows: Particles, c: Contribution) -> Contribution:
         return c
+
+    def fields(self, particles: Particles) -> dict:
+        """``Fields`` this term's pairs read, computed once a rates call from the
+        particles before the first pass (none by default)."""
+        return {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,7 +258,8 @@ def terms_for(spec: Spec) -> tuple[Term, ...]:
             terms.append(continuity.WallContinuity(group=wall_group))
     if has("no_slip"):
         terms.append(walls.NoSlip(group=wall_group or Group.MOBILE, h=spec.h, dim=spec.dim,
-                                  surface=spec.wall_surface, dx=spec.dx))
+                                  surface=spec.wall_surface, dx=spec.dx,
+                                  depth_per_particle=not any(spec.domain.periodic)))
     if has("les"):
         terms.append(les.VelocityGradient(h=spec.h))
     if eq9_on_mobile_rows:

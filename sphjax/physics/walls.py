@@ -55,13 +55,16 @@ from sphjax.state import Kind, flowing
 
 
 def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim: int,
-                     rows=slice(None), surface=None, dx: float = 0.0):
+                     rows=slice(None), surface=None, dx: float = 0.0, depth=None):
     """Velocity used by the viscous term on the rows of ``pairs`` (the particles
     ``rows``, a slice or index array; default all, shape (N, d)): extrapolated on walls,
     v elsewhere. ``kind_b``, ``velocity_b``: the neighbours' kind and velocity per pair.
     ``surface``: the no-slip surface (a ``sphjax.spec.Containment``) for the distance
     form, None for the Shepard form; ``dx`` (m) floors d~_w at dx / 2, the distance of
-    the first fluid row, so that a wall particle seeing only grazing fluid stays bounded."""
+    the first fluid row, so that a wall particle seeing only grazing fluid stays bounded.
+    ``depth``: every particle's depth below the surface (N,), read at the neighbours;
+    None evaluates it at each pair's image of the neighbour next to the row's particle
+    (what a periodic box needs, where that image may lie across a seam)."""
     if surface is not None and not dx > 0:
         raise ValueError("viscous_velocity: the distance form needs dx > 0")
     n = particles.n
@@ -77,8 +80,12 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
         ratio = 1.0
     else:
         x_a = particles.position[rows]
-        x_b = take_a(pairs, particles.position) - pairs.x_ab  # the image next to a
-        mean_d = safe_divide(pair_sum(weight * surface.depth(x_b), pairs, n), total, floor)
+        if depth is None:
+            x_b = take_a(pairs, particles.position) - pairs.x_ab  # the image next to a
+            depth_b = surface.depth(x_b)
+        else:
+            (depth_b,) = take_b(pairs, depth)
+        mean_d = safe_divide(pair_sum(weight * depth_b, pairs, n), total, floor)
         ratio = (-surface.depth(x_a) / jnp.maximum(mean_d, 0.5 * dx))[:, None]
     return jnp.where(wall[:, None], velocity - ratio * (mean_v - velocity), velocity)
 
@@ -145,20 +152,30 @@ def lone_fluid(weight, total, pairs: Pairs, n: int, h: float, dim: int, floor):
 class NoSlip(Term):
     """The velocity the viscous term sees at walls (``no_slip``; the extrapolation above),
     set on the rows as a field for the later stages. h (m), dim: the support radius and
-    dimension; surface, dx: as ``viscous_velocity``."""
+    dimension; surface, dx: as ``viscous_velocity``. ``depth_per_particle`` (a box
+    without periodic axes, where a neighbour's image is the neighbour): the distance
+    form reads each particle's depth, evaluated once a rates call (``Fields.depth``),
+    not at every pair: the bend's rates pass took 0.89 of its time so
+    (docs/performance.md)."""
 
     h: float = 0.0
     dim: int = 3
     surface: object = None
     dx: float = 0.0
+    depth_per_particle: bool = False
     name: ClassVar[str] = "no_slip"
     stage: ClassVar[Stage] = Stage.WALLS
     reads_kind: ClassVar[bool] = True
 
+    def fields(self, particles):
+        if self.surface is None or not self.depth_per_particle:
+            return {}
+        return {"depth": self.surface.depth(particles.position)}
+
     def pair(self, ctx, params):
         return Contribution(viscous_velocity=viscous_velocity(
             ctx.particles, ctx.pairs, ctx.kind_b, ctx.v_b, self.h, self.dim, ctx.rows,
-            self.surface, self.dx))
+            self.surface, self.dx, ctx.fields.depth))
 
 
 @dataclasses.dataclass(frozen=True)
