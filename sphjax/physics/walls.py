@@ -155,7 +155,7 @@ class NoSlip(Term):
     dimension; surface, dx: as ``viscous_velocity``. ``depth_per_particle`` (a box
     without periodic axes, where a neighbour's image is the neighbour): the distance
     form reads each particle's depth, evaluated once a rates call (``Fields.depth``),
-    not at every pair: the bend's rates pass took 0.89 of its time so
+    not at every pair: the bend's rates pass took 0.87 of its time so
     (docs/performance.md)."""
 
     h: float = 0.0
