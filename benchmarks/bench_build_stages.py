@@ -5,8 +5,9 @@
 
 Runs as users run: float32 with x64 off. The build's source (``sphjax/cell_list.py``)
 is loaded a few times, each copy cut short after one of its stages: a copy returns,
-from every block of rows, a sum of what the stage made (so XLA keeps that work) in
-place of the packed rows. The stages, in the order a block runs them:
+from every block of rows, a sum of what the stage made and of the sorted order's
+arrays (so XLA keeps that work and the sorts') in place of the packed rows. The
+stages, in the order a block runs them:
 
 1. ``sort``: the particles sorted by cell, and a block's positions read;
 2. ``stretches``: each row's stretches of the sorted order (first slot, length);
@@ -48,10 +49,13 @@ from bench_neighbors import bend_state, box_state, looped, nudged  # noqa: E402
 import sphjax  # noqa: E402
 from sphjax.physics.rates import make_rates  # noqa: E402
 
-#: (stage, the source line it ends after, what the copy sums per row to keep that work)
+#: what every copy sums per row to keep the sorts' work (the order, its positions and
+#: the ranks, which a later stage reads only in the whole build)
+SORTED = "start[rows] + order[rows] + rank[rows] + jnp.sum(pos_s[rows], -1)"
+#: (stage, the source line it ends after, what the copy sums per row, besides
+#: ``SORTED``, to keep that stage's work)
 CUTS = (
-    ("sort", "            x = position[rows]\n",
-     "jnp.sum(x, -1) + start[rows] + order[rows] + jnp.sum(pos_s[rows], -1)"),
+    ("sort", "            x = position[rows]\n", "jnp.sum(x, -1)"),
     ("stretches", "            most_candidates = jnp.max(jnp.where(real, total, 0))\n",
      "jnp.sum(first, -1) + total"),
     ("layout", "            j = t + (first - offset).reshape(-1)[b_ix * n_q + q_t]\n",
@@ -75,7 +79,7 @@ def cut_build(stage: int | None):
                              f"the line {line.strip()!r} once; update CUTS")
         source = source.replace(line, line + (
             "            if mode == \"full\":\n"
-            f"                keep = ({kept}).astype(jnp.int32)[:, None]\n"
+            f"                keep = ({kept} + {SORTED}).astype(jnp.int32)[:, None]\n"
             "                return (jnp.zeros((rows.shape[0], k), jnp.int32) + keep,\n"
             "                        jnp.int32(0), jnp.int32(0))\n"))
     spec = importlib.util.spec_from_loader(f"cut_build_{stage}", loader=None)

@@ -10,7 +10,8 @@ steps at each: every size runs the same ``--steps`` a chunk (the default, 44, ho
 four rebuilds), so the timed chunks hold the rebuilds in the same proportion. A chunk
 that holds fewer steps than a rebuild interval may hold none, and reads cheaper.
 
-Every size is compiled (timed apart) and run one chunk to warm up; then ``--rounds``
+Every size's chunk is compiled ahead of time (``lower().compile()``, timed apart) and
+run one chunk to warm up; then ``--rounds``
 rounds time one chunk of every size in turn, so that the host's drift falls on every
 size alike. Printed per size: the median s/step and us per particle-step with their
 spread over the rounds, and each round's cost against the same round's smallest size,
@@ -34,16 +35,21 @@ def prepared(side: int, steps: int):
     """(n, compile s, advance) for the box at ``side``^3: ``advance()`` runs one chunk of
     ``steps`` steps from the state the last left and returns its wall time."""
     import jax
+    import jax.numpy as jnp
+    from bench_paired import _box
 
     import sphjax
-    from bench_paired import _box
 
     scene, state = _box(sphjax, side)
     runner = sphjax.Runner(scene.spec, chunk_steps=steps)
+    runner.allocate(state)
+    args = (scene.params, state, runner.neighbors, runner.acc,
+            jnp.asarray(1e9, state.time.dtype))
     t0 = time.perf_counter()
-    state = runner.advance(scene.params, state, 1e9)  # compile + the warm-up chunk
+    runner._chunk.lower(*args).compile()  # the chunk's compile alone, as bench_gpu.py
+    compile_s = time.perf_counter() - t0
+    state = runner.advance(scene.params, state, 1e9)  # the warm-up chunk
     jax.block_until_ready(state)
-    first = time.perf_counter() - t0
     box = {"state": state}
 
     def advance():
@@ -52,8 +58,7 @@ def prepared(side: int, steps: int):
         jax.block_until_ready(box["state"])
         return time.perf_counter() - t0
 
-    warm = advance()  # a second chunk: what the first cost beyond it is the compile
-    return scene.particles.n, first - warm, advance, runner
+    return scene.particles.n, compile_s, advance, runner
 
 
 def main(argv=None):

@@ -32,6 +32,7 @@ import numpy as np
 
 from sphjax.geometry import Layout, OpenLayout, lattice_section, reservoir_sizes
 from sphjax.neighbors import Domain
+from sphjax.safe import safe_sqrt
 from sphjax.state import Kind
 
 #: Station name -> (where, value): 'up' = D upstream of the bend inlet, 'angle' = degrees
@@ -93,7 +94,10 @@ class Bend:
 
     def distance(self, position):
         """Distance of each position (..., 3) from the centreline, extended beyond the
-        inlet and outlet planes as straight lines (jnp)."""
+        inlet and outlet planes as straight lines (jnp). Its gradient is finite
+        everywhere, on the centreline and at the centre of the bend too (where it is
+        not defined, it is zero there), since the no-slip term differentiates it at
+        every particle (``walls.NoSlip``)."""
         dtype = position.dtype
         rel = position - jnp.asarray(self.centre, dtype)
         a = math.radians(self.angle)
@@ -101,8 +105,10 @@ class Bend:
         p, q, z = rel[..., 0], -rel[..., 1], rel[..., 2]
         rc = self.bend_radius
         up = jnp.where(p <= 0, (q - rc) ** 2, p**2 + (q - rc) ** 2)
-        phi = jnp.arctan2(p, q)
-        rho = jnp.sqrt(p**2 + q**2)
+        rho2 = p**2 + q**2
+        off_centre = rho2 > 0  # arctan2's derivative is 0 / 0 at the centre
+        phi = jnp.arctan2(jnp.where(off_centre, p, 0.0), jnp.where(off_centre, q, 1.0))
+        rho = safe_sqrt(rho2)
         on_arc = (phi >= 0) & (phi <= a)
         arc = jnp.where(on_arc, (rho - rc) ** 2, jnp.inf)
         # Python floats (weakly typed): numpy scalars would promote float32 to float64
@@ -112,7 +118,7 @@ class Bend:
         along = jnp.maximum(dp * t_end[0] + dq * t_end[1], 0.0)
         down = (dp - along * t_end[0]) ** 2 + (dq - along * t_end[1]) ** 2
         d2 = jnp.minimum(jnp.minimum(up, arc), down) + z**2
-        return jnp.sqrt(d2)
+        return safe_sqrt(d2)
 
 
 def layout(diameter, bend_radius, angle, upstream, downstream, resolution: int,

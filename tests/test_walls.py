@@ -243,6 +243,8 @@ def test_no_slip_depths_read_per_particle_equal_those_at_each_pair(monkeypatch):
                          if isinstance(t, walls.NoSlip) else t for t in made(spec))
 
         monkeypatch.setattr(physics_terms, "terms_for", terms_for)
+        assert [t.depth_per_particle for t in scene.spec.terms
+                if isinstance(t, walls.NoSlip)] == [per_particle]  # the patch holds
         rates = make_rates(scene.spec)
         monkeypatch.undo()
         got[per_particle] = np.asarray(rates(scene.params, p, nbrs.idx, wall_k).acceleration)
@@ -250,3 +252,24 @@ def test_no_slip_depths_read_per_particle_equal_those_at_each_pair(monkeypatch):
     # measured 0; at most float64 round-off of the images, summed over the wall rows'
     # pairs. Reading the row's own depth for the neighbour's gives 1.3e-4 of the scale
     assert scale > 0 and np.abs(got[True] - got[False]).max() <= 1e-12 * scale
+
+
+def test_bend_distance_has_a_finite_gradient_on_the_centreline_and_at_the_centre():
+    """The no-slip term evaluates the bend's surface depth at every particle
+    (``Fields.depth``), so a particle on the centreline (distance 0) or at the centre of
+    the bend's arc (where the polar angle is undefined) must not make a calibration's
+    gradient NaN: a zero cotangent times an infinite derivative would."""
+    import jax
+
+    scene = load("bend_re500_cpu", "geometry.resolution=4", 'run.dtype="float64"')
+    bend = scene.spec.wall_surface.bend
+    rc, a = bend.bend_radius, np.radians(bend.angle)
+    centre = np.asarray(bend.centre, np.float64)
+    on_line = [(-0.01, -rc), (rc * np.sin(a / 3), -rc * np.cos(a / 3)), (0.0, 0.0)]
+    points = jnp.asarray([centre + np.array([x, y, 0.0]) for x, y in on_line])
+    np.testing.assert_allclose(np.asarray(bend.distance(points))[:2], 0.0, atol=1e-12)
+    grad = np.asarray(jax.grad(lambda x: jnp.sum(bend.distance(x) * jnp.array([0.0, 0.0,
+                                                                              1.0])))(points))
+    assert np.all(np.isfinite(grad)), grad
+    grad = np.asarray(jax.grad(lambda x: jnp.sum(bend.distance(x)))(points))
+    assert np.all(np.isfinite(grad)), grad
