@@ -38,16 +38,12 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_neighbors import bend_state, box_state, looped, nudged  # noqa: E402
-
-import sphjax  # noqa: E402
-from sphjax.physics.rates import make_rates  # noqa: E402
+from bench_neighbors import bend_state, box_state, forced_rebuild, looped, rates_call  # noqa: E402
 
 #: what every copy sums per row to keep the sorts' work (the order, its positions and
 #: the ranks, which a later stage reads only in the whole build)
@@ -109,36 +105,22 @@ def main(argv=None):
                          "sorted-cell build")
     spec = dataclasses.replace(scene.spec, neighbors=nb)
     p = state.particles
-    far = jnp.full_like(p.position, 1e3)
-    timed = {}
+    timed = {}  # name: (looped function, its arguments)
     for stage in [*range(len(CUTS)), None]:
         fns = cut_build(stage).sorted_neighbor_fn(spec.domain, nb)
-        nbrs = fns.allocate(p.position)
-
-        def rebuild(carry, fns=fns):
-            position, nbrs = carry
-            nbrs = fns.update(position, nbrs.set(reference_position=far))
-            return position + 1e-9 * (nbrs.idx[:, :1] % 2), nbrs
-
-        run = looped(rebuild, a.inner)
-        jax.block_until_ready(run((p.position, nbrs)))  # compile
+        whole = fns.allocate(p.position)  # the last: the whole build's list
         name = "pack (whole build)" if stage is None else CUTS[stage][0]
-        timed[name] = (run, (p.position, nbrs))
-    whole = timed["pack (whole build)"][1][1]
-    make = make_rates(spec)
-    wall_k = sphjax.neighbors.wall_columns(whole)
-
-    def rates(p, params, idx):
-        r = make(params, p, idx, wall_k)
-        return nudged(p, r.acceleration, r.density_rate)
-
-    timed["rates pass"] = (looped(rates, a.inner), (p, scene.params, whole.idx))
-    jax.block_until_ready(timed["rates pass"][0](*timed["rates pass"][1]))
+        timed[name] = (looped(forced_rebuild(fns, p.position), a.inner),
+                       ((p.position, whole),))
+    timed["rates pass"] = (looped(rates_call(spec, whole), a.inner),
+                           (p, scene.params, whole.idx))
+    for fn, args in timed.values():
+        jax.block_until_ready(fn(*args))  # compile
     times = {name: [] for name in timed}
     for _ in range(a.rounds):
         for name, (fn, args) in timed.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args) if name == "rates pass" else fn(args))
+            jax.block_until_ready(fn(*args))
             times[name].append((time.perf_counter() - t0) / a.inner)
     med = {name: statistics.median(v) * 1e3 for name, v in times.items()}
     rates_ms = med.pop("rates pass")

@@ -85,6 +85,33 @@ def nudged(p, acceleration, density_rate=None):
     return p
 
 
+def forced_rebuild(nf, position):
+    """``rebuild((position, nbrs)) -> (position, nbrs)`` for ``looped``: ``nf.update`` with
+    a reference far away, so it must rebuild, in place as a step does; the positions move
+    by nothing that changes the list but depend on it."""
+    far = jnp.full_like(position, 1e3)
+
+    def rebuild(carry):
+        position, nbrs = carry
+        nbrs = nf.update(position, nbrs.set(reference_position=far))
+        return position + 1e-9 * (nbrs.idx[:, :1] % 2), nbrs
+
+    return rebuild
+
+
+def rates_call(spec, nbrs):
+    """``rates(p, params, idx) -> p`` for ``looped``: the scene's rates pass on the list
+    (with its wall rows' columns, as a step has), the particles nudged by the result."""
+    wall_k = sphjax.neighbors.wall_columns(nbrs)
+    make = make_rates(spec)
+
+    def rates(p, params, idx):
+        r = make(params, p, idx, wall_k)
+        return nudged(p, r.acceleration, r.density_rate)
+
+    return rates
+
+
 def paired(build_fn, build_args, rates_fn, rates_args, repeats: int):
     """Compile times, then ``repeats`` alternating (rebuild, rates) timings: medians and
     the median ratio with its spread (min, max), paired so that drift cancels."""
@@ -150,21 +177,9 @@ def measure(scene, state, build: str, repeats: int, inner: int,
     nf = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     p = state.particles
     nbrs = nf.allocate(p.position)
-    far = jnp.full_like(p.position, 1e3)
-
-    def rebuild(carry):  # a reference far away: update must rebuild
-        position, nbrs = carry
-        nbrs = nf.update(position, nbrs.set(reference_position=far))  # in place, as a step
-        return position + 1e-9 * (nbrs.idx[:, :1] % 2), nbrs
-
-    wall_k = sphjax.neighbors.wall_columns(nbrs)  # the wall rows' columns, as a step has
-    make = make_rates(spec)
-
-    def rates(p, params, idx):
-        r = make(params, p, idx, wall_k)
-        return nudged(p, r.acceleration, r.density_rate)
-
-    rebuild, rates = looped(rebuild, inner), looped(rates, inner)
+    wall_k = sphjax.neighbors.wall_columns(nbrs)
+    rebuild = looped(forced_rebuild(nf, p.position), inner)
+    rates = looped(rates_call(spec, nbrs), inner)
     timing = paired(rebuild, ((p.position, nbrs),), rates, (p, scene.params, nbrs.idx),
                     repeats)
     timing.update(build_s=timing["build_s"] / inner, rates_s=timing["rates_s"] / inner)

@@ -371,7 +371,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             order, count, start, pos_s = sorted_cells[3] if walls else every
             t = jnp.arange(width, dtype=jnp.int32)
             x = position[rows]
-            first, length = stretches(x, c[rows], start, count)  # (B, 2R)
+            first, length = stretches(x, c[rows], start, count)  # (B, 2R) or (B, R)
             total = jnp.sum(length, axis=-1)
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":
@@ -385,7 +385,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             starts = jnp.zeros((rows.shape[0], width), jnp.int32).at[b_ix, offset].add(
                 1, mode="drop")
             q_t = jnp.maximum(row_cumsum(starts) - 1, 0)
-            # a gather from the flat (B x 2R) table: on a CPU, faster than
+            # a gather from the flat (B x stretches) table: on a CPU, faster than
             # take_along_axis's two-index gather
             n_q = first.shape[1]
             j = t + (first - offset).reshape(-1)[b_ix * n_q + q_t]

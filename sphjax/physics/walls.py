@@ -79,14 +79,13 @@ def viscous_velocity(particles, pairs: Pairs, kind_b, velocity_b, h: float, dim:
     if surface is None:
         ratio = 1.0
     else:
-        x_a = particles.position[rows]
         if depth is None:
             x_b = take_a(pairs, particles.position) - pairs.x_ab  # the image next to a
-            depth_b = surface.depth(x_b)
+            depth_a, depth_b = surface.depth(particles.position[rows]), surface.depth(x_b)
         else:
-            (depth_b,) = take_b(pairs, depth)
+            depth_a, (depth_b,) = depth[rows], take_b(pairs, depth)
         mean_d = safe_divide(pair_sum(weight * depth_b, pairs, n), total, floor)
-        ratio = (-surface.depth(x_a) / jnp.maximum(mean_d, 0.5 * dx))[:, None]
+        ratio = (-depth_a / jnp.maximum(mean_d, 0.5 * dx))[:, None]
     return jnp.where(wall[:, None], velocity - ratio * (mean_v - velocity), velocity)
 
 
