@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import config as config_mod
+from sphjax import sharding
 from sphjax.scene import enable_float64_if
 from sphjax.state import Particles, SimState
 
@@ -71,15 +72,19 @@ def _state_arrays(state: SimState) -> dict:
 
 def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
          overrides=()) -> Path:
-    """Write ``state`` and ``runner``'s neighbour list atomically; returns the path."""
+    """Write ``state`` and ``runner``'s neighbour list atomically; returns the path. Over
+    several processes every one calls it, taking part in gathering the arrays, and the
+    first writes the file."""
     path = path_in(directory)
+    acc = tuple(getattr(runner, "acc", ()) or ())
+    state, nbrs, acc = sharding.to_host((state, runner.neighbors, acc))
+    if not sharding.is_lead():
+        return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    nbrs = runner.neighbors
     arrays = _state_arrays(state)
     arrays["neighbors.idx"] = np.asarray(nbrs.idx)
     arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
     arrays["neighbors.error"] = np.asarray(nbrs.error.code)
-    acc = tuple(getattr(runner, "acc", ()) or ())
     for i, leaf in enumerate(acc):
         arrays[f"acc.{i}"] = np.asarray(leaf)
     meta = {

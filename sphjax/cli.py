@@ -311,16 +311,26 @@ def _ticker(bar, stop: threading.Event, every: float = 1.0) -> threading.Thread:
 
 
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
-              overwrite: bool = False) -> int:
+              overwrite: bool = False, distributed: bool = False) -> int:
     """Run a scene file (or continue the run checkpointed in ``resume``); exit status.
 
     ``out`` must not hold an earlier run unless ``overwrite`` (or it is ``resume``).
     Before any particle is generated it prints the particle count and memory estimate and
     refuses (``scene.SceneTooLarge``) a scene that does not fit the machine.
     Ctrl-C or SIGTERM saves the last good state as a snapshot and a checkpoint, prints how
-    to resume, and returns 130."""
+    to resume, and returns 130.
+
+    ``distributed``: one of several processes running this same command after
+    ``sharding.initialize`` (``--distributed``): each checks ``out`` before the first
+    writes to it, and only the first writes (``io.RunWriter``, ``checkpoint.save``)."""
     out = out if out is not None else checkpoint_dir(resume)
     replaced = check_out(out, resume, overwrite)
+    lead = True
+    if distributed:
+        from sphjax import sharding
+
+        sharding.barrier("sphjax run: --out checked")  # before the first one writes
+        lead = sharding.is_lead()
     if resume is None:
         cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
         _size_check(cfg)
@@ -339,7 +349,8 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         state = ck.state
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
     runner = _runner_for(sc, ck)
-    clear_outputs(replaced)  # only --overwrite gets here with an earlier run
+    if lead:
+        clear_outputs(replaced)  # only --overwrite gets here with an earlier run
     if resume is None:
         writer = io.RunWriter(out, sc)
         writer.write(state, sc.params)
@@ -369,11 +380,12 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         return name
 
     t_end = sc.end_time
-    _announce(sc, state, resumed=resume is not None)
+    _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
     first_step = int(state.step)
     speed = RunProgress(first_step, float(state.time), t_end, runner.chunk_steps, max_steps)
     # the bar's own {remaining} would count the compile into the rate; ETA is in the postfix
-    bar = tqdm(total=t_end, initial=float(state.time), unit="s", disable=not progress,
+    bar = tqdm(total=t_end, initial=float(state.time), unit="s",
+               disable=not (progress and lead),
                bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s [{elapsed}{postfix}]",
                postfix=speed.waiting())
     last = {"t": float(state.time), "step": first_step, "state": state,
@@ -397,7 +409,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
 
     old_term = signal.signal(signal.SIGTERM, _raise_terminated)
     stop_ticker = threading.Event()
-    if progress:
+    if progress and lead:
         _ticker(bar, stop_ticker)
     compile_clock = CompileClock()
     try:
@@ -455,13 +467,19 @@ def _runner_for(sc, ck=None):
                   max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
 
 
-def _announce(sc, state, resumed: bool) -> None:
+def _announce(sc, state, resumed: bool, mesh=None) -> None:
     n_fluid = int((sc.particles.kind == 0).sum())
     verb = f"resumed at step {int(state.step)}, t = {float(state.time):.6g} s" if resumed \
         else "starting"
+    where = ""
+    if mesh is not None:
+        import jax
+
+        hosts = jax.process_count()
+        where = f", on {mesh.size} devices" + (f" of {hosts} processes" if hosts > 1 else "")
     print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
           f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "
-          f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}")
+          f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}{where}")
 
 
 def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminated) -> int:
@@ -503,6 +521,18 @@ def main(argv=None) -> int:
                      help="replace an earlier run in --out (run.h5, checkpoint, report/)")
     run.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    run.add_argument("--distributed", action="store_true",
+                     help="one of several processes (hosts, or GPUs) running this same "
+                          "command: join them (jax.distributed; under SLURM or Open MPI "
+                          "nothing else is needed) and split the run over all their "
+                          "devices (run.devices = \"all\"); the first process writes")
+    run.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                     help="with --distributed, outside a cluster JAX detects: the first "
+                          "process's address (also JAX_COORDINATOR_ADDRESS)")
+    run.add_argument("--processes", type=int, default=None, metavar="N",
+                     help="with --distributed: the number of processes")
+    run.add_argument("--process-id", type=int, default=None, metavar="I",
+                     help="with --distributed: this process's number, 0 to N - 1")
     cal = sub.add_parser("calibrate", help="fit LES constants (or other Params) to "
                          "measured station profiles by gradient descent")
     cal.add_argument("config", help="scene TOML file (pipe_bend or 3D periodic_box)")
@@ -564,9 +594,23 @@ def main(argv=None) -> int:
         parser.error("run: give a scene file, --resume DIR, or both")
     if args.out is None and args.resume is None:
         parser.error("run: --out DIR is required (unless resuming with --resume DIR)")
+    manual = (args.coordinator, args.processes, args.process_id)
+    if any(v is not None for v in manual) and not args.distributed:
+        parser.error("run: --coordinator, --processes and --process-id go with --distributed")
+    if args.distributed:
+        from sphjax import sharding
+
+        try:
+            sharding.initialize(*manual)
+        except (ValueError, RuntimeError) as err:  # no cluster found, coordinator unreachable
+            print(f"sphjax: --distributed: cannot join the other processes: {err} (outside "
+                  "a cluster JAX detects, give --coordinator HOST:PORT --processes N "
+                  "--process-id I)", file=sys.stderr)
+            return 1
+        args.set = ["run.devices=all", *args.set]  # every process's devices
     try:
         return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
-                         args.resume, args.overwrite)
+                         args.resume, args.overwrite, distributed=args.distributed)
     except config_mod.ConfigError as err:  # a SceneTooLarge says so
         print(f"sphjax: {getattr(err, 'label', 'invalid scene')}: {err}", file=sys.stderr)
         return 1

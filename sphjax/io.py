@@ -53,7 +53,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from sphjax import eos
+from sphjax import eos, sharding
 from sphjax.state import SimState
 
 #: ``units`` attribute of each snapshot dataset
@@ -96,15 +96,20 @@ def _ensure_polyvertex(f, n: int):
 
 class RunWriter:
     """Append snapshots of one run to ``out_dir/run.h5`` and keep ``out_dir/run.xdmf``
-    in step with it."""
+    in step with it. In a run over several processes (``sphjax.sharding.initialize``)
+    every process makes one and calls it alike, taking part in gathering the state; the
+    first writes the file, the others nothing."""
 
     def __init__(self, out_dir: str | Path, scene, resume_step: int | None = None):
         """A new ``run.h5``; with ``resume_step`` an existing, readable one is continued
         (snapshots after that step, written before a crash, are dropped: the resumed run
         writes them again, and ``run.xdmf`` is rewritten for the snapshots kept)."""
         self.path = Path(out_dir) / "run.h5"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.scene = scene
+        self.lead = sharding.is_lead()
+        if not self.lead:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self._continue(resume_step):
             write_xdmf(self.path)
             return
@@ -138,8 +143,11 @@ class RunWriter:
         return True
 
     def write(self, state: SimState, params) -> str:
+        state = sharding.to_host(state)
         p = state.particles
         name = f"{int(state.step):08d}"
+        if not self.lead:
+            return name
         with h5py.File(self.path, "a") as f:
             snaps = f["snapshots"]
             if name in snaps:
@@ -167,6 +175,9 @@ class RunWriter:
 
     def write_diagnostics(self, stations, acc, info: dict | None = None):
         """Replace ``/diagnostics`` with the running sums (see ``sphjax.diagnostics``)."""
+        acc = sharding.to_host(acc)
+        if not self.lead:
+            return
         with h5py.File(self.path, "a") as f:
             if "diagnostics" in f:
                 del f["diagnostics"]
@@ -178,6 +189,8 @@ class RunWriter:
             f.flush()
 
     def write_failure(self, report: str):
+        if not self.lead:
+            return
         with h5py.File(self.path, "a") as f:
             g = f.require_group("failure")
             g.attrs["report"] = report

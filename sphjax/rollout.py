@@ -315,8 +315,10 @@ class Runner:
                                  self.observe, self.sample_every, donate_neighbors=True)
 
     def allocate(self, state: SimState):
-        check_wall_rows(self.spec, state.particles)
-        nbrs = self.neighbor_fn.allocate(state.particles.position,
+        # over several processes each allocates the same list from the whole positions
+        particles = sharding.to_host(state.particles)
+        check_wall_rows(self.spec, particles)
+        nbrs = self.neighbor_fn.allocate(jnp.asarray(particles.position),
                                          extra_capacity=self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
         self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,
@@ -376,6 +378,7 @@ class Runner:
             state = self.place(state)
         self.neighbors = new_neighbors
         if int(new_state.status) != 0:  # the sums keep their last good chunk
+            new_state = sharding.to_host(new_state)  # the report reads particles
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
         self.acc = new_acc
         return new_state
@@ -398,7 +401,8 @@ class Runner:
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report
         the chunk's start state (the last good one) and the most crowded particle."""
-        idx = np.asarray(neighbors.idx)
+        idx = np.asarray(sharding.to_host(neighbors.idx))
+        state = sharding.to_host(state)
         n = state.particles.n
         if self.spec.neighbors.format == "dense":
             counts = np.sum(idx < n, axis=1)

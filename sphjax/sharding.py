@@ -17,6 +17,11 @@ in the original slot order, so a run may resume on another device count. What th
 not: a halo exchange. The per-particle columns (positions, velocities, densities, a
 few floats a particle) are all-gathered where the pairs read them, so that part of the
 memory and the traffic grows with N, not N / D (docs/multi_device.md).
+
+Over several processes (hosts; ``initialize``, ``sphjax run --distributed``) the mesh
+holds every process's devices and the step is the same; what differs is the host side:
+outputs are gathered whole on each process (``to_host``) and the first writes them
+(``is_lead``).
 """
 
 from __future__ import annotations
@@ -31,6 +36,48 @@ from jax.sharding import Mesh, PartitionSpec
 
 #: the mesh axis the list's rows are split over
 AXIS = "particles"
+
+
+def initialize(coordinator: str | None = None, processes: int | None = None,
+               process_id: int | None = None) -> None:
+    """Join a run over several processes (``jax.distributed.initialize``): one process a
+    host, or a GPU, every one running the same ``sphjax run`` command. Without arguments
+    JAX reads them from the cluster's environment (SLURM, Open MPI, ...). Must come
+    before anything else touches JAX's devices. A CPU process exchanges its arrays with
+    the others through Gloo (JAX's own CPU collectives)."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=processes,
+                               process_id=process_id)
+
+
+def is_lead() -> bool:
+    """Whether this process writes a run's outputs: the first of several, or the only
+    one. The others take part in gathering every output (``to_host``) and write none."""
+    return jax.process_index() == 0
+
+
+def to_host(tree):
+    """``tree`` with every array that lives partly on other processes' devices gathered
+    into a NumPy array on each process (``process_allgather``: every process must call
+    it, in the same order); the rest unchanged. The identity in a one-process run."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    def get(a):
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+        return a
+
+    return jax.tree.map(get, tree)
+
+
+def barrier(name: str) -> None:
+    """Wait until every process of the run gets here (nothing with one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def device_count(value, available: int | None = None) -> int:
