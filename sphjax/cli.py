@@ -105,6 +105,40 @@ def _raise_terminated(signum, frame):
     raise _Terminated()
 
 
+class _StopAgreed(KeyboardInterrupt):
+    """Every process of a distributed run stops at the end of this chunk: one of them
+    heard a signal (``heard``: this one's, or None)."""
+
+    def __init__(self, heard):
+        super().__init__()
+        self.heard = heard
+
+
+class _Signals:
+    """Ctrl-C and SIGTERM in a run over several processes: a signal only sets a flag,
+    the processes agree at the end of each chunk (``sharding.all_agree``) and stop there
+    together, saving the same state. An interrupt raised wherever one process happens to
+    be would leave the others waiting for it at a collective, or saving another chunk."""
+
+    def __init__(self):
+        self.heard = None
+        self._old = {sig: signal.signal(sig, self._hear)
+                     for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _hear(self, signum, frame):
+        self.heard = signum
+
+    def check(self) -> None:
+        from sphjax import sharding
+
+        if not sharding.all_agree(self.heard is None):
+            raise _StopAgreed(self.heard)
+
+    def restore(self) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
 def _size_check(cfg: dict):
     """Print the scene's particle count and memory estimate before anything is generated;
     ``scene.SceneTooLarge`` (a ConfigError) when it does not fit this machine."""
@@ -310,6 +344,27 @@ def _ticker(bar, stop: threading.Event, every: float = 1.0) -> threading.Thread:
     return thread
 
 
+def _prepare(path, out, overrides, resume, overwrite, devices=None):
+    """Everything before a run writes: the --out check, the scene (and the checkpoint to
+    resume), its start state and its ``Runner`` (over ``devices``, else the scene's
+    ``run.devices``). Returns (scene, checkpoint or None, state, overrides to store,
+    runner, the earlier outputs ``--overwrite`` replaces)."""
+    replaced = check_out(out, resume, overwrite)
+    if resume is None:
+        cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
+        _size_check(cfg)
+    from sphjax import scene as scene_mod
+
+    if resume is None:
+        sc = scene_mod.build(cfg, text)
+        stored_overrides, ck = list(overrides), None
+        state = sc.initial_state()
+    else:
+        sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
+        state = ck.state
+    return sc, ck, state, stored_overrides, _runner_for(sc, ck, devices), replaced
+
+
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
               overwrite: bool = False, distributed: bool = False) -> int:
     """Run a scene file (or continue the run checkpointed in ``resume``); exit status.
@@ -321,34 +376,35 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     to resume, and returns 130.
 
     ``distributed``: one of several processes running this same command after
-    ``sharding.initialize`` (``--distributed``): each checks ``out`` before the first
-    writes to it, and only the first writes (``io.RunWriter``, ``checkpoint.save``)."""
+    ``sharding.initialize`` (``--distributed``), over all their devices. Every process
+    makes the same checks and builds the same scene; if any fails, all stop before
+    anything is written. Only the first writes (``io.RunWriter``, ``checkpoint.save``),
+    and a signal stops every process at the end of the same chunk (``_Signals``)."""
     out = out if out is not None else checkpoint_dir(resume)
-    replaced = check_out(out, resume, overwrite)
-    lead = True
-    if distributed:
+    if not distributed:
+        prepared = _prepare(path, out, overrides, resume, overwrite)
+    else:
         from sphjax import sharding
 
-        sharding.barrier("sphjax run: --out checked")  # before the first one writes
-        lead = sharding.is_lead()
-    if resume is None:
-        cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
-        _size_check(cfg)
+        prepared = failure = None
+        try:
+            prepared = _prepare(path, out, overrides, resume, overwrite, devices="all")
+        except Exception as err:  # noqa: BLE001 - every process must hear of it
+            failure = err
+        if not sharding.all_agree(failure is None):
+            raise failure or OutputError(
+                "another process of this run could not start (its own output says why); "
+                "nothing was written")
+    sc, ck, state, stored_overrides, runner, replaced = prepared
     from tqdm import tqdm
 
     from sphjax import checkpoint, io
-    from sphjax import scene as scene_mod
     from sphjax.rollout import SimulationError
 
-    if resume is None:
-        sc = scene_mod.build(cfg, text)
-        stored_overrides, ck = list(overrides), None
-        state = sc.initial_state()
-    else:
-        sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
-        state = ck.state
+    lead = True
+    if distributed:
+        lead = sharding.is_lead()
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
-    runner = _runner_for(sc, ck)
     if lead:
         clear_outputs(replaced)  # only --overwrite gets here with an earlier run
     if resume is None:
@@ -406,8 +462,11 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         if ck_every and step // ck_every > last["step"] // ck_every:
             save_checkpoint(s)
         last["step"] = step
+        if signals is not None:
+            signals.check()  # a signal any process heard stops them all here
 
-    old_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    signals = _Signals() if distributed else None
+    old_term = signal.signal(signal.SIGTERM, _raise_terminated) if signals is None else None
     stop_ticker = threading.Event()
     if progress and lead:
         _ticker(bar, stop_ticker)
@@ -419,22 +478,30 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     except KeyboardInterrupt as exc:
         stop_ticker.set()
         bar.close()
+        heard = signal.SIGTERM if isinstance(exc, _Terminated) else getattr(
+            exc, "heard", signal.SIGINT)
+        what = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted"}.get(
+            heard, "stopped with the other processes (one of them was signalled)")
         return _save_interrupted(last["state"], runner, sc, out, writer, stored_overrides,
-                                 save, isinstance(exc, _Terminated))
+                                 save, what)
     except SimulationError as err:
         stop_ticker.set()
         bar.close()
         return _save_failed(err, save, writer, checkpoint.path_in(out) if ck_every else None)
     finally:
         stop_ticker.set()
-        signal.signal(signal.SIGTERM, old_term)
+        if signals is None:
+            signal.signal(signal.SIGTERM, old_term)
+        else:
+            signals.restore()
     bar.close()
     save(state)
     save_checkpoint(state)
     wall = time.perf_counter() - start
+    where = f"output {writer.path}" if lead else \
+        f"process {sharding.process_index()}: the first process wrote the output"
     print(f"done: t = {float(state.time):.6g} s, {int(state.step)} steps in {wall:.1f} s "
-          f"({speed.summary()}), neighbour re-allocations: {runner.reallocations}; "
-          f"output {writer.path}")
+          f"({speed.summary()}), neighbour re-allocations: {runner.reallocations}; {where}")
     return 0
 
 
@@ -450,9 +517,10 @@ def _save_failed(err, save, writer, checkpoint_path) -> int:
     return 2
 
 
-def _runner_for(sc, ck=None):
-    """The scene's ``Runner``, with the running station sums of a bend (continued from
-    the checkpoint ``ck``'s when resuming)."""
+def _runner_for(sc, ck=None, devices=None):
+    """The scene's ``Runner`` over ``devices`` (the scene's ``run.devices`` for None), with
+    the running station sums of a bend (continued from the checkpoint ``ck``'s when
+    resuming)."""
     from sphjax import diagnostics
     from sphjax.rollout import Runner
 
@@ -463,7 +531,7 @@ def _runner_for(sc, ck=None):
     if stations is not None and ck is not None and ck.acc is not None:
         observed["acc"] = diagnostics.Accumulators(*ck.acc)
     return Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
-                  devices=sc.config["run"]["devices"],
+                  devices=sc.config["run"]["devices"] if devices is None else devices,
                   max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
 
 
@@ -482,7 +550,7 @@ def _announce(sc, state, resumed: bool, mesh=None) -> None:
           f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}{where}")
 
 
-def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminated) -> int:
+def _save_interrupted(state, runner, sc, out, writer, overrides, save, what) -> int:
     """Ctrl-C / SIGTERM: keep the last completed chunk's state (snapshot + checkpoint)."""
     from sphjax import checkpoint
 
@@ -498,10 +566,12 @@ def _save_interrupted(state, runner, sc, out, writer, overrides, save, terminate
     finally:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    what = "terminated (SIGTERM)" if terminated else "interrupted"
+    from sphjax import sharding
+
+    again = " --distributed (every process)" if sharding.process_count() > 1 else ""
     print(f"{what} at step {int(state.step)}, t = {float(state.time):.6g} s: the last good "
           f"state is saved (snapshot {name} in {writer.path}, checkpoint {path})\n"
-          f"continue with: sphjax run --resume {out}", file=sys.stderr)
+          f"continue with: sphjax run --resume {out}{again}", file=sys.stderr)
     return 130
 
 
@@ -597,6 +667,11 @@ def main(argv=None) -> int:
     manual = (args.coordinator, args.processes, args.process_id)
     if any(v is not None for v in manual) and not args.distributed:
         parser.error("run: --coordinator, --processes and --process-id go with --distributed")
+    if args.processes is not None and args.processes < 1:
+        parser.error(f"run: --processes {args.processes}; accepted: 1 or more")
+    if args.process_id is not None and not (
+            0 <= args.process_id < (args.processes or args.process_id + 1)):
+        parser.error(f"run: --process-id {args.process_id}; accepted: 0 to --processes - 1")
     if args.distributed:
         from sphjax import sharding
 
@@ -607,7 +682,6 @@ def main(argv=None) -> int:
                   "a cluster JAX detects, give --coordinator HOST:PORT --processes N "
                   "--process-id I)", file=sys.stderr)
             return 1
-        args.set = ["run.devices=all", *args.set]  # every process's devices
     try:
         return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
                          args.resume, args.overwrite, distributed=args.distributed)

@@ -50,26 +50,64 @@ def initialize(coordinator: str | None = None, processes: int | None = None,
                                process_id=process_id)
 
 
+def process_count() -> int:
+    """Processes of this run (1 unless ``initialize`` joined several)."""
+    return jax.process_count()
+
+
+def process_index() -> int:
+    """This process's number in a run over several (0 for the first, or the only one)."""
+    return jax.process_index()
+
+
 def is_lead() -> bool:
     """Whether this process writes a run's outputs: the first of several, or the only
     one. The others take part in gathering every output (``to_host``) and write none."""
     return jax.process_index() == 0
 
 
+#: the most bytes of an array ``to_host`` replicates on the devices at once: a split
+#: array is gathered in pieces of rows no larger (a whole neighbour list at 16 M
+#: particles, 17 GB, would not fit beside the run on each device)
+GATHER_PIECE_BYTES = 1 << 28
+
+
 def to_host(tree):
     """``tree`` with every array that lives partly on other processes' devices gathered
     into a NumPy array on each process (``process_allgather``: every process must call
-    it, in the same order); the rest unchanged. The identity in a one-process run."""
+    it, in the same order), in pieces of rows of at most ``GATHER_PIECE_BYTES`` on each
+    device; the rest unchanged. The identity in a one-process run."""
     if jax.process_count() == 1:
         return tree
     from jax.experimental import multihost_utils
 
+    def gather(a):
+        return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+
     def get(a):
-        if isinstance(a, jax.Array) and not a.is_fully_addressable:
-            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
-        return a
+        if not isinstance(a, jax.Array) or a.is_fully_addressable:
+            return a
+        row_bytes = a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64))
+        rows = max(1, GATHER_PIECE_BYTES // max(row_bytes, 1))
+        if a.ndim == 0 or a.shape[0] <= rows:
+            return gather(a)
+        out = np.empty(a.shape, a.dtype)
+        for start in range(0, a.shape[0], rows):
+            out[start:start + rows] = gather(a[start:start + rows])
+        return out
 
     return jax.tree.map(get, tree)
+
+
+def all_agree(ok: bool) -> bool:
+    """Whether ``ok`` holds on every process of the run (``ok`` itself with one): every
+    process must call it. A check that fails on one process must stop them all, or the
+    others would wait for it at their next collective."""
+    if jax.process_count() == 1:
+        return bool(ok)
+    from jax.experimental import multihost_utils
+
+    return bool(np.all(multihost_utils.process_allgather(np.asarray(bool(ok)))))
 
 
 def barrier(name: str) -> None:

@@ -82,8 +82,11 @@ def test_each_device_walking_its_own_rows_equals_one_device():
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-12 * g["grad_scale"], name
 
 
-@pytest.mark.slow  # compiling the bend for 4 devices takes ~2 min on 2 cores
 def test_bend_on_4_devices_keeps_kinds_and_positions():
+    """The issue's case: the Re 500 bend at resolution 6 to t = 0.28 s (16 steps; 45 s
+    for both runs on 2 cores, measured). Its particles move less than a spacing in that
+    time, so none crosses the inlet or outlet plane (both bookings measured 0 on 1 and 4
+    devices): the crossings are compared in the open channel's cases above."""
     got = case("bend")
     assert got["steps"][0] == got["steps"][1] > 10
     assert got["same_kinds"]

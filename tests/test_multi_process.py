@@ -1,29 +1,36 @@
 """``sphjax run --distributed``: one run over several processes (``jax.distributed``), as
 on several hosts, tested with two local CPU processes of two devices each (Gloo
-collectives): the run is split over the 4 devices of both, the first process writes
-every output, and those outputs equal a one-device run's; a checkpoint written over two
+collectives): the run is split over the 4 devices of both, only the first process
+writes, and the outputs equal a one-device run's; a checkpoint written over two
 processes resumes on one device and the other way round, to the same end state as an
-uninterrupted run.
+uninterrupted run; a signal to one process stops both at the same chunk, saved so that
+it resumes; a guard stops both with one report.
 
 Float64, so that the comparison is of round-off: the 4-device sums add the same pairs in
 another order (measured 3e-15 dx after 15 Taylor-Green steps); the bound, 1e-9 dx, is
-far below what a wrong or missing share of the rows would give (O(dx) after a step's
-motion of ~1e-2 dx would be at least 1e-4 dx).
+far below what a wrong or missing share of the rows would give (a step moves particles
+by ~5e-2 dx here, so a lost share of the forces would show at 1e-4 dx or more).
 """
 
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
+
+from sphjax.cli import RUN_OUTPUTS
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "taylor_green.toml"
 SETTINGS = ["geometry.resolution=16", "time.end_time=0.05", "run.dtype=float64",
             "run.chunk_steps=10", "output.every_steps=10"]  # 256 particles, 15 steps
 DX = 1.0 / 16
+ENV = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
 
 
 def _free_port() -> int:
@@ -39,27 +46,39 @@ def _command(args) -> list[str]:
 
 def run_one(*args) -> str:
     out = subprocess.run(_command(args), capture_output=True, text=True, timeout=600,
-                         check=False, env=dict(os.environ, XLA_FLAGS=""))
+                         check=False, env=dict(ENV, XLA_FLAGS=""))
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout
 
 
-def run_two(*args, code: int = 0) -> list[tuple[str, str]]:
-    """Two processes of two CPU devices each, joined through a local coordinator; each
-    one's (stdout, stderr), after checking that both exited with ``code``."""
+def start_two(*args, cwd=(None, None)) -> list[subprocess.Popen]:
+    """Two processes of two CPU devices each, joined through a local coordinator."""
     port = _free_port()
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    procs = [subprocess.Popen(_command([*args, "--distributed", "--coordinator",
-                                        f"localhost:{port}", "--processes", "2",
-                                        "--process-id", str(i)]),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              env=env) for i in range(2)]
+    env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    return [subprocess.Popen(_command([*args, "--distributed", "--coordinator",
+                                       f"localhost:{port}", "--processes", "2",
+                                       "--process-id", str(i)]),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env=env, cwd=cwd[i]) for i in range(2)]
+
+
+def finish(procs, code: int = 0) -> list[tuple[str, str]]:
+    """Each process's (stdout, stderr), once both ended, both with exit status ``code``."""
     logs = []
     for p in procs:
-        stdout, stderr = p.communicate(timeout=600)
-        assert p.returncode == code, stderr[-3000:]
-        logs.append((stdout, stderr))
+        try:
+            logs.append(p.communicate(timeout=600))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+    for p, (_, err) in zip(procs, logs, strict=True):
+        assert p.returncode == code, err[-3000:]
     return logs
+
+
+def run_two(*args, code: int = 0, cwd=(None, None)) -> list[tuple[str, str]]:
+    return finish(start_two(*args, cwd=cwd), code)
 
 
 def snapshots(run_dir: Path) -> dict:
@@ -68,48 +87,73 @@ def snapshots(run_dir: Path) -> dict:
                 for k in f["snapshots"]}
 
 
-def test_a_run_over_two_processes_equals_one_device_and_resumes_across_them(tmp_path):
-    whole, split, split_resumed, one = (tmp_path / n for n in ("whole", "split", "sr", "one"))
-    run_one(str(CONFIG), "--out", str(whole))  # uninterrupted, one device: 15 steps
-    logs = run_two(str(CONFIG), "--out", str(split), "--max-steps", "10")
+def assert_same(got: dict, ref: dict, name: str) -> None:
+    for step, (position, t) in got.items():
+        # the time steps are minima over the particles of round-off-different values
+        assert abs(t - ref[step][1]) <= 1e-12 * ref[step][1], (name, step)
+        err = np.abs(position - ref[step][0]).max() / DX
+        assert err < 1e-9, (name, step, err)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted one-device run: 15 steps, snapshots at 0, 10 and 15."""
+    whole = tmp_path_factory.mktemp("whole")
+    run_one(str(CONFIG), "--out", str(whole))
+    ref = snapshots(whole)
+    assert sorted(ref) == ["00000000", "00000010", "00000015"]
+    # the particles moved: the comparisons are not of a frozen state
+    assert np.abs(ref["00000015"][0] - ref["00000000"][0]).max() > 0.1 * DX
+    return ref
+
+
+def test_a_run_over_two_processes_equals_one_device_and_resumes_across_them(
+        tmp_path, reference):
+    # each process in a directory of its own, --out relative: the first writes in its
+    # own, the second nothing
+    homes = [tmp_path / "host0", tmp_path / "host1"]
+    for home in homes:
+        home.mkdir()
+    logs = run_two(str(CONFIG), "--out", "split", "--max-steps", "10", cwd=homes)
     # the run was split over both processes' devices, and said so
     assert all("on 4 devices of 2 processes" in out for out, _ in logs), logs[0][0][-500:]
+    assert "the first process wrote the output" in logs[1][0]
+    assert not [n for n in RUN_OUTPUTS if (homes[1] / "split" / n).exists()]
+    split = homes[0] / "split"
     run_one("--resume", str(split))  # the 2-process checkpoint, continued on 1 device
+    one, split_resumed = tmp_path / "one", tmp_path / "split_resumed"
     run_one(str(CONFIG), "--out", str(one), "--max-steps", "10")
     run_two("--resume", str(one), "--out", str(split_resumed))  # and the other way
 
-    ref = snapshots(whole)
-    assert sorted(ref) == ["00000000", "00000010", "00000015"]
-    runs = {"two processes, then one device": snapshots(split),  # 0, 10 on two; 15 on one
-            "one device, then two processes": snapshots(split_resumed)}
-    # a resumed run in a new --out starts it with the checkpointed state
-    assert sorted(runs["one device, then two processes"]) == ["00000010", "00000015"]
-    assert sorted(runs["two processes, then one device"]) == sorted(ref)
-    for name, got in runs.items():
-        for step, (position, time) in got.items():
-            assert time == ref[step][1], (name, step)
-            err = np.abs(position - ref[step][0]).max() / DX
-            assert err < 1e-9, (name, step, err)
-    # the particles moved: the comparison is not of a frozen state
-    assert np.abs(ref["00000015"][0] - ref["00000000"][0]).max() > 1e-3 * DX
+    got = snapshots(split)  # 0 and 10 over two processes, 15 on one device
+    assert sorted(got) == sorted(reference)
+    assert_same(got, reference, "two processes, then one device")
+    got = snapshots(split_resumed)  # a resumed run in a new --out starts with its state
+    assert sorted(got) == ["00000010", "00000015"]
+    assert_same(got, reference, "one device, then two processes")
 
 
-def test_joining_without_a_cluster_or_flag_says_what_to_give(tmp_path):
-    out = tmp_path / "out"
-    alone = subprocess.run(_command([str(CONFIG), "--out", str(out), "--processes", "2"]),
-                           capture_output=True, text=True, timeout=120, check=False)
-    assert alone.returncode == 2
-    assert "--coordinator, --processes and --process-id go with --distributed" in alone.stderr
-    # no SLURM, no Open MPI, no coordinator: a one-line error naming the flags to give,
-    # before --out is made
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("SLURM_", "OMPI_", "PMI_", "JAX_COORDINATOR"))}
-    lost = subprocess.run(_command([str(CONFIG), "--out", str(out), "--distributed"]),
-                          capture_output=True, text=True, timeout=120, check=False, env=env)
-    assert lost.returncode == 1, lost.stderr[-2000:]
-    assert lost.stderr.startswith("sphjax: --distributed: cannot join the other processes")
-    assert "--coordinator HOST:PORT --processes N --process-id I" in lost.stderr
-    assert not out.exists()
+def test_a_signal_to_one_process_stops_both_at_one_chunk_and_resumes(tmp_path, reference):
+    """SIGTERM to the second process during the first chunk's compile: both finish that
+    chunk (step 10), save it and exit with status 130; the checkpoint, continued on one
+    device, ends as the uninterrupted run."""
+    procs = start_two(str(CONFIG), "--out", str(tmp_path))
+    # the handler is set just after the run announces itself; the compile takes seconds
+    line = procs[1].stdout.readline()
+    while line and "(starting)" not in line:
+        line = procs[1].stdout.readline()
+    time.sleep(1.0)
+    procs[1].send_signal(signal.SIGTERM)
+    logs = finish(procs, code=130)
+    assert "terminated (SIGTERM) at step 10" in logs[1][1]
+    assert "stopped with the other processes (one of them was signalled) at step 10" \
+        in logs[0][1]
+    assert "--resume" in logs[0][1] and "--distributed" in logs[0][1]
+    assert sorted(snapshots(tmp_path)) == ["00000000", "00000010"]
+    run_one("--resume", str(tmp_path))
+    got = snapshots(tmp_path)
+    assert sorted(got) == sorted(reference)
+    assert_same(got, reference, "stopped at 10, resumed on one device")
 
 
 def test_a_guard_on_two_processes_stops_both_with_one_report(tmp_path):
@@ -125,3 +169,36 @@ def test_a_guard_on_two_processes_stops_both_with_one_report(tmp_path):
     run = io.read_run(tmp_path)
     assert "DT_FLOOR" in run["failure"]
     assert np.all(np.isfinite(run["snapshots"][-1]["position"]))
+
+
+def test_a_check_failing_on_one_process_stops_both_before_anything_is_written(tmp_path):
+    """The second process's --out holds an earlier run, the first's does not: both stop
+    with exit status 1 (none waits for the other), and the first writes nothing."""
+    homes = [tmp_path / "host0", tmp_path / "host1"]
+    for home in homes:
+        home.mkdir()
+    (homes[1] / "out").mkdir()
+    (homes[1] / "out" / "run.h5").write_bytes(b"an earlier run")
+    logs = run_two(str(CONFIG), "--out", "out", cwd=homes, code=1)
+    assert "already holds a run" in logs[1][1]
+    assert "another process of this run could not start" in logs[0][1]
+    assert not [n for n in RUN_OUTPUTS if (homes[0] / "out" / n).exists()]
+    assert (homes[1] / "out" / "run.h5").read_bytes() == b"an earlier run"
+
+
+def test_joining_without_a_cluster_or_flag_says_what_to_give(tmp_path):
+    out = tmp_path / "out"
+    alone = subprocess.run(_command([str(CONFIG), "--out", str(out), "--processes", "2"]),
+                           capture_output=True, text=True, timeout=120, check=False)
+    assert alone.returncode == 2
+    assert "--coordinator, --processes and --process-id go with --distributed" in alone.stderr
+    # no SLURM, no Open MPI, no coordinator: a one-line error naming the flags to give,
+    # before --out is made
+    env = {k: v for k, v in ENV.items()
+           if not k.startswith(("SLURM_", "OMPI_", "PMI_", "JAX_COORDINATOR"))}
+    lost = subprocess.run(_command([str(CONFIG), "--out", str(out), "--distributed"]),
+                          capture_output=True, text=True, timeout=120, check=False, env=env)
+    assert lost.returncode == 1, lost.stderr[-2000:]
+    assert lost.stderr.startswith("sphjax: --distributed: cannot join the other processes")
+    assert "--coordinator HOST:PORT --processes N --process-id I" in lost.stderr
+    assert not out.exists()
