@@ -202,3 +202,34 @@ def test_joining_without_a_cluster_or_flag_says_what_to_give(tmp_path):
     assert lost.stderr.startswith("sphjax: --distributed: cannot join the other processes")
     assert "--coordinator HOST:PORT --processes N --process-id I" in lost.stderr
     assert not out.exists()
+
+
+GATHER = """
+import sys
+import numpy as np
+from sphjax import sharding
+sharding.initialize(sys.argv[1], 2, int(sys.argv[2]))
+import jax
+from jax.sharding import NamedSharding, PartitionSpec
+mesh = sharding.mesh_for("all")
+whole = np.arange(1004 * 3, dtype=np.float32).reshape(1004, 3)
+split = jax.device_put(whole, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
+sharding.GATHER_PIECE_BYTES = 100  # pieces of 8 rows of 12 B, the last of 4
+got = sharding.to_host({"a": split, "n": 3})
+assert not split.is_fully_addressable and got["n"] == 3
+assert np.array_equal(got["a"], whole), "pieces"
+print("gathered", len(split.sharding.device_set))
+"""
+
+
+def test_to_host_gathers_a_split_array_in_pieces():
+    """``sharding.to_host`` of an array split over two processes' four devices, gathered
+    in pieces of 8 rows, the last of 4 (``GATHER_PIECE_BYTES``): the same array on each
+    process."""
+    port = _free_port()
+    env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    procs = [subprocess.Popen([sys.executable, "-c", GATHER, f"localhost:{port}", str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env) for i in range(2)]
+    for out, _ in finish(procs):
+        assert "gathered 4" in out
