@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import shutil
 import signal
 import sys
@@ -118,7 +119,8 @@ class _Signals:
     """Ctrl-C and SIGTERM in a run over several processes: a signal only sets a flag,
     the processes agree at the end of each chunk (``sharding.all_agree``) and stop there
     together, saving the same state. An interrupt raised wherever one process happens to
-    be would leave the others waiting for it at a collective, or saving another chunk."""
+    be would leave the others waiting for it at a collective, or saving another chunk. A
+    second signal to a process stops it at once (its default action), saving nothing."""
 
     def __init__(self):
         self.heard = None
@@ -126,6 +128,9 @@ class _Signals:
                      for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _hear(self, signum, frame):
+        if self.heard is not None:  # a second signal: this process stops at once
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
         self.heard = signum
 
     def check(self) -> None:
@@ -379,7 +384,53 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     ``sharding.initialize`` (``--distributed``), over all their devices. Every process
     makes the same checks and builds the same scene; if any fails, all stop before
     anything is written. Only the first writes (``io.RunWriter``, ``checkpoint.save``),
-    and a signal stops every process at the end of the same chunk (``_Signals``)."""
+    and every process hears whether its writes failed (``_Together``). From the start to
+    the last save a signal only sets a flag (``_Signals``), compared at the start and at
+    the end of each chunk, where every process stops together."""
+    if not distributed:
+        return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite)
+    signals = _Signals()
+    try:
+        return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
+                          signals=signals)
+    except _StopAgreed:  # a signal before the run began
+        print("sphjax: stopped by a signal before the run began; nothing was written",
+              file=sys.stderr)
+        return 130
+    finally:
+        signals.restore()
+
+
+class _Together:
+    """Calls that every process of a distributed run makes alike, and that must fail on
+    all of them if they fail on one: only the first process writes, so only its writes
+    (a full disk, a lost directory) fail, and the others would wait for it at their next
+    collective. Without ``distributed`` a plain call."""
+
+    def __init__(self, distributed: bool):
+        self.distributed = distributed
+
+    def __call__(self, fn, *args, **kwargs):
+        if not self.distributed:
+            return fn(*args, **kwargs)
+        from sphjax import sharding
+
+        result = failure = None
+        try:
+            result = fn(*args, **kwargs)
+        except Exception as err:  # noqa: BLE001 - every process must hear of it
+            failure = err
+        if not sharding.all_agree(failure is None):
+            raise failure or OutputError(
+                "another process of this run failed to write it (its own output says "
+                "why); every process stopped")
+        return result
+
+
+def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
+               signals: _Signals | None = None) -> int:
+    distributed = signals is not None
+    together = _Together(distributed)
     out = out if out is not None else checkpoint_dir(resume)
     if not distributed:
         prepared = _prepare(path, out, overrides, resume, overwrite)
@@ -395,6 +446,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
             raise failure or OutputError(
                 "another process of this run could not start (its own output says why); "
                 "nothing was written")
+        signals.check()  # a signal while the scene was built: stop before writing
     sc, ck, state, stored_overrides, runner, replaced = prepared
     from tqdm import tqdm
 
@@ -405,26 +457,32 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     if distributed:
         lead = sharding.is_lead()
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
-    if lead:
-        clear_outputs(replaced)  # only --overwrite gets here with an earlier run
-    if resume is None:
-        writer = io.RunWriter(out, sc)
+
+    def begin():
+        if lead:
+            clear_outputs(replaced)  # only --overwrite gets here with an earlier run
+        if resume is None:
+            writer = io.RunWriter(out, sc)
+        else:
+            runner.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations)
+            writer = io.RunWriter(out, sc, resume_step=int(state.step))
         writer.write(state, sc.params)
-    else:
-        runner.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations)
-        writer = io.RunWriter(out, sc, resume_step=int(state.step))
-        writer.write(state, sc.params)
+        return writer
+
+    writer = together(begin)
     every = sc.config["output"]["every_steps"]
     ck_every = sc.config["output"]["checkpoint_every_steps"]
     ck_every = every if ck_every is None else ck_every
 
-    def save_checkpoint(s):
-        if ck_every:
-            checkpoint.save(out, s, runner, sc.config, sc.source, stored_overrides)
+    def save_checkpoint(s, always: bool = False):
+        if ck_every or always:
+            return together(checkpoint.save, out, s, runner, sc.config, sc.source,
+                            stored_overrides)
+        return None
 
     start = time.perf_counter()
 
-    def save(s):
+    def snapshot(s):
         name = writer.write(s, sc.params)
         if stations is not None:
             writer.write_diagnostics(stations, runner.acc, dict(
@@ -434,6 +492,9 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
                 time=float(s.time), wall_s=time.perf_counter() - start,
                 resolution=sc.config["geometry"]["resolution"]))
         return name
+
+    def save(s):
+        return together(snapshot, s)
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
@@ -465,7 +526,6 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         if signals is not None:
             signals.check()  # a signal any process heard stops them all here
 
-    signals = _Signals() if distributed else None
     old_term = signal.signal(signal.SIGTERM, _raise_terminated) if signals is None else None
     stop_ticker = threading.Event()
     if progress and lead:
@@ -482,20 +542,19 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
             exc, "heard", signal.SIGINT)
         what = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted"}.get(
             heard, "stopped with the other processes (one of them was signalled)")
-        return _save_interrupted(last["state"], runner, sc, out, writer, stored_overrides,
-                                 save, what)
+        return _save_interrupted(last["state"], runner, out, writer, save,
+                                 lambda s: save_checkpoint(s, always=True), what)
     except SimulationError as err:
         stop_ticker.set()
         bar.close()
-        return _save_failed(err, save, writer, checkpoint.path_in(out) if ck_every else None)
+        return _save_failed(err, save, together, writer,
+                            checkpoint.path_in(out) if ck_every else None)
     finally:
         stop_ticker.set()
         if signals is None:
             signal.signal(signal.SIGTERM, old_term)
-        else:
-            signals.restore()
     bar.close()
-    save(state)
+    save(state)  # a signal heard from here on is left to the end of the run
     save_checkpoint(state)
     wall = time.perf_counter() - start
     where = f"output {writer.path}" if lead else \
@@ -505,10 +564,10 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     return 0
 
 
-def _save_failed(err, save, writer, checkpoint_path) -> int:
+def _save_failed(err, save, together, writer, checkpoint_path) -> int:
     """A guard fired: the last good state as a snapshot, the report; exit status 2."""
     name = save(err.state)
-    writer.write_failure(err.report)
+    together(writer.write_failure, err.report)
     print(err.report, file=sys.stderr)
     print(f"last good state saved as snapshot {name} in {writer.path}", file=sys.stderr)
     if checkpoint_path is not None:
@@ -550,10 +609,8 @@ def _announce(sc, state, resumed: bool, mesh=None) -> None:
           f"{', '.join(sorted(sc.spec.effects)) or 'core only'}, {sc.spec.dtype}{where}")
 
 
-def _save_interrupted(state, runner, sc, out, writer, overrides, save, what) -> int:
+def _save_interrupted(state, runner, out, writer, save, save_checkpoint, what) -> int:
     """Ctrl-C / SIGTERM: keep the last completed chunk's state (snapshot + checkpoint)."""
-    from sphjax import checkpoint
-
     old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second signal must not
     old_term = signal.signal(signal.SIGTERM, signal.SIG_IGN)  # cut the save
     try:
@@ -562,7 +619,7 @@ def _save_interrupted(state, runner, sc, out, writer, overrides, save, what) -> 
             runner.neighbors = None
             runner.allocate(state)
         name = save(state)
-        path = checkpoint.save(out, state, runner, sc.config, sc.source, overrides)
+        path = save_checkpoint(state)
     finally:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)

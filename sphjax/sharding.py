@@ -27,6 +27,7 @@ outputs are gathered whole on each process (``to_host``) and the first writes th
 from __future__ import annotations
 
 import contextlib
+import functools
 import operator
 import warnings
 
@@ -67,36 +68,57 @@ def is_lead() -> bool:
 
 
 #: the most bytes of an array ``to_host`` replicates on the devices at once: a split
-#: array is gathered in pieces of rows no larger (a whole neighbour list at 16 M
-#: particles, 17 GB, would not fit beside the run on each device)
+#: array is gathered in pieces of rows no larger, each within one device's rows (a
+#: whole neighbour list at 16 M particles, 17 GB, would not fit beside the run on each
+#: device)
 GATHER_PIECE_BYTES = 1 << 28
 
 
 def to_host(tree):
     """``tree`` with every array that lives partly on other processes' devices gathered
-    into a NumPy array on each process (``process_allgather``: every process must call
-    it, in the same order), in pieces of rows of at most ``GATHER_PIECE_BYTES`` on each
-    device; the rest unchanged. The identity in a one-process run."""
+    into a NumPy array on each process (every process must call it, in the same order);
+    the rest unchanged. The identity in a one-process run. A split array is gathered in
+    pieces of at most ``GATHER_PIECE_BYTES``, each within one device's rows
+    (``pieces``): a piece that straddled two devices' rows would be assembled from
+    shard-sized exchanges."""
     if jax.process_count() == 1:
         return tree
     from jax.experimental import multihost_utils
-
-    def gather(a):
-        return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+    from jax.sharding import NamedSharding
 
     def get(a):
         if not isinstance(a, jax.Array) or a.is_fully_addressable:
             return a
-        row_bytes = a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64))
-        rows = max(1, GATHER_PIECE_BYTES // max(row_bytes, 1))
-        if a.ndim == 0 or a.shape[0] <= rows:
-            return gather(a)
+        if a.is_fully_replicated:  # every process holds it whole
+            return np.asarray(a.addressable_data(0))
+        if a.ndim == 0 or not isinstance(a.sharding, NamedSharding):
+            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+        whole = NamedSharding(a.sharding.mesh, PartitionSpec())
         out = np.empty(a.shape, a.dtype)
-        for start in range(0, a.shape[0], rows):
-            out[start:start + rows] = gather(a[start:start + rows])
+        for lo, hi in pieces(a):
+            out[lo:hi] = np.asarray(rows_on_every_device(a, lo, hi, whole).addressable_data(0))
         return out
 
     return jax.tree.map(get, tree)
+
+
+def pieces(a, limit: int | None = None) -> list[tuple[int, int]]:
+    """The row ranges ``to_host`` gathers ``a`` in: at most ``limit`` bytes
+    (``GATHER_PIECE_BYTES``) each, none across a boundary between devices' rows."""
+    limit = GATHER_PIECE_BYTES if limit is None else limit
+    row_bytes = a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64))
+    step = max(1, limit // max(row_bytes, 1))
+    starts = {index[0].start or 0 for index in a.sharding.devices_indices_map(a.shape).values()}
+    bounds = sorted(starts | {a.shape[0]})
+    return [(s, min(s + step, hi)) for lo, hi in zip(bounds, bounds[1:], strict=False)
+            for s in range(lo, hi, step)]
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def rows_on_every_device(a, lo: int, hi: int, whole):
+    """Rows ``lo .. hi - 1`` of ``a``, whole on every device (``whole``: a replicated
+    sharding); bounds fixed at compile time, so only those rows move."""
+    return jax.lax.with_sharding_constraint(jax.lax.slice_in_dim(a, lo, hi), whole)
 
 
 def all_agree(ok: bool) -> bool:

@@ -204,7 +204,8 @@ def test_joining_without_a_cluster_or_flag_says_what_to_give(tmp_path):
     assert not out.exists()
 
 
-GATHER = """
+GATHER = r"""
+import re
 import sys
 import numpy as np
 from sphjax import sharding
@@ -212,20 +213,36 @@ sharding.initialize(sys.argv[1], 2, int(sys.argv[2]))
 import jax
 from jax.sharding import NamedSharding, PartitionSpec
 mesh = sharding.mesh_for("all")
-whole = np.arange(1004 * 3, dtype=np.float32).reshape(1004, 3)
+whole = np.arange(1004 * 3, dtype=np.float32).reshape(1004, 3)  # 251 rows a device
 split = jax.device_put(whole, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
-sharding.GATHER_PIECE_BYTES = 100  # pieces of 8 rows of 12 B, the last of 4
+sharding.GATHER_PIECE_BYTES = 100  # pieces of 8 rows of 12 B, the last of each device 3
 got = sharding.to_host({"a": split, "n": 3})
 assert not split.is_fully_addressable and got["n"] == 3
 assert np.array_equal(got["a"], whole), "pieces"
+pieces = sharding.pieces(split)
+assert pieces[0] == (0, 8) and (248, 251) in pieces and (251, 259) in pieces, pieces
+assert all(lo // 251 == (hi - 1) // 251 for lo, hi in pieces), "a piece across devices"
+# what moves between the devices for a piece at each device's first and last rows: no
+# collective larger than the piece, padded to a multiple of the 4 devices (one across a
+# boundary moved about a device's rows)
+rep = NamedSharding(mesh, PartitionSpec())
+largest = 0
+for lo, hi in [q for q in pieces if q[0] % 251 == 0 or q[1] % 251 == 0]:
+    text = sharding.rows_on_every_device.lower(split, lo, hi, rep).compile().as_text()
+    for shape in re.findall(r"= f32\[([0-9,]+)\][^=]*(?:all-gather|collective-permute|"
+                            r"all-reduce|all-to-all)\(", text):
+        size = int(np.prod([int(d) for d in shape.split(",")]))
+        assert size <= 3 * 4 * -(-(hi - lo) // 4), (lo, hi, shape)  # padded to 4 devices
+        largest = max(largest, size)
+assert largest > 0  # the pattern found the collectives
 print("gathered", len(split.sharding.device_set))
 """
 
 
 def test_to_host_gathers_a_split_array_in_pieces():
     """``sharding.to_host`` of an array split over two processes' four devices, gathered
-    in pieces of 8 rows, the last of 4 (``GATHER_PIECE_BYTES``): the same array on each
-    process."""
+    in pieces of 8 rows (``GATHER_PIECE_BYTES``), none across two devices' rows: the same
+    array on each process, and no collective of a piece larger than the piece."""
     port = _free_port()
     env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     procs = [subprocess.Popen([sys.executable, "-c", GATHER, f"localhost:{port}", str(i)],
@@ -233,3 +250,18 @@ def test_to_host_gathers_a_split_array_in_pieces():
                               env=env) for i in range(2)]
     for out, _ in finish(procs):
         assert "gathered 4" in out
+
+
+def test_a_write_failing_on_the_first_process_stops_both(tmp_path):
+    """The first process cannot create its run.h5 (a dangling link in its --out, which
+    the --out check passes): both processes stop with exit status 1, the second told
+    that another failed, and neither waits for the other."""
+    homes = [tmp_path / "host0", tmp_path / "host1"]
+    for home in homes:
+        (home / "out").mkdir(parents=True)
+    (homes[0] / "out" / "run.h5").symlink_to(tmp_path / "nowhere" / "run.h5")
+    t0 = time.perf_counter()
+    logs = run_two(str(CONFIG), "--out", "out", cwd=homes, code=1)
+    assert "cannot write the run" in logs[0][1]
+    assert "another process of this run failed to write it" in logs[1][1]
+    assert time.perf_counter() - t0 < 120  # JAX's shutdown barrier would hold them 300 s
