@@ -71,13 +71,15 @@ def _state_arrays(state: SimState) -> dict:
 
 
 def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
-         overrides=()) -> Path:
-    """Write ``state`` and ``runner``'s neighbour list atomically; returns the path. Over
-    several processes every one calls it, taking part in gathering the arrays, and the
-    first writes the file."""
+         overrides=(), neighbors=None, acc=None) -> Path:
+    """Write ``state`` and ``runner``'s neighbour list and running sums (or ``neighbors``
+    and ``acc`` given in their place) atomically; returns the path. Over several
+    processes every one calls it, taking part in gathering the arrays, and the first
+    writes the file."""
     path = path_in(directory)
-    acc = tuple(getattr(runner, "acc", ()) or ())
-    state, nbrs, acc = sharding.to_host((state, runner.neighbors, acc))
+    nbrs = runner.neighbors if neighbors is None else neighbors
+    acc = tuple((getattr(runner, "acc", ()) if acc is None else acc) or ())
+    state, nbrs, acc = sharding.to_host((state, nbrs, acc))
     if not sharding.is_lead():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -401,6 +401,12 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         signals.restore()
 
 
+def _to_host(tree):
+    from sphjax import sharding
+
+    return sharding.to_host(tree)
+
+
 class _Together:
     """Calls that every process of a distributed run makes alike, and that must fail on
     all of them if they fail on one: only the first process writes, so only its writes
@@ -474,18 +480,23 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
     ck_every = sc.config["output"]["checkpoint_every_steps"]
     ck_every = every if ck_every is None else ck_every
 
+    # a save gathers what it writes on every process before the first one writes
+    # (``host``), so that a write failing there cannot skip a gather the others make
+    host = _to_host if distributed else (lambda tree: tree)
+
     def save_checkpoint(s, always: bool = False):
         if ck_every or always:
+            s, nbrs, acc = host((s, runner.neighbors, runner.acc))
             return together(checkpoint.save, out, s, runner, sc.config, sc.source,
-                            stored_overrides)
+                            stored_overrides, neighbors=nbrs, acc=acc)
         return None
 
     start = time.perf_counter()
 
-    def snapshot(s):
+    def snapshot(s, acc):
         name = writer.write(s, sc.params)
         if stations is not None:
-            writer.write_diagnostics(stations, runner.acc, dict(
+            writer.write_diagnostics(stations, acc, dict(
                 v_bulk=float(sc.params.inlet_velocity), rho0=float(sc.params.rho0),
                 nu=float(sc.params.nu), particles=sc.particles.n,
                 fluid=int((sc.particles.kind == 0).sum()), steps=int(s.step),
@@ -494,7 +505,7 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         return name
 
     def save(s):
-        return together(snapshot, s)
+        return together(snapshot, *host((s, runner.acc)))
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
