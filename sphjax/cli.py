@@ -120,7 +120,8 @@ class _Signals:
     the processes agree at the end of each chunk (``sharding.all_agree``) and stop there
     together, saving the same state. An interrupt raised wherever one process happens to
     be would leave the others waiting for it at a collective, or saving another chunk. A
-    second signal to a process stops it at once (its default action), saving nothing."""
+    second signal to a process stops it (its default action), saving nothing, as soon as
+    Python runs there again: a handler waits while XLA runs a chunk."""
 
     def __init__(self):
         self.heard = None
@@ -128,7 +129,7 @@ class _Signals:
                      for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _hear(self, signum, frame):
-        if self.heard is not None:  # a second signal: this process stops at once
+        if self.heard is not None:  # a second signal: this process stops
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
         self.heard = signum
@@ -464,7 +465,7 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         lead = sharding.is_lead()
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
 
-    def begin():
+    def begin():  # the state is still each process's own here: no gather to skip
         if lead:
             clear_outputs(replaced)  # only --overwrite gets here with an earlier run
         if resume is None:

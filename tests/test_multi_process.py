@@ -252,16 +252,21 @@ def test_to_host_gathers_a_split_array_in_pieces():
         assert "gathered 4" in out
 
 
-def test_a_write_failing_on_the_first_process_stops_both(tmp_path):
-    """The first process cannot create its run.h5 (a dangling link in its --out, which
-    the --out check passes): both processes stop with exit status 1, the second told
-    that another failed, and neither waits for the other."""
+@pytest.mark.parametrize("blocked", ["run.h5", "checkpoint.npz.tmp"])
+def test_a_write_failing_on_the_first_process_stops_both(tmp_path, blocked):
+    """The first process cannot write a file (a dangling link of that name in its --out,
+    which the --out check passes): run.h5, before the run begins, or the first
+    checkpoint's temporary file at step 10, after the split state and list were gathered.
+    Both processes stop with exit status 1, the second told that another failed, and
+    neither waits for the other."""
     homes = [tmp_path / "host0", tmp_path / "host1"]
     for home in homes:
         (home / "out").mkdir(parents=True)
-    (homes[0] / "out" / "run.h5").symlink_to(tmp_path / "nowhere" / "run.h5")
+    (homes[0] / "out" / blocked).symlink_to(tmp_path / "nowhere" / "file")
     t0 = time.perf_counter()
     logs = run_two(str(CONFIG), "--out", "out", cwd=homes, code=1)
     assert "cannot write the run" in logs[0][1]
     assert "another process of this run failed to write it" in logs[1][1]
     assert time.perf_counter() - t0 < 120  # JAX's shutdown barrier would hold them 300 s
+    if blocked == "checkpoint.npz.tmp":  # the snapshot before it was written
+        assert "00000010" in snapshots(homes[0] / "out")
