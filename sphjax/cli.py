@@ -417,7 +417,10 @@ class _Together:
     def __init__(self, distributed: bool):
         self.distributed = distributed
 
-    def __call__(self, fn, *args, **kwargs):
+    #: what the processes that did not fail say
+    OTHER = "another process of this run failed to write it"
+
+    def __call__(self, fn, *args, other: str = OTHER, **kwargs):
         if not self.distributed:
             return fn(*args, **kwargs)
         from sphjax import sharding
@@ -428,9 +431,8 @@ class _Together:
         except Exception as err:  # noqa: BLE001 - every process must hear of it
             failure = err
         if not sharding.all_agree(failure is None):
-            raise failure or OutputError(
-                "another process of this run failed to write it (its own output says "
-                "why); every process stopped")
+            raise failure or OutputError(f"{other} (its own output says why); every "
+                                         "process stopped")
         return result
 
 
@@ -439,20 +441,13 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
     distributed = signals is not None
     together = _Together(distributed)
     out = out if out is not None else checkpoint_dir(resume)
-    if not distributed:
-        prepared = _prepare(path, out, overrides, resume, overwrite)
-    else:
+    prepared = together(_prepare, path, out, overrides, resume, overwrite,
+                        devices="all" if distributed else None,
+                        other="another process of this run could not start, nothing was "
+                              "written")
+    if distributed:
         from sphjax import sharding
 
-        prepared = failure = None
-        try:
-            prepared = _prepare(path, out, overrides, resume, overwrite, devices="all")
-        except Exception as err:  # noqa: BLE001 - every process must hear of it
-            failure = err
-        if not sharding.all_agree(failure is None):
-            raise failure or OutputError(
-                "another process of this run could not start (its own output says why); "
-                "nothing was written")
         signals.check()  # a signal while the scene was built: stop before writing
     sc, ck, state, stored_overrides, runner, replaced = prepared
     from tqdm import tqdm
