@@ -657,7 +657,7 @@ def main(argv=None) -> int:
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     run.add_argument("--distributed", action="store_true",
                      help="one of several processes (hosts, or GPUs) running this same "
-                          "command: join them (jax.distributed; under SLURM or Open MPI "
+                          "command: join them (jax.distributed; under SLURM, one task a GPU, "
                           "nothing else is needed) and split the run over all their "
                           "devices (run.devices = \"all\"); the first process writes")
     run.add_argument("--coordinator", default=None, metavar="HOST:PORT",

@@ -43,7 +43,7 @@ def initialize(coordinator: str | None = None, processes: int | None = None,
                process_id: int | None = None) -> None:
     """Join a run over several processes (``jax.distributed.initialize``): one process a
     host, or a GPU, every one running the same ``sphjax run`` command. Without arguments
-    JAX reads them from the cluster's environment (SLURM, Open MPI, ...). Must come
+    JAX reads them from the cluster's environment (SLURM, and the others it detects). Must come
     before anything else touches JAX's devices. A CPU process exchanges its arrays with
     the others through Gloo (JAX's own CPU collectives)."""
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
