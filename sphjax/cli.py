@@ -385,9 +385,10 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     ``sharding.initialize`` (``--distributed``), over all their devices. Every process
     makes the same checks and builds the same scene; if any fails, all stop before
     anything is written. Only the first writes (``io.RunWriter``, ``checkpoint.save``),
-    and every process hears whether its writes failed (``_Together``). From the start to
-    the last save a signal only sets a flag (``_Signals``), compared at the start and at
-    the end of each chunk, where every process stops together."""
+    and every process hears whether its writes failed (``_Together``). From when the
+    processes have joined to the last save a signal only sets a flag (``_Signals``),
+    compared before the first write and at the end of each chunk, where every process
+    stops together."""
     if not distributed:
         return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite)
     signals = _Signals()
@@ -400,12 +401,6 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
         return 130
     finally:
         signals.restore()
-
-
-def _to_host(tree):
-    from sphjax import sharding
-
-    return sharding.to_host(tree)
 
 
 class _Together:
@@ -446,18 +441,14 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
                         other="another process of this run could not start, nothing was "
                               "written")
     if distributed:
-        from sphjax import sharding
-
         signals.check()  # a signal while the scene was built: stop before writing
     sc, ck, state, stored_overrides, runner, replaced = prepared
     from tqdm import tqdm
 
-    from sphjax import checkpoint, io
+    from sphjax import checkpoint, io, sharding
     from sphjax.rollout import SimulationError
 
-    lead = True
-    if distributed:
-        lead = sharding.is_lead()
+    lead = sharding.is_lead()  # the only process of a run on one host
     stations = sc.stations  # running station sums inside the scan (pipe_bend)
 
     def begin():  # the state is still each process's own here: no gather to skip
@@ -476,13 +467,13 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
     ck_every = sc.config["output"]["checkpoint_every_steps"]
     ck_every = every if ck_every is None else ck_every
 
-    # a save gathers what it writes on every process before the first one writes
-    # (``host``), so that a write failing there cannot skip a gather the others make
-    host = _to_host if distributed else (lambda tree: tree)
+    # a save gathers what it writes on every process (``sharding.to_host``, nothing on
+    # one host) before the first one writes, so that a write failing there cannot skip
+    # a gather the others make
 
     def save_checkpoint(s, always: bool = False):
         if ck_every or always:
-            s, nbrs, acc = host((s, runner.neighbors, runner.acc))
+            s, nbrs, acc = sharding.to_host((s, runner.neighbors, runner.acc))
             return together(checkpoint.save, out, s, runner, sc.config, sc.source,
                             stored_overrides, neighbors=nbrs, acc=acc)
         return None
@@ -501,7 +492,7 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         return name
 
     def save(s):
-        return together(snapshot, *host((s, runner.acc)))
+        return together(snapshot, *sharding.to_host((s, runner.acc)))
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
@@ -607,9 +598,9 @@ def _announce(sc, state, resumed: bool, mesh=None) -> None:
         else "starting"
     where = ""
     if mesh is not None:
-        import jax
+        from sphjax import sharding
 
-        hosts = jax.process_count()
+        hosts = sharding.process_count()
         where = f", on {mesh.size} devices" + (f" of {hosts} processes" if hosts > 1 else "")
     print(f"{sc.name} ({verb}): {sc.particles.n} particles ({n_fluid} fluid), dim "
           f"{sc.spec.dim}, dx {sc.spec.dx:.4g} m, h {sc.spec.h:.4g} m, effects: "

@@ -64,7 +64,7 @@ def process_index() -> int:
 def is_lead() -> bool:
     """Whether this process writes a run's outputs: the first of several, or the only
     one. The others take part in gathering every output (``to_host``) and write none."""
-    return jax.process_index() == 0
+    return process_index() == 0
 
 
 #: the most bytes of an array ``to_host`` replicates on the devices at once: a split
@@ -130,14 +130,6 @@ def all_agree(ok: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(np.all(multihost_utils.process_allgather(np.asarray(bool(ok)))))
-
-
-def barrier(name: str) -> None:
-    """Wait until every process of the run gets here (nothing with one process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
 
 
 def device_count(value, available: int | None = None) -> int:
