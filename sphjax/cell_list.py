@@ -58,7 +58,7 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import map_rows, row_devices
+from sphjax.sharding import map_rows, row_devices, split_rows
 
 PEC = partition.PartitionErrorCode
 
@@ -434,8 +434,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                 return tuple(f[0] for f in found)
             return None, tuple(f[0] for f in found), tuple(f[1] for f in found)
 
-        idx = jnp.full((n, max(k for k, _ in sizes)), n, jnp.int32) if into is None \
-            else into
+        # a fresh list (an allocation) is split by rows on a mesh, as a running one is
+        idx = split_rows(jnp.full((n, max(k for k, _ in sizes)), n, jnp.int32)) \
+            if into is None else into
         mosts, longests = [], []
         for (lo, count, walls), (k, width) in zip(groups, sizes, strict=True):
             rows_a_block, n_blocks = block_rows_for(count)

@@ -315,15 +315,43 @@ class Runner:
                                  self.observe, self.sample_every, donate_neighbors=True)
 
     def allocate(self, state: SimState):
-        # over several processes each allocates the same list from the whole positions
         particles = sharding.to_host(state.particles)
         check_wall_rows(self.spec, particles)
-        nbrs = self.neighbor_fn.allocate(jnp.asarray(particles.position),
-                                         extra_capacity=self.extra_capacity)
+        nbrs = self._allocate(particles.position, self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
         self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,
                                                                copy=True))
         return self.neighbors
+
+    def _allocate(self, position, extra_capacity: int):
+        """``neighbor_fn.allocate`` of the whole scene's positions (a host array on
+        every process of a run over several). On several devices the sorted-cell build
+        runs under the mesh with the positions split by rows (``_placed``), so each
+        device builds and holds its share of the list's rows: no device holds the whole
+        list or its build's temporaries (a list too large for one device can be
+        allocated). jax-md's build is not split (``sharding.warn_unsplit``)."""
+        if self.mesh is None or self.spec.neighbors.build != "cells":
+            return self.neighbor_fn.allocate(jnp.asarray(position),
+                                             extra_capacity=extra_capacity)
+        with sharding.using(self.mesh):
+            return self.neighbor_fn.allocate(self._placed(position, True),
+                                             extra_capacity=extra_capacity)
+
+    def _list_split(self) -> bool:
+        """Whether the list's rows are split over the devices between chunks: blocked
+        rates with each pair once slice the list's rows block by block, which a list
+        split over the devices would have to gather whole, so it stays whole on each
+        (measured, docs/multi_device.md); with both ends each device walks its own."""
+        return not (self.spec.neighbors.blocked and self.spec.neighbors.once)
+
+    def _placed(self, a, split: bool):
+        """The array ``a`` (N, ...) on the runner's devices: split by rows
+        (``split``) or whole on each (``sharding.place``); on the default device
+        without a mesh. Never whole on one device first."""
+        if self.mesh is None:
+            return jnp.asarray(a)
+        a = a if isinstance(a, jax.Array) else np.asarray(a)
+        return sharding.place(a, self.mesh, a.shape[0] if split else None)
 
     def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
         """Rebuild the neighbour list a checkpoint saved (``sphjax.checkpoint``): same
@@ -333,8 +361,8 @@ class Runner:
         existed hold both ends) is built afresh from the saved reference positions."""
         self.extra_capacity = int(extra_capacity)
         self.reallocations = int(reallocations)
-        ref = jnp.asarray(saved["reference_position"])
-        fresh = self.neighbor_fn.allocate(ref, extra_capacity=self.extra_capacity)
+        ref = self._placed(saved["reference_position"], True)
+        fresh = self._allocate(ref, self.extra_capacity)
         cap = saved["cell_list_capacity"]
         walls = hasattr(fresh.cell_list_capacity, "wall_k")
         if (bool(saved.get("once", False)) != bool(self.spec.neighbors.once)
@@ -344,7 +372,7 @@ class Runner:
         if walls:
             cap = type(fresh.cell_list_capacity)(*(int(c) for c in cap))
         self.neighbors = fresh.set(
-            idx=jnp.asarray(saved["idx"]),
+            idx=self._placed(saved["idx"], self._list_split()),
             reference_position=ref,
             error=type(fresh.error)(jnp.asarray(saved["error"])),
             max_occupancy=int(saved["max_occupancy"]),
@@ -390,10 +418,7 @@ class Runner:
         if self.mesh is None:
             return state
         n = state.particles.n
-        # blocked rates with each pair once slice the list's rows block by block, which
-        # a list split over the devices would have to gather whole: it stays whole on
-        # each (measured, docs/multi_device.md); with both ends each device walks its own
-        rows = None if (self.spec.neighbors.blocked and self.spec.neighbors.once) else n
+        rows = n if self._list_split() else None
         self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)

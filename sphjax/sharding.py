@@ -243,8 +243,8 @@ def place(tree, mesh: Mesh | None, n: int | None):
 
     even = n is not None and n % mesh.shape[AXIS] == 0
 
-    def put(a):
-        if not isinstance(a, jax.Array):
+    def put(a):  # a host array goes to its devices directly, not by way of one
+        if not isinstance(a, jax.Array | np.ndarray):
             return a
         split = even and a.ndim >= 1 and a.shape[0] == n
         spec = PartitionSpec(AXIS) if split else PartitionSpec()

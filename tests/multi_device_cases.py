@@ -107,8 +107,22 @@ def open_ends(config, overrides):
 
 
 def bend():
-    """The Re 500 bend (``bend_re500_cpu`` at resolution 6) to t = 0.28 s."""
-    return open_ends("bend_re500_cpu.toml", ["time.end_time=0.28", "geometry.resolution=6"])
+    """The Re 500 bend (``bend_re500_cpu`` at resolution 6) to t = 0.28 s; and its first
+    list, allocated on 1 and on 4 devices."""
+    over = ["time.end_time=0.28", "geometry.resolution=6"]
+    out = open_ends("bend_re500_cpu.toml", over)
+    scene = sphjax.load(CONFIGS / "bend_re500_cpu.toml", over)
+    lists = {}
+    for devices in (1, 4):
+        runner = sphjax.Runner(scene.spec, chunk_steps=1, devices=devices)
+        lists[devices] = runner.allocate(scene.initial_state())
+    one, four = lists[1], lists[4]
+    out["list_equal"] = bool(np.array_equal(np.asarray(one.idx), np.asarray(four.idx))
+                             and one.cell_list_capacity == four.cell_list_capacity
+                             and one.max_occupancy == four.max_occupancy)
+    out["list_shard_rows"] = sorted({int(s.data.shape[0]) for s in four.idx.addressable_shards})
+    out["n"] = int(scene.particles.n)
+    return out
 
 
 def channel():

@@ -88,6 +88,9 @@ def test_bend_on_4_devices_keeps_kinds_and_positions():
     time, so none crosses the inlet or outlet plane (both bookings measured 0 on 1 and 4
     devices): the crossings are compared in the open channel's cases above."""
     got = case("bend")
+    # allocated on 4 devices, the list is split by rows as it is built (no device holds
+    # it whole), and it is the 1-device list
+    assert got["list_equal"] and got["list_shard_rows"] == [got["n"] // 4]
     assert got["steps"][0] == got["steps"][1] > 10
     assert got["same_kinds"]
     assert got["mass_in"][0] == got["mass_in"][1]
