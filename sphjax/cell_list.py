@@ -58,7 +58,7 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import map_rows, row_devices, split_rows
+from sphjax.sharding import AXIS, map_rows, row_devices, row_layout, split_rows
 
 PEC = partition.PartitionErrorCode
 
@@ -420,6 +420,12 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return out, most, most_candidates
 
         groups = groups_of(n)
+        layout = row_layout(spec, n) if mode == "full" else None
+        if layout is not None:  # each device builds the rows it holds
+            idx = split_rows(jnp.full((n, max(k for k, _ in sizes)), n, jnp.int32)) \
+                if into is None else into
+            return fill_by_device(one_block, groups, layout, idx, position, sorted_cells,
+                                  sizes, n_iter)
         if mode != "full":  # sizing passes: blocks padded past the group's rows
             found = []
             for (lo, count, walls), (k, width) in zip(groups, sizes, strict=True):
@@ -461,6 +467,57 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             mosts.append(most)
             longests.append(longest)
         return idx, tuple(mosts), tuple(longests)
+
+    def fill_by_device(one_block, groups, layout, idx, position, sorted_cells, sizes,
+                       n_iter):
+        """A full build of a list whose rows are in ``layout`` (``sharding.RowLayout``):
+        each device builds its own rows, its share of the mobile rows and then of the
+        wall rows, in blocks of ``block_rows`` / D rows, and writes them into the rows of
+        the list it holds (``jax.shard_map``), so no block moves between devices."""
+        from jax.sharding import PartitionSpec
+
+        per_device = max(-(-block // layout.d), 1)
+        shares = ((layout.mobile_start, layout.mobile_rows, np.zeros(layout.d, np.int64)),
+                  (layout.wall_start, layout.wall_rows, layout.mobile_rows))
+        run = jnp.asarray(True) if n_iter is None else jnp.asarray(n_iter)
+
+        def local(idx_l, position, sorted_cells, run):
+            k = jax.lax.axis_index(AXIS)
+            mosts, longests = [], []
+            for (lo, _, walls), (kk, width), (starts, rows_t, offsets) in zip(
+                    groups, sizes, shares, strict=True):
+                # blocks of equal size within the smallest share (shares differ by one
+                # row at most), the last shifted back to end at the share's last row
+                b = min(even_blocks(int(rows_t.max()), per_device)[0], int(rows_t.min()))
+                n_blocks = -(-int(rows_t.max()) // b)
+                start = jnp.asarray(starts, jnp.int32)[k]
+                held = jnp.asarray(rows_t, jnp.int32)[k]
+                at = jnp.asarray(offsets, jnp.int32)[k]
+                real = jnp.ones(b, bool)
+
+                def body(i, carry, lo=lo, walls=walls, kk=kk, width=width, b=b,
+                         start=start, held=held, at=at, real=real):
+                    idx_l, most, longest = carry
+                    first = jnp.minimum(i * b, held - b).astype(jnp.int32)
+                    rows = lo + start + first + jnp.arange(b, dtype=jnp.int32)
+                    out, m, lng = one_block(rows, real, position, sorted_cells, kk, width,
+                                            walls)
+                    idx_l = jax.lax.dynamic_update_slice(idx_l, out, (at + first,
+                                                                      jnp.int32(0)))
+                    return idx_l, jnp.maximum(most, m), jnp.maximum(longest,
+                                                                    lng.astype(jnp.int32))
+
+                zero = jax.lax.pcast(jnp.zeros((), jnp.int32), (AXIS,), to="varying")
+                steps = jnp.where(run, n_blocks, 0)
+                idx_l, most, longest = jax.lax.fori_loop(0, steps, body, (idx_l, zero, zero))
+                mosts.append(jax.lax.pmax(most, AXIS))
+                longests.append(jax.lax.pmax(longest, AXIS))
+            return idx_l, tuple(mosts), tuple(longests)
+
+        split, whole = PartitionSpec(AXIS), PartitionSpec()
+        return jax.shard_map(
+            local, in_specs=(split, whole, jax.tree.map(lambda _: whole, sorted_cells), whole),
+            out_specs=(split, whole, whole))(idx, position, sorted_cells, run)
 
     build_jit = jax.jit(build, static_argnums=(1, 2))  # one compile per capacity
 

@@ -70,6 +70,14 @@ def _state_arrays(state: SimState) -> dict:
     return out
 
 
+def slot_order(runner, idx):
+    """A runner's dense list ``idx`` (host) with its rows by particle slot, whatever the
+    devices' layout of its rows (``Runner.row_layout``): a checkpoint resumes on any
+    device count."""
+    layout = getattr(runner, "row_layout", lambda n: None)(idx.shape[0])
+    return idx if layout is None else layout.to_slots(idx)
+
+
 def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
          overrides=(), neighbors=None, acc=None) -> Path:
     """Write ``state`` and ``runner``'s neighbour list and running sums (or ``neighbors``
@@ -84,7 +92,7 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = _state_arrays(state)
-    arrays["neighbors.idx"] = np.asarray(nbrs.idx)
+    arrays["neighbors.idx"] = slot_order(runner, np.asarray(nbrs.idx))
     arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
     arrays["neighbors.error"] = np.asarray(nbrs.error.code)
     for i, leaf in enumerate(acc):

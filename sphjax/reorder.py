@@ -34,6 +34,7 @@ import numpy as np
 
 from sphjax import cell_list
 from sphjax.neighbors import make_space
+from sphjax.sharding import row_layout
 from sphjax.spec import Spec
 from sphjax.state import SimState
 
@@ -99,17 +100,20 @@ def needs_rebuild(spec: Spec, position, reference):
     return jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.neighbors.skin) ** 2
 
 
-def permute_neighbors(neighbors, perm, inv):
+def permute_neighbors(neighbors, perm, inv, layout=None):
     """The list of the state ``permute(state, perm)`` (``inv = inverse(perm)``): row ``i``
     is row ``perm[i]`` with every index ``j`` read as ``inv[j]`` (padding N stays N), the
-    reference positions permuted; dense (N, K) or sparse (2, E) lists."""
+    reference positions permuted; dense (N, K) or sparse (2, E) lists. ``layout``
+    (``sharding.RowLayout``): the dense list's rows are in that order, not by slot."""
     from sphjax._jax_md import partition
 
     n = perm.shape[0]
     new_index = jnp.concatenate([inv, jnp.full((1,), n, jnp.int32)])
     idx = neighbors.idx
     if neighbors.format is partition.Dense:
-        idx = new_index[idx[perm]]
+        rows = perm if layout is None else layout.row_of_slot(
+            perm[layout.slot_of_row(jnp.arange(n, dtype=jnp.int32), jnp)], jnp)
+        idx = new_index[idx[rows]]
     elif neighbors.format is partition.Sparse:
         idx = new_index[idx]
     else:
@@ -123,13 +127,17 @@ def enter(spec: Spec, state: SimState, neighbors):
     in the cell order of the start positions, ``order`` that permutation."""
     position = state.particles.position
     order = cell_permutation(cell_key_fn(spec), position, position.shape[0] - spec.wall_rows)
-    return permute(state, order), permute_neighbors(neighbors, order, inverse(order)), order
+    layout = row_layout(spec.neighbors, position.shape[0])
+    return (permute(state, order), permute_neighbors(neighbors, order, inverse(order), layout),
+            order)
 
 
-def leave(state: SimState, neighbors, order):
-    """(state, list) of a reordered carry back in the original slot order."""
+def leave(state: SimState, neighbors, order, spec: Spec | None = None):
+    """(state, list) of a reordered carry back in the original slot order (``spec``: the
+    scene's, whose list's rows may be in a ``sharding.RowLayout``)."""
     inv = inverse(order)
-    return permute(state, inv), permute_neighbors(neighbors, inv, order)
+    layout = None if spec is None else row_layout(spec.neighbors, order.shape[0])
+    return permute(state, inv), permute_neighbors(neighbors, inv, order, layout)
 
 
 def make_resort(spec: Spec):

@@ -127,9 +127,9 @@ def _enter(spec: Spec, state, neighbors):
     return state, neighbors
 
 
-def _leave(sim):
+def _leave(spec: Spec, sim):
     """(state, neighbors) in the original slot order at the end of a scan."""
-    return reorder.leave(*sim) if len(sim) > 2 else sim
+    return reorder.leave(*sim, spec) if len(sim) > 2 else sim
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
@@ -154,7 +154,7 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
         body = _observed_body(step, params, t_end, observe, every)
         (sim, acc), _ = jax.lax.scan(body, (_enter(spec, state, neighbors), acc), None,
                                      length=n_steps // every)
-        state, neighbors = _leave(sim)
+        state, neighbors = _leave(spec, sim)
         return state, neighbors, acc
 
     return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
@@ -241,7 +241,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
             return c, None
 
         carry, _ = jax.lax.scan(outer, carry, None, length=n_steps // k)
-    state, neighbors = _leave(carry[0])
+    state, neighbors = _leave(spec, carry[0])
     return (state, neighbors, carry[1]) if observe is not None else (state, neighbors)
 
 
@@ -337,6 +337,14 @@ class Runner:
             return self.neighbor_fn.allocate(self._placed(position, True),
                                              extra_capacity=extra_capacity)
 
+    def row_layout(self, n: int):
+        """The order of the runner's list's rows over its devices: a
+        ``sharding.RowLayout`` (each device's share of the mobile rows, then of the wall
+        rows) or None (by slot). ``checkpoint.save`` writes them by slot."""
+        if self.mesh is None:
+            return None
+        return sharding.row_layout(self.spec.neighbors, n, self.mesh.size)
+
     def _list_split(self) -> bool:
         """Whether the list's rows are split over the devices between chunks: blocked
         rates with each pair once slice the list's rows block by block, which a list
@@ -371,8 +379,11 @@ class Runner:
             return fresh
         if walls:
             cap = type(fresh.cell_list_capacity)(*(int(c) for c in cap))
+        idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
+        layout = self.row_layout(np.shape(idx)[0])
         self.neighbors = fresh.set(
-            idx=self._placed(saved["idx"], self._list_split()),
+            idx=self._placed(idx if layout is None else layout.from_slots(idx),
+                             self._list_split()),
             reference_position=ref,
             error=type(fresh.error)(jnp.asarray(saved["error"])),
             max_occupancy=int(saved["max_occupancy"]),
@@ -430,7 +441,8 @@ class Runner:
         state = sharding.to_host(state)
         n = state.particles.n
         if self.spec.neighbors.format == "dense":
-            counts = np.sum(idx < n, axis=1)
+            layout = self.row_layout(n)
+            counts = np.sum((idx if layout is None else layout.to_slots(idx)) < n, axis=1)
         else:
             counts = np.bincount(idx[0][idx[0] < n], minlength=n)
         failed = state._replace(

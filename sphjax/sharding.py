@@ -27,6 +27,7 @@ outputs are gathered whole on each process (``to_host``) and the first writes th
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import operator
 import warnings
@@ -208,6 +209,92 @@ def row_devices() -> int:
     """Devices the current mesh splits rows over (1 outside such a mesh)."""
     mesh = jax.sharding.get_abstract_mesh()
     return int(mesh.shape[AXIS]) if AXIS in mesh.axis_names else 1
+
+
+@dataclasses.dataclass(frozen=True)
+class RowLayout:
+    """The list's rows over ``d`` devices when a scene has wall rows of their own: each
+    device's N / d rows are its share of the mobile rows and then its share of the wall
+    rows, every share within one row of the others, so that each device walks as many
+    mobile rows and as many wall rows as any other. The state keeps its slots (mobile
+    ``0 .. m - 1``, walls ``m .. n - 1``); only the list's rows are in this order.
+
+    Share k of the mobile slots is ``mobile_start[k] .. + mobile_rows[k] - 1``, held at
+    the device's first ``mobile_rows[k]`` rows; its wall share follows. Every map is
+    arithmetic (no table of N entries in the program)."""
+
+    n: int
+    m: int
+    d: int
+
+    @property
+    def local(self) -> int:
+        return self.n // self.d
+
+    @property
+    def mobile_rows(self) -> np.ndarray:
+        q, r = divmod(self.m, self.d)
+        return q + (np.arange(self.d) < r)
+
+    @property
+    def wall_rows(self) -> np.ndarray:
+        return self.local - self.mobile_rows
+
+    @property
+    def mobile_start(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.mobile_rows)[:-1]]).astype(np.int64)
+
+    @property
+    def wall_start(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.wall_rows)[:-1]]).astype(np.int64)
+
+    def slot_of_row(self, r, xp=np):
+        """The particle slot of list row ``r`` (an integer array)."""
+        q, rem = divmod(self.m, self.d)
+        k, o = r // self.local, r % self.local
+        a = q + (k < rem)  # the device's mobile rows
+        mobile_start = k * q + xp.minimum(k, rem)
+        wall_start = k * (self.local - q) - xp.minimum(k, rem)
+        return xp.where(o < a, mobile_start + o, self.m + wall_start + (o - a))
+
+    def row_of_slot(self, s, xp=np):
+        """The list row of particle slot ``s`` (an integer array): ``slot_of_row``'s
+        inverse."""
+        q, rem = divmod(self.m, self.d)
+        big = rem * (q + 1)  # the mobile slots of the devices holding q + 1
+        km = xp.where(s < big, s // (q + 1), rem + (s - big) // max(q, 1))
+        row_m = km * self.local + (s - (km * q + xp.minimum(km, rem)))
+        w = self.local - q  # wall rows of a device holding q mobile rows
+        u = s - self.m
+        big_w = rem * (w - 1)  # the wall slots of the devices holding w - 1
+        kw = xp.where(u < big_w, u // max(w - 1, 1), rem + (u - big_w) // w)
+        row_w = kw * self.local + (q + (kw < rem)) + (u - (kw * w - xp.minimum(kw, rem)))
+        return xp.where(s < self.m, row_m, row_w)
+
+    def to_slots(self, idx):
+        """A (N, K) host list in this layout, its rows back in slot order."""
+        return np.asarray(idx)[self.row_of_slot(np.arange(self.n))]
+
+    def from_slots(self, idx):
+        """A (N, K) host list in slot order, its rows in this layout."""
+        return np.asarray(idx)[self.slot_of_row(np.arange(self.n))]
+
+
+def row_layout(nspec, n: int, devices: int | None = None) -> RowLayout | None:
+    """The ``RowLayout`` of a list of ``n`` rows over ``devices`` (default: the devices
+    the current mesh splits rows over, ``row_devices``), or None where its rows are in
+    slot order: where rows are walked in blocks by each device (blocked rates, both
+    ends: ``strategy.by_local_rows``) and the sorted-cell build gives the walls rows of
+    their own (``NeighborSpec.wall_rows``), with a share of each group on every
+    device."""
+    d = row_devices() if devices is None else int(devices)
+    walls = int(nspec.wall_rows)
+    if (d == 1 or n % d or nspec.format != "dense" or nspec.build != "cells"
+            or not nspec.blocked or nspec.once or not walls):
+        return None
+    if n - walls < d or walls < 2 * d:
+        return None
+    return RowLayout(n, n - walls, d)
 
 
 def map_rows(fn, rows: tuple, shared: tuple = (), maxima: int = 0):

@@ -239,14 +239,14 @@ def calibration():
     return out
 
 
-def resume():
+def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20")):
     """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on 1 device to
-    t = 0.1; against an uninterrupted 1-device run (float64)."""
+    the end (t = 0.1); against an uninterrupted 1-device run (float64)."""
     from sphjax import checkpoint, cli
 
-    over = [*TG, 'run.dtype="float64"', "output.every_steps=20"]
+    over = [*overrides, 'run.dtype="float64"']
     sets = [a for o in over for a in ("--set", o)]
-    cfg = str(CONFIGS / "taylor_green.toml")
+    cfg = str(CONFIGS / config)
     with tempfile.TemporaryDirectory() as tmp:
         split, whole = Path(tmp) / "split", Path(tmp) / "whole"
         rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
@@ -256,12 +256,21 @@ def resume():
                             "--no-progress"]))
         rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
         a, b = checkpoint.load(split).state, checkpoint.load(whole).state
-        scene = sphjax.load(CONFIGS / "taylor_green.toml", over)
+        scene = sphjax.load(CONFIGS / config, over)
         return {"rc": rc, "checkpoint_step": at, "steps": [int(a.step), int(b.step)],
                 "positions": spread(a.particles.position, b.particles.position,
                                     scene.spec.dx),
                 "velocity": float(np.abs(np.asarray(a.particles.velocity)
                                          - np.asarray(b.particles.velocity)).max())}
+
+
+def resume_walls():
+    """``resume`` of the open channel with blocked rates (walls: on 4 devices the list's
+    rows are each device's mobile and then wall rows, ``sharding.RowLayout``) to
+    t = 0.1 s."""
+    return resume("channel_open.toml", ["time.end_time=0.1", "neighbors.blocked=true",
+                                        "neighbors.block_rows=97", "run.chunk_steps=20",
+                                        "output.every_steps=20"])
 
 
 def local_rows():
@@ -287,17 +296,21 @@ def local_rows():
               "all": (0, 400, 1000, None)}
     mesh = sharding.mesh_for(4)
 
-    def compare(lo, count, block, cols):
+    def compare(lo, count, block, cols, layout=None):
         def one(x):
             return by_rows(lambda ib, rb: fn(ib, rb, x), idx, lo, count, block, cols)
 
         def four(i, x):
-            return by_local_rows(fn, i, lo, count, block, cols, (x,))
+            return by_local_rows(fn, i, lo, count, block, cols, (x,), layout)
+
+        # a list whose rows are each device's mobile and then wall rows: the same list
+        # with its rows in that order
+        laid = idx if layout is None else idx[layout.slot_of_row(np.arange(n))]
 
         want = one(x)
         g_want = jax.grad(lambda x: jnp.sum(one(x)["sum"] ** 2))(x)
         with sharding.using(mesh):
-            split = jax.device_put(idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
+            split = jax.device_put(laid, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
             got = jax.jit(four)(split, x)
             g_got = jax.jit(jax.grad(lambda x: jnp.sum(four(split, x)["sum"] ** 2)))(x)
         return {"rows_equal": bool(np.array_equal(got["row"], want["row"])),
@@ -306,12 +319,19 @@ def local_rows():
                 "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
                 "grad_scale": float(np.max(np.abs(g_want)))}
 
+    # a scene's 131 mobile rows and 269 wall rows, each device holding its share of both
+    # (sharding.RowLayout: 33, 33, 33, 32 mobile rows; a block larger than a share)
+    layout = sharding.RowLayout(n, 131, 4)
+    groups.update({"layout_mobile": (0, 131, 64, None, layout),
+                   "layout_walls": (131, 269, 48, 3, layout),
+                   "layout_walls_big_block": (131, 269, 1000, None, layout)})
     return {name: compare(*g) for name, g in groups.items()}
 
 
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
                                   carried, overflow,
-                                  gradient_float32, calibration, resume)}
+                                  gradient_float32, calibration, resume,
+                                  resume_walls)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

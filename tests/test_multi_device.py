@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).with_name("multi_device_cases.py")
@@ -71,11 +72,12 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
 def test_each_device_walking_its_own_rows_equals_one_device():
     """``strategy.by_local_rows`` (blocked rates of a list split over the devices) on row
     groups that start inside a device's rows, are smaller than a block, lie within one
-    device or read their first columns only: the same rows and sums as ``by_rows`` on
+    device or read their first columns only, and on a list whose rows are each device's
+    mobile and then wall rows (``sharding.RowLayout``): the same rows and sums as ``by_rows`` on
     one device, and the same gradient (float64; the sums add the same values in the
     same order, so they agree to a few ulps)."""
     got = case("local_rows")
-    assert len(got) == 5
+    assert len(got) == 8
     for name, g in got.items():
         assert g["rows_equal"], name
         assert g["scale"] > 0 and g["sum"] <= 1e-13 * g["scale"], name
@@ -140,6 +142,43 @@ def test_checkpoint_of_4_devices_resumes_on_1_device():
     assert got["rc"] == [0, 0, 0]
     assert got["checkpoint_step"] == 40 and got["steps"] == [60, 60]
     assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
+
+
+def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_1_device():
+    """On 4 devices the blocked channel's list rows are each device's mobile and then
+    wall rows (``sharding.RowLayout``); its checkpoint holds them by slot and resumes on
+    1 device to the uninterrupted run's end."""
+    got = case("resume_walls")
+    assert got["rc"] == [0, 0, 0]
+    assert got["checkpoint_step"] == 40 and got["steps"][0] == got["steps"][1] > 40
+    assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
+
+
+def test_the_row_layout_puts_a_share_of_each_group_on_every_device():
+    from sphjax import sharding
+    from sphjax.neighbors import NeighborSpec
+
+    for n, m, d in ((26260, 9191, 4), (1436, 1088, 4), (24, 10, 4), (1000, 3, 2)):
+        layout = sharding.RowLayout(n, m, d)
+        slots = layout.slot_of_row(np.arange(n))
+        assert np.array_equal(np.sort(slots), np.arange(n))  # every slot one row
+        assert np.array_equal(layout.row_of_slot(slots), np.arange(n))
+        for k in range(d):  # device k: its mobile share, then its wall share
+            own = slots[k * n // d:(k + 1) * n // d]
+            a = int(layout.mobile_rows[k])
+            assert np.array_equal(own[:a], layout.mobile_start[k] + np.arange(a))
+            assert np.array_equal(own[a:], m + layout.wall_start[k] + np.arange(n // d - a))
+        assert np.ptp(layout.mobile_rows) <= 1 and np.ptp(layout.wall_rows) <= 1
+        idx = np.arange(n)[:, None] * 3 + np.arange(3)
+        assert np.array_equal(layout.to_slots(layout.from_slots(idx)), idx)
+    walled = NeighborSpec(1.0, 0.1, blocked=True, wall_rows=300)
+    assert sharding.row_layout(walled, 1000, 4) == sharding.RowLayout(1000, 700, 4)
+    assert sharding.row_layout(walled, 1000, 1) is None  # one device: by slot
+    assert sharding.row_layout(walled, 1002, 4) is None  # 4 does not divide N
+    import dataclasses
+
+    for other in (dict(blocked=False), dict(wall_rows=0), dict(build="jax_md")):
+        assert sharding.row_layout(dataclasses.replace(walled, **other), 1000, 4) is None
 
 
 @pytest.mark.parametrize("value, message", [

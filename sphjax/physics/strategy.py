@@ -34,13 +34,14 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, even_blocks, gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.safe import safe_norm
-from sphjax.sharding import split_rows
+from sphjax.sharding import row_layout, split_rows
 from sphjax.state import Kind, Particles
 
 
@@ -75,7 +76,7 @@ def by_rows(fn, idx, lo: int, count: int, block: int, columns: int | None = None
 
 
 def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
-                  shared: tuple):
+                  shared: tuple, layout=None):
     """``by_rows`` of ``fn(idx_block, rows_block, *shared)`` where the list's rows are
     split over the devices of the mesh (``sharding.row_devices``; D divides N): each
     device walks, in blocks, the rows of ``lo .. lo + count - 1`` it holds
@@ -85,15 +86,28 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
     a device's pair temporaries fall as 1 / D), as many on every device, set by the
     device holding most of the group's rows; a device holding fewer skips the blocks
     beyond its rows (``lax.cond``). Off a mesh, or where
-    D does not divide N, it is ``by_rows``."""
+    D does not divide N, it is ``by_rows``.
+
+    ``layout`` (``sharding.RowLayout``): the list's rows are each device's share of the
+    mobile rows and then of the wall rows, and the group (the mobile or the wall rows)
+    is one share on every device, so each walks as many of its rows as any other."""
     from sphjax.sharding import AXIS, row_devices
 
     d, n = row_devices(), idx.shape[0]
     if d == 1 or n % d:
         return by_rows(lambda ib, rb: fn(ib, rb, *shared), idx, lo, count, block, columns)
     local_n = n // d
-    held = [max(0, min(lo + count, (k + 1) * local_n) - max(lo, k * local_n))
-            for k in range(d)]
+    if layout is None:  # contiguous slots: device k holds rows k N / D .. (k + 1) N / D - 1
+        begin = np.clip(lo - np.arange(d) * local_n, 0, local_n)
+        end = np.clip(lo + count - np.arange(d) * local_n, 0, local_n)
+        base = np.arange(d) * local_n  # the slot of a device's first row
+    elif lo == 0:  # the mobile rows: each device's first ones
+        begin, end = np.zeros(d, np.int64), layout.mobile_rows
+        base = layout.mobile_start
+    else:  # the wall rows, after each device's mobile ones
+        begin, end = layout.mobile_rows, np.full(d, local_n)
+        base = layout.m + layout.wall_start - layout.mobile_rows
+    held = [int(h) for h in end - begin]
     # a block's rows over all the devices, as where each device takes a share of each
     rows_a_block, n_blocks = even_blocks(max(max(held), 1), -(-block // d))
     width = idx.shape[1] if columns is None else columns
@@ -104,8 +118,9 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
         # device, not inside a branch only some take (a collective some skip hangs)
         shared = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shared)
         k = jax.lax.axis_index(AXIS)
-        first = jnp.clip(lo - k * local_n, 0, local_n).astype(jnp.int32)  # own rows
-        last = jnp.clip(lo + count - k * local_n, 0, local_n).astype(jnp.int32)
+        first = jnp.asarray(begin, jnp.int32)[k]  # the group's rows on this device
+        last = jnp.asarray(end, jnp.int32)[k]
+        slot0 = jnp.asarray(base, jnp.int32)[k]
 
         def start_of(i):  # the last block is shifted back to end at the last own row
             return jnp.clip(jnp.minimum(first + i * rows_a_block, last - rows_a_block), 0,
@@ -114,7 +129,7 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
         def block_out(i):
             start = start_of(i)
             ib = jax.lax.dynamic_slice(idx_l, (start, jnp.int32(0)), (rows_a_block, width))
-            rows = (k * local_n + start + jnp.arange(rows_a_block)).astype(jnp.int32)
+            rows = (slot0 + start + jnp.arange(rows_a_block)).astype(jnp.int32)
             return fn(ib, rows, *shared)
 
         def zeros(rows):  # per-device values: "varying" over the devices, as the
@@ -148,7 +163,10 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
     split, whole = PartitionSpec(AXIS), PartitionSpec()
     out = jax.shard_map(local, in_specs=(split,) + jax.tree.map(lambda _: whole, shared),
                         out_specs=split)(idx, *shared)
-    return jax.tree.map(lambda a: a[lo:lo + count], out)
+    if layout is None:
+        return jax.tree.map(lambda a: a[lo:lo + count], out)
+    at = layout.row_of_slot(jnp.arange(lo, lo + count, dtype=jnp.int32), jnp)
+    return jax.tree.map(lambda a: a[at], out)  # the group's rows in slot order
 
 
 def pair_context(spec, pairs, particles: Particles, fields: Fields, with_kind: bool,
@@ -328,6 +346,9 @@ class Evaluation:
         self.n = particles.n
         self.m = self.n - strategy.n_wall  # mobile rows: 0 .. m - 1
         self.displacement, _ = make_space(strategy.spec.domain)
+        # on several devices the list's rows may be each device's mobile and wall rows
+        self.layout = row_layout(strategy.spec.neighbors, self.n) if strategy.dense \
+            else None
         self.cache = {}
         self.outflow = None
         if strategy.outflow_rows:  # fixed size, padded with row N (all pairs masked)
@@ -362,7 +383,9 @@ class Evaluation:
             return on(self._pairs(self.idx, None, key=Group.MOBILE))
         if group == Group.OUTFLOW and self.outflow is not None:
             rows = self.outflow
-            return on(self._pairs(self.idx[jnp.minimum(rows, n - 1)], rows, key=group))
+            at = jnp.minimum(rows, n - 1)
+            at = at if self.layout is None else self.layout.row_of_slot(at, jnp)
+            return on(self._pairs(self.idx[at], rows, key=group))
         lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
         if s.blocked and s.once:  # no row groups: the group is every row
             return self._blocks_once(lambda ctx: fn(ctx, params), fields, final)
@@ -374,7 +397,7 @@ class Evaluation:
                 return on(pairs, particles, fields, params)
 
             return by_local_rows(block, self.idx, lo, count, s.block_rows, columns,
-                                 (self.particles, fields, params))
+                                 (self.particles, fields, params), self.layout)
         key = Group.MOBILE if group == Group.OUTFLOW else group
         return on(self._pairs(self.idx[lo:lo + count, :columns], jnp.arange(lo, lo + count),
                               key=key))
