@@ -58,7 +58,7 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import AXIS, map_rows, row_devices, row_layout, split_rows
+from sphjax.sharding import AXIS, RowLayout, map_rows, row_devices, row_layout, split_rows
 
 PEC = partition.PartitionErrorCode
 
@@ -126,12 +126,16 @@ class Widths:
     """A list's static sizes besides its K columns (``NeighborList.cell_list_capacity``)
     when its wall rows list only the mobile particles (``NeighborSpec.wall_rows``): the
     candidate slots of a mobile row and of a wall row, and the columns a wall row fills
-    (its first ``wall_k``; the rest hold the padding N). ``int()`` of it is the mobile
-    rows' candidate slots, what the capacity is for a list without wall rows."""
+    (its first ``wall_k``; the rest hold the padding N), and the order of its rows over
+    the devices. ``int()`` of it is the mobile rows' candidate slots, what the capacity
+    is for a list without wall rows."""
 
     candidates: int
     wall_candidates: int
     wall_k: int
+    #: the order of the list's rows over the devices it was allocated on (where rows are
+    #: walked by each device in blocks: ``sharding.row_layout``); None: by slot
+    layout: RowLayout | None = None
 
     def __int__(self) -> int:
         return self.candidates
@@ -329,13 +333,14 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return ((0, n, False),)
         return ((0, n - n_wall, False), (n - n_wall, n_wall, True))
 
-    def build(position, sizes, mode: str = "full", into=None):
+    def build(position, sizes, mode: str = "full", into=None, layout=None):
         """``sizes``: (K, candidate slots) of each group (``groups_of``). mode "size": the
         most candidates of a particle, per group; "count": (None, most pairs of a row,
         most candidates), each per group; "full": (idx (N, K), the same), written block
         by block into ``into`` (the previous list, whose buffer the new one reuses: no
-        second N x K array) or a fresh array."""
-        return fill(position, sort_by_cell(position), sizes, mode, into)
+        second N x K array) or a fresh array, its rows in ``layout``
+        (``sharding.RowLayout``; None: by slot)."""
+        return fill(position, sort_by_cell(position), sizes, mode, into, layout=layout)
 
     def sort_by_cell(position):
         """(cells, rank, runs of every particle[, runs of the mobile ones]) of a rebuild:
@@ -357,7 +362,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         mobile = jnp.arange(n) < n - n_wall
         return c, rank, every, runs(jnp.where(mobile, cid, n_cells))
 
-    def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None):
+    def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None,
+             layout=None):
         """The blocks of ``build``, group by group; ``n_iter`` (traced) set, a full build
         does all of a group's blocks where it is true and none where false (leaving
         ``into`` as it is)."""
@@ -420,8 +426,11 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return out, most, most_candidates
 
         groups = groups_of(n)
-        layout = row_layout(spec, n) if mode == "full" else None
         if layout is not None:  # each device builds the rows it holds
+            if row_devices() != layout.d:
+                raise ValueError(f"a neighbour list laid out for {layout.d} devices "
+                                 "(sharding.RowLayout) is rebuilt off a mesh of as many; "
+                                 "allocate it afresh")
             idx = split_rows(jnp.full((n, max(k for k, _ in sizes)), n, jnp.int32)) \
                 if into is None else into
             return fill_by_device(one_block, groups, layout, idx, position, sorted_cells,
@@ -519,7 +528,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             local, in_specs=(split, whole, jax.tree.map(lambda _: whole, sorted_cells), whole),
             out_specs=(split, whole, whole))(idx, position, sorted_cells, run)
 
-    build_jit = jax.jit(build, static_argnums=(1, 2))  # one compile per capacity
+    # one compile per capacity and layout
+    build_jit = jax.jit(build, static_argnames=("sizes", "mode", "layout"))
 
     def sizes_of(nbrs):
         """(K, candidate slots) of each group of a list's rows."""
@@ -547,8 +557,10 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         ks = [max(int(int(m) * spec.capacity_multiplier + extra_capacity), 1) for m in most]
         k_all = max(ks)  # the list's columns; wall rows fill their first ks[1]
         sizes = ((k_all, widths[0]),) + tuple(zip(ks[1:], widths[1:], strict=True))
-        idx, most, longest = build_jit(position, sizes)
-        cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1])
+        # on several devices (a mesh), each builds and holds its share of each group
+        layout = row_layout(spec, position.shape[0]) if n_wall else None
+        idx, most, longest = build_jit(position, sizes, layout=layout)
+        cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1], layout)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
@@ -568,7 +580,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         sorted_cells = jax.lax.cond(
             stale, sort_by_cell,
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
-        idx, most, longest = fill(position, sorted_cells, sizes, "full", nbrs.idx, stale)
+        idx, most, longest = fill(position, sorted_cells, sizes, "full", nbrs.idx, stale,
+                                  getattr(nbrs.cell_list_capacity, "layout", None))
         error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes).code,
                           nbrs.error.code)
         reference = jnp.where(stale, position, nbrs.reference_position)

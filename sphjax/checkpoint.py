@@ -31,6 +31,7 @@ import numpy as np
 
 from sphjax import config as config_mod
 from sphjax import sharding
+from sphjax.neighbors import row_order
 from sphjax.scene import enable_float64_if
 from sphjax.state import Particles, SimState
 
@@ -70,11 +71,11 @@ def _state_arrays(state: SimState) -> dict:
     return out
 
 
-def slot_order(runner, idx):
-    """A runner's dense list ``idx`` (host) with its rows by particle slot, whatever the
-    devices' layout of its rows (``Runner.row_layout``): a checkpoint resumes on any
-    device count."""
-    layout = getattr(runner, "row_layout", lambda n: None)(idx.shape[0])
+def slot_order(neighbors, idx):
+    """``idx`` (host), the rows of ``neighbors``, by particle slot, whatever their order
+    over the devices (``neighbors.row_order``): a checkpoint resumes on any device
+    count."""
+    layout = row_order(neighbors)
     return idx if layout is None else layout.to_slots(idx)
 
 
@@ -92,7 +93,7 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = _state_arrays(state)
-    arrays["neighbors.idx"] = slot_order(runner, np.asarray(nbrs.idx))
+    arrays["neighbors.idx"] = slot_order(nbrs, np.asarray(nbrs.idx))
     arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
     arrays["neighbors.error"] = np.asarray(nbrs.error.code)
     for i, leaf in enumerate(acc):

@@ -83,6 +83,13 @@ def wall_columns(neighbors) -> int | None:
     return getattr(neighbors.cell_list_capacity, "wall_k", None)
 
 
+def row_order(neighbors):
+    """The order of a dense list's rows over the devices it was allocated on
+    (``sharding.RowLayout``, recorded in its ``cell_list_capacity``), or None where its
+    rows are by particle slot."""
+    return getattr(neighbors.cell_list_capacity, "layout", None)
+
+
 def make_space(domain: Domain):
     """(displacement, shift) acting on broadcastable arrays of shape (..., d).
 

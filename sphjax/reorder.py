@@ -33,8 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import cell_list
-from sphjax.neighbors import make_space
-from sphjax.sharding import row_layout
+from sphjax.neighbors import make_space, row_order
 from sphjax.spec import Spec
 from sphjax.state import SimState
 
@@ -100,12 +99,14 @@ def needs_rebuild(spec: Spec, position, reference):
     return jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.neighbors.skin) ** 2
 
 
-def permute_neighbors(neighbors, perm, inv, layout=None):
+def permute_neighbors(neighbors, perm, inv):
     """The list of the state ``permute(state, perm)`` (``inv = inverse(perm)``): row ``i``
     is row ``perm[i]`` with every index ``j`` read as ``inv[j]`` (padding N stays N), the
-    reference positions permuted; dense (N, K) or sparse (2, E) lists. ``layout``
-    (``sharding.RowLayout``): the dense list's rows are in that order, not by slot."""
+    reference positions permuted; dense (N, K) or sparse (2, E) lists. A dense list
+    whose rows are laid out over devices (``neighbors.row_order``) keeps that layout."""
     from sphjax._jax_md import partition
+
+    layout = row_order(neighbors)
 
     n = perm.shape[0]
     new_index = jnp.concatenate([inv, jnp.full((1,), n, jnp.int32)])
@@ -127,17 +128,13 @@ def enter(spec: Spec, state: SimState, neighbors):
     in the cell order of the start positions, ``order`` that permutation."""
     position = state.particles.position
     order = cell_permutation(cell_key_fn(spec), position, position.shape[0] - spec.wall_rows)
-    layout = row_layout(spec.neighbors, position.shape[0])
-    return (permute(state, order), permute_neighbors(neighbors, order, inverse(order), layout),
-            order)
+    return permute(state, order), permute_neighbors(neighbors, order, inverse(order)), order
 
 
-def leave(state: SimState, neighbors, order, spec: Spec | None = None):
-    """(state, list) of a reordered carry back in the original slot order (``spec``: the
-    scene's, whose list's rows may be in a ``sharding.RowLayout``)."""
+def leave(state: SimState, neighbors, order):
+    """(state, list) of a reordered carry back in the original slot order."""
     inv = inverse(order)
-    layout = None if spec is None else row_layout(spec.neighbors, order.shape[0])
-    return permute(state, inv), permute_neighbors(neighbors, inv, order, layout)
+    return permute(state, inv), permute_neighbors(neighbors, inv, order)
 
 
 def make_resort(spec: Spec):

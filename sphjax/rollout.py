@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import reorder, sharding
-from sphjax.neighbors import capacity
+from sphjax.neighbors import capacity, row_order
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status
@@ -127,9 +127,9 @@ def _enter(spec: Spec, state, neighbors):
     return state, neighbors
 
 
-def _leave(spec: Spec, sim):
+def _leave(sim):
     """(state, neighbors) in the original slot order at the end of a scan."""
-    return reorder.leave(*sim, spec) if len(sim) > 2 else sim
+    return reorder.leave(*sim) if len(sim) > 2 else sim
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
@@ -154,7 +154,7 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
         body = _observed_body(step, params, t_end, observe, every)
         (sim, acc), _ = jax.lax.scan(body, (_enter(spec, state, neighbors), acc), None,
                                      length=n_steps // every)
-        state, neighbors = _leave(spec, sim)
+        state, neighbors = _leave(sim)
         return state, neighbors, acc
 
     return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
@@ -241,7 +241,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
             return c, None
 
         carry, _ = jax.lax.scan(outer, carry, None, length=n_steps // k)
-    state, neighbors = _leave(spec, carry[0])
+    state, neighbors = _leave(carry[0])
     return (state, neighbors, carry[1]) if observe is not None else (state, neighbors)
 
 
@@ -337,14 +337,6 @@ class Runner:
             return self.neighbor_fn.allocate(self._placed(position, True),
                                              extra_capacity=extra_capacity)
 
-    def row_layout(self, n: int):
-        """The order of the runner's list's rows over its devices: a
-        ``sharding.RowLayout`` (each device's share of the mobile rows, then of the wall
-        rows) or None (by slot). ``checkpoint.save`` writes them by slot."""
-        if self.mesh is None:
-            return None
-        return sharding.row_layout(self.spec.neighbors, n, self.mesh.size)
-
     def _list_split(self) -> bool:
         """Whether the list's rows are split over the devices between chunks: blocked
         rates with each pair once slice the list's rows block by block, which a list
@@ -377,10 +369,12 @@ class Runner:
                 or isinstance(cap, list) != walls):  # another layout of the rows: the fresh one
             self.neighbors = fresh
             return fresh
-        if walls:
-            cap = type(fresh.cell_list_capacity)(*(int(c) for c in cap))
+        if walls:  # the saved sizes, the fresh list's layout over this run's devices
+            cap = dataclasses.replace(fresh.cell_list_capacity, **dict(zip(
+                ("candidates", "wall_candidates", "wall_k"), (int(c) for c in cap),
+                strict=True)))
         idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
-        layout = self.row_layout(np.shape(idx)[0])
+        layout = row_order(fresh)
         self.neighbors = fresh.set(
             idx=self._placed(idx if layout is None else layout.from_slots(idx),
                              self._list_split()),
@@ -441,7 +435,7 @@ class Runner:
         state = sharding.to_host(state)
         n = state.particles.n
         if self.spec.neighbors.format == "dense":
-            layout = self.row_layout(n)
+            layout = row_order(neighbors)
             counts = np.sum((idx if layout is None else layout.to_slots(idx)) < n, axis=1)
         else:
             counts = np.bincount(idx[0][idx[0] < n], minlength=n)

@@ -132,11 +132,29 @@ def channel():
 
 
 def channel_blocked():
-    """``channel`` with blocked rates in blocks of 97 rows: on 4 devices each walks the
-    rows of each group (mobile, wall, by kind the outflow) it holds, the group edges
-    falling inside devices' parts of the list."""
-    return open_ends("channel_open.toml", ["time.end_time=0.4", "neighbors.blocked=true",
-                                           "neighbors.block_rows=97"])
+    """``channel`` with blocked rates in blocks of 97 rows: on 4 devices the list's rows
+    are each device's mobile and then wall rows (``sharding.RowLayout``), and each walks
+    its own, the outflow rows gathered by kind. Also: its list, allocated on 4
+    devices, is the 1-device list by slot, and its rates refuse to run off the mesh."""
+    from sphjax.checkpoint import slot_order
+    from sphjax.neighbors import row_order
+
+    over = ["time.end_time=0.4", "neighbors.blocked=true", "neighbors.block_rows=97"]
+    out = open_ends("channel_open.toml", over)
+    scene = sphjax.load(CONFIGS / "channel_open.toml", over)
+    lists = {d: sphjax.Runner(scene.spec, chunk_steps=1, devices=d).allocate(
+        scene.initial_state()) for d in (1, 4)}
+    layout = row_order(lists[4])
+    out["layout"] = [layout.n, layout.m, layout.d] if layout is not None else None
+    out["by_slot_equal"] = bool(np.array_equal(
+        slot_order(lists[4], np.asarray(lists[4].idx)), np.asarray(lists[1].idx)))
+    try:  # off the mesh it was laid out for: a clear error, not wrong rates
+        sphjax.simulate(scene.spec, sphjax.Runner(scene.spec, chunk_steps=1).neighbor_fn,
+                        scene.params, scene.initial_state(), lists[4], 1)
+        out["off_mesh"] = "ran"
+    except ValueError as e:
+        out["off_mesh"] = str(e)
+    return out
 
 
 def carried():

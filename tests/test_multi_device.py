@@ -67,6 +67,9 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
     assert got["mass_in"][0] == got["mass_in"][1]  # sums of whole particle masses:
     assert got["mass_out"][0] == got["mass_out"][1]  # the same crossings, exactly
     assert got["positions"] < 1e-2  # float32 (measured 4e-4 dx after 579 steps)
+    if name == "channel_blocked":  # the list's rows: each device's mobile, then wall rows
+        assert got["layout"] == [1436, 1088, 4] and got["by_slot_equal"]
+        assert "laid out for 4 devices" in got["off_mesh"]
 
 
 def test_each_device_walking_its_own_rows_equals_one_device():

@@ -45,9 +45,10 @@ def fluid_mask(spec: Spec, particles: Particles):
 
 
 def make_rates(spec: Spec):
-    """Return ``rates(params, particles, idx, wall_k=None) -> Rates`` for this scene
-    (``wall_k``: the columns the list's wall rows fill, ``neighbors.wall_columns``;
-    None walks all): one fold over
+    """Return ``rates(params, particles, idx, wall_k=None, layout=None) -> Rates`` for
+    this scene (``wall_k``: the columns the list's wall rows fill,
+    ``neighbors.wall_columns``, None walks all; ``layout``: the order of its rows over
+    the devices, ``neighbors.row_order``, None by slot): one fold over
     the scene's terms (``Spec.terms``), stage by stage, each stage one pass over the rows
     of each group its terms run on, laid out by the scene's ``Strategy``. A stage's
     fields (summed density, the walls' pressure and velocity, the LES stress) are
@@ -62,8 +63,9 @@ def make_rates(spec: Spec):
             passes.append((stage, group, tuple(t for t in terms
                                                if t.stage == stage and t.group == group)))
 
-    def rates(params: Params, particles: Particles, idx, wall_k: int | None = None) -> Rates:
-        ev = strategy.bind(particles, idx, wall_k)
+    def rates(params: Params, particles: Particles, idx, wall_k: int | None = None,
+              layout=None) -> Rates:
+        ev = strategy.bind(particles, idx, wall_k, layout)
         fields = Fields(particles.density, eos.pressure(particles.density, params))
         for term in terms:
             fields = fields._replace(**term.fields(particles))

@@ -41,7 +41,7 @@ from sphjax.neighbors import Pairs, even_blocks, gather_pairs, make_space, take_
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.safe import safe_norm
-from sphjax.sharding import row_layout, split_rows
+from sphjax.sharding import row_devices, split_rows
 from sphjax.state import Kind, Particles
 
 
@@ -328,17 +328,20 @@ class Strategy:
                    outflow_rows=spec.open.outflow_capacity if (open_ and dense) else 0,
                    with_kind=open_ or any(t.reads_kind for t in terms), once=once)
 
-    def bind(self, particles: Particles, idx, wall_k: int | None = None) -> Evaluation:
-        return Evaluation(self, particles, idx, wall_k)
+    def bind(self, particles: Particles, idx, wall_k: int | None = None,
+             layout=None) -> Evaluation:
+        return Evaluation(self, particles, idx, wall_k, layout)
 
 
 class Evaluation:
     """A strategy applied to one state and list, inside the trace: runs a fold over the
     rows of a group (``run``) and writes per-row results back to particles. ``wall_k``: the
-    columns the wall rows fill (``neighbors.wall_columns``; None: all)."""
+    columns the wall rows fill (``neighbors.wall_columns``; None: all). ``layout``: the
+    order of the list's rows over the devices (``neighbors.row_order``; None: by slot),
+    which blocked rates walk on as many devices as it was laid out for."""
 
     def __init__(self, strategy: Strategy, particles: Particles, idx,
-                 wall_k: int | None = None):
+                 wall_k: int | None = None, layout=None):
         self.s = strategy
         self.particles = particles
         self.idx = idx
@@ -347,8 +350,13 @@ class Evaluation:
         self.m = self.n - strategy.n_wall  # mobile rows: 0 .. m - 1
         self.displacement, _ = make_space(strategy.spec.domain)
         # on several devices the list's rows may be each device's mobile and wall rows
-        self.layout = row_layout(strategy.spec.neighbors, self.n) if strategy.dense \
-            else None
+        self.layout = layout if strategy.dense else None
+        if layout is not None and (row_devices() != layout.d or not strategy.blocked):
+            raise ValueError(
+                f"the neighbour list's rows are laid out for {layout.d} devices "
+                f"(sharding.RowLayout) and blocked rates; evaluate it with blocked rates "
+                f"under a mesh of {layout.d} (sharding.on({layout.d})), or allocate it "
+                "afresh here")
         self.cache = {}
         self.outflow = None
         if strategy.outflow_rows:  # fixed size, padded with row N (all pairs masked)
