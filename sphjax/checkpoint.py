@@ -31,7 +31,7 @@ import numpy as np
 
 from sphjax import config as config_mod
 from sphjax import sharding
-from sphjax.neighbors import row_order
+from sphjax.neighbors import rows_by_slot
 from sphjax.scene import enable_float64_if
 from sphjax.state import Particles, SimState
 
@@ -71,14 +71,6 @@ def _state_arrays(state: SimState) -> dict:
     return out
 
 
-def slot_order(neighbors, idx):
-    """``idx`` (host), the rows of ``neighbors``, by particle slot, whatever their order
-    over the devices (``neighbors.row_order``): a checkpoint resumes on any device
-    count."""
-    layout = row_order(neighbors)
-    return idx if layout is None else layout.to_slots(idx)
-
-
 def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
          overrides=(), neighbors=None, acc=None) -> Path:
     """Write ``state`` and ``runner``'s neighbour list and running sums (or ``neighbors``
@@ -93,7 +85,8 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = _state_arrays(state)
-    arrays["neighbors.idx"] = slot_order(nbrs, np.asarray(nbrs.idx))
+    # by slot, whatever the rows' order over the devices: resumes on any device count
+    arrays["neighbors.idx"] = rows_by_slot(nbrs)
     arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
     arrays["neighbors.error"] = np.asarray(nbrs.error.code)
     for i, leaf in enumerate(acc):

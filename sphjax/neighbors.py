@@ -90,6 +90,17 @@ def row_order(neighbors):
     return getattr(neighbors.cell_list_capacity, "layout", None)
 
 
+def rows_by_slot(neighbors):
+    """A dense list's index array on the host, (N, K), its rows by particle slot
+    whatever their order over the devices (``row_order``): what checkpoints hold, and
+    what ``profiling.neighbour_stats`` reads."""
+    import numpy as np
+
+    idx = np.asarray(neighbors.idx)
+    layout = row_order(neighbors)
+    return idx if layout is None else layout.to_slots(idx)
+
+
 def make_space(domain: Domain):
     """(displacement, shift) acting on broadcastable arrays of shape (..., d).
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax.neighbors import even_blocks, gather_pairs, make_space
+from sphjax.neighbors import even_blocks, gather_pairs, make_space, rows_by_slot
 from sphjax.rollout import Runner
 from sphjax.spec import Spec
 from sphjax.state import Kind
@@ -89,7 +89,12 @@ def neighbour_stats(spec: Spec, particles, idx) -> dict:
     """Neighbours within the support h per particle (mean over all and over non-parked
     particles) and the number of distinct pairs (each pair once): the pairs the rates
     evaluate, so where wall rows list mobile neighbours only (``NeighborSpec.wall_rows``)
-    the pairs of two walls, never evaluated, are not counted."""
+    the pairs of two walls, never evaluated, are not counted. ``idx``: the list's rows
+    by slot (``neighbors.rows_by_slot`` of a list laid out over devices), or the list
+    itself."""
+    if hasattr(idx, "idx"):  # a NeighborList: its rows by slot
+        idx = jnp.asarray(rows_by_slot(idx)) if spec.neighbors.format == "dense" \
+            else idx.idx
     displacement, _ = make_space(spec.domain)
     dense = spec.neighbors.format == "dense"
     n = particles.n

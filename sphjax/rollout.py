@@ -326,10 +326,10 @@ class Runner:
     def _allocate(self, position, extra_capacity: int):
         """``neighbor_fn.allocate`` of the whole scene's positions (a host array on
         every process of a run over several). On several devices the sorted-cell build
-        runs under the mesh with the positions split by rows (``_placed``), so each
-        device builds and holds its share of the list's rows: no device holds the whole
-        list or its build's temporaries (a list too large for one device can be
-        allocated). jax-md's build is not split (``sharding.warn_unsplit``)."""
+        runs under the mesh with the positions split by rows (``_placed``), and the
+        list's rows are split over the devices as they are built: the whole list is
+        never placed on one device. jax-md's build is not split
+        (``sharding.warn_unsplit``)."""
         if self.mesh is None or self.spec.neighbors.build != "cells":
             return self.neighbor_fn.allocate(jnp.asarray(position),
                                              extra_capacity=extra_capacity)

@@ -11,6 +11,12 @@ divided by D, and the per-particle columns a device's pairs read are gathered fr
 others by collectives XLA inserts. In cell order (``neighbors.reorder``) a device's
 rows are a slab of space.
 
+Where the walls have rows of their own and blocked rates walk the list
+(``row_layout``), the list's rows are laid out by device (``RowLayout``): each device
+holds its share of the mobile rows and then of the wall rows, so each walks as many of
+each as any other; the list records the layout (``neighbors.row_order``), and
+checkpoints hold its rows by slot.
+
 Every effect, guard, diagnostic and gradient of a one-device run is there unchanged,
 since the program is the same; the states, snapshots and checkpoints are global arrays
 in the original slot order, so a run may resume on another device count. What this is
@@ -330,11 +336,16 @@ def place(tree, mesh: Mesh | None, n: int | None):
 
     even = n is not None and n % mesh.shape[AXIS] == 0
 
-    def put(a):  # a host array goes to its devices directly, not by way of one
+    def put(a):
         if not isinstance(a, jax.Array | np.ndarray):
             return a
         split = even and a.ndim >= 1 and a.shape[0] == n
-        spec = PartitionSpec(AXIS) if split else PartitionSpec()
-        return jax.device_put(a, NamedSharding(mesh, spec))
+        where = NamedSharding(mesh, PartitionSpec(AXIS) if split else PartitionSpec())
+        if isinstance(a, np.ndarray):
+            # a host array (the same on every process) goes to each device as its own
+            # rows: not by way of one device, nor, over several processes, through the
+            # whole-array comparison device_put makes between them
+            return jax.make_array_from_callback(a.shape, where, lambda index: a[index])
+        return jax.device_put(a, where)
 
     return jax.tree.map(put, tree)

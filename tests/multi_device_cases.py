@@ -136,8 +136,7 @@ def channel_blocked():
     are each device's mobile and then wall rows (``sharding.RowLayout``), and each walks
     its own, the outflow rows gathered by kind. Also: its list, allocated on 4
     devices, is the 1-device list by slot, and its rates refuse to run off the mesh."""
-    from sphjax.checkpoint import slot_order
-    from sphjax.neighbors import row_order
+    from sphjax.neighbors import row_order, rows_by_slot
 
     over = ["time.end_time=0.4", "neighbors.blocked=true", "neighbors.block_rows=97"]
     out = open_ends("channel_open.toml", over)
@@ -147,7 +146,7 @@ def channel_blocked():
     layout = row_order(lists[4])
     out["layout"] = [layout.n, layout.m, layout.d] if layout is not None else None
     out["by_slot_equal"] = bool(np.array_equal(
-        slot_order(lists[4], np.asarray(lists[4].idx)), np.asarray(lists[1].idx)))
+        rows_by_slot(lists[4]), np.asarray(lists[1].idx)))
     try:  # off the mesh it was laid out for: a clear error, not wrong rates
         sphjax.simulate(scene.spec, sphjax.Runner(scene.spec, chunk_steps=1).neighbor_fn,
                         scene.params, scene.initial_state(), lists[4], 1)
@@ -257,9 +256,10 @@ def calibration():
     return out
 
 
-def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20")):
-    """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on 1 device to
-    the end (t = 0.1); against an uninterrupted 1-device run (float64)."""
+def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20"),
+           resumed_on=1):
+    """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on ``resumed_on``
+    devices to the end (t = 0.1); against an uninterrupted 1-device run (float64)."""
     from sphjax import checkpoint, cli
 
     over = [*overrides, 'run.dtype="float64"']
@@ -270,8 +270,8 @@ def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20"))
         rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
                         "--max-steps", "40", "--no-progress"])]
         at = int(checkpoint.load(split).state.step)
-        rc.append(cli.main(["run", "--resume", str(split), "--set", "run.devices=1",
-                            "--no-progress"]))
+        rc.append(cli.main(["run", "--resume", str(split), "--set",
+                            f"run.devices={resumed_on}", "--no-progress"]))
         rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
         a, b = checkpoint.load(split).state, checkpoint.load(whole).state
         scene = sphjax.load(CONFIGS / config, over)
@@ -285,10 +285,41 @@ def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20"))
 def resume_walls():
     """``resume`` of the open channel with blocked rates (walls: on 4 devices the list's
     rows are each device's mobile and then wall rows, ``sharding.RowLayout``) to
-    t = 0.1 s."""
+    t = 0.1 s, resumed on 2 devices (another layout of the rows)."""
     return resume("channel_open.toml", ["time.end_time=0.1", "neighbors.blocked=true",
                                         "neighbors.block_rows=97", "run.chunk_steps=20",
-                                        "output.every_steps=20"])
+                                        "output.every_steps=20"], resumed_on=2)
+
+
+def uneven_build():
+    """The sorted-cell build of a list whose 400 rows are 131 mobile and 269 wall rows
+    (``NeighborSpec.wall_rows``), on 4 devices (``sharding.RowLayout``: mobile shares of
+    33, 33, 33 and 32 rows, blocks of 16 rows a device, so a share ends inside a block)
+    against 1 device, at allocation and after a rebuild on moved positions (float64)."""
+    from sphjax import cell_list
+    from sphjax.neighbors import Domain, NeighborSpec, row_order, rows_by_slot
+
+    rng = np.random.default_rng(1)
+    box = (6.0, 5.0, 4.0)
+    domain = Domain(box, (True, True, False), (0.0, 0.0, 0.0), box)
+    spec = NeighborSpec(1.0, 0.3, blocked=True, block_rows=64, wall_rows=269)
+    x = jnp.asarray(rng.uniform(0, 1, (400, 3)) * np.asarray(box) * [1, 1, 0.999])
+    moved = jnp.clip(x + rng.normal(0, 0.06, x.shape), 0, np.asarray(box) * 0.999)
+    out = {}
+    for d in (1, 4):
+        fns = cell_list.sorted_neighbor_fn(domain, spec)
+        with sharding.on(d):
+            first = fns.allocate(x, extra_capacity=24)  # room for the moved positions
+            again = jax.jit(fns.update)(moved, first)
+        layout = row_order(first)
+        out[d] = {"layout": None if layout is None else [layout.n, layout.m, layout.d],
+                  "first": rows_by_slot(first).tolist(), "again": rows_by_slot(again).tolist(),
+                  "overflow": bool(again.did_buffer_overflow)}
+    return {"layout": out[4]["layout"], "one_layout": out[1]["layout"],
+            "overflow": [out[1]["overflow"], out[4]["overflow"]],
+            "first_equal": out[1]["first"] == out[4]["first"],
+            "again_equal": out[1]["again"] == out[4]["again"],
+            "rebuilt": out[1]["first"] != out[1]["again"]}
 
 
 def local_rows():
@@ -349,7 +380,7 @@ def local_rows():
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
                                   carried, overflow,
                                   gradient_float32, calibration, resume,
-                                  resume_walls)}
+                                  resume_walls, uneven_build)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

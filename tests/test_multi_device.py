@@ -147,14 +147,21 @@ def test_checkpoint_of_4_devices_resumes_on_1_device():
     assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
 
 
-def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_1_device():
+def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_2_devices():
     """On 4 devices the blocked channel's list rows are each device's mobile and then
     wall rows (``sharding.RowLayout``); its checkpoint holds them by slot and resumes on
-    1 device to the uninterrupted run's end."""
+    2 devices (their layout) to a 1-device run's end."""
     got = case("resume_walls")
     assert got["rc"] == [0, 0, 0]
     assert got["checkpoint_step"] == 40 and got["steps"][0] == got["steps"][1] > 40
     assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
+
+
+def test_the_build_on_uneven_shares_equals_one_device():
+    got = case("uneven_build")
+    assert got["layout"] == [400, 131, 4] and got["one_layout"] is None
+    assert got["overflow"] == [False, False] and got["rebuilt"]
+    assert got["first_equal"] and got["again_equal"]  # the same lists, by slot
 
 
 def test_the_row_layout_puts_a_share_of_each_group_on_every_device():

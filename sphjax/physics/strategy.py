@@ -101,6 +101,9 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
         begin = np.clip(lo - np.arange(d) * local_n, 0, local_n)
         end = np.clip(lo + count - np.arange(d) * local_n, 0, local_n)
         base = np.arange(d) * local_n  # the slot of a device's first row
+    elif (lo, count) not in ((0, layout.m), (layout.m, n - layout.m)):
+        raise ValueError(f"rows {lo} .. {lo + count - 1} are neither the mobile nor the "
+                         f"wall rows of the list's layout ({layout})")
     elif lo == 0:  # the mobile rows: each device's first ones
         begin, end = np.zeros(d, np.int64), layout.mobile_rows
         base = layout.mobile_start
