@@ -22,11 +22,20 @@ allocation at ``--capacity-resolution`` (default 14: K = 272, as measured at 10 
 assumed not to grow with resolution. The whole-list variant needs jax-md's update
 function, which is taken from an allocation on the first ``--jaxmd-sample`` particles.
 This is memory, not time: see ``bench_throughput.py`` for throughput.
+
+``--devices D``: the chunk compiled for D devices (forced CPU devices on a machine with
+fewer), the state and list split by rows as a run places them and the list's rows laid
+out as an allocation on D devices lays them (``sharding.row_layout``); the figures are
+then one device's, per particle of the whole scene:
+
+    python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
+        --block-rows 16384 --devices 4
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -42,24 +51,45 @@ def abstract(x):
     return jax.ShapeDtypeStruct(x.shape, x.dtype)
 
 
-def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int) -> dict:
-    """memory_analysis of a ``steps``-step chunk at N = n with a K = k list."""
+def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1) -> dict:
+    """memory_analysis of a ``steps``-step chunk at N = n with a K = k list (on one of
+    ``devices`` devices)."""
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec
 
+    from sphjax import sharding
     from sphjax.profiling import memory_of
     from sphjax.rollout import make_chunk
 
     spec = scene.spec
     fns, nbrs = nbrs_like
-    nbrs = nbrs.set(idx=jax.ShapeDtypeStruct((n, k), jnp.int32),
-                    reference_position=jax.ShapeDtypeStruct((n, spec.dim),
-                                                            scene.particles.position.dtype))
-    state = jax.tree.map(abstract, scene.initial_state())
-    params = jax.tree.map(abstract, scene.params)
+    mesh = sharding.mesh_for(devices)
+
+    def like(shape, dtype):  # split by rows as Runner.place splits them
+        if mesh is None:
+            return jax.ShapeDtypeStruct(shape, dtype)
+        rows = len(shape) >= 1 and shape[0] == n and n % devices == 0
+        where = NamedSharding(mesh, PartitionSpec(sharding.AXIS) if rows else PartitionSpec())
+        return jax.ShapeDtypeStruct(shape, dtype, sharding=where)
+
+    cap = nbrs.cell_list_capacity
+    if mesh is not None and hasattr(cap, "layout"):  # as an allocation on the mesh lays it
+        cap = dataclasses.replace(cap, layout=sharding.row_layout(spec.neighbors, n, devices))
+    once_blocked = spec.neighbors.blocked and spec.neighbors.once  # held whole (Runner)
+    nbrs = nbrs.set(idx=(jax.ShapeDtypeStruct((n, k), jnp.int32) if once_blocked and mesh
+                         else like((n, k), jnp.int32)),
+                    reference_position=like((n, spec.dim), scene.particles.position.dtype),
+                    cell_list_capacity=cap)
+    state = jax.tree.map(lambda x: like(x.shape, x.dtype), scene.initial_state())
+    params = jax.tree.map(lambda x: like(x.shape, x.dtype), scene.params)
     acc = None
     chunk = make_chunk(spec, fns, steps, donate_neighbors=True)  # as Runner compiles it
-    exe = chunk.lower(params, state, nbrs, acc, jnp.asarray(1e9, state.time.dtype)).compile()
+    with sharding.using(mesh):
+        exe = chunk.lower(params, state, nbrs, acc,
+                          jnp.asarray(1e9, state.time.dtype)).compile()
     return memory_of(exe)
 
 
@@ -72,7 +102,13 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--config", help="a scene TOML instead of the benchmark bend (its "
                     "geometry.resolution set from --resolutions)")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="compile for this many devices and report one device's memory")
     a = ap.parse_args(argv)
+    os.environ.setdefault("JAX_ENABLE_X64", "0")
+    if a.devices > 1 and "host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +  # before JAX starts
+                                   f" --xla_force_host_platform_device_count={a.devices}")
 
     from bench_throughput import bend_config
 
@@ -95,7 +131,8 @@ def main(argv=None):
     ref_list = neighbor_fn(ref.spec.domain, ref.spec.neighbors).allocate(ref.particles.position)
     k, cap = int(ref_list.idx.shape[1]), int(ref_list.cell_list_capacity)
     print(f"capacity from resolution {a.capacity_resolution}: K = {k} slots a row, "
-          f"cell capacity {cap}; chunk of {a.steps} steps, float32; bytes per particle")
+          f"cell capacity {cap}; chunk of {a.steps} steps, float32; bytes per particle"
+          + (f", on one of {a.devices} devices" if a.devices > 1 else ""))
     print("| resolution | N | blocked | arguments | outputs | temporaries | aliased | total | "
           "total GiB |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -110,7 +147,7 @@ def main(argv=None):
                 m = min(n, a.jaxmd_sample)
                 small = fns.allocate(sc.particles.position[:m])
                 small = small.set(cell_list_capacity=cap, max_occupancy=k)
-            mem = chunk_memory(sc, (fns, small), n, k, a.steps)
+            mem = chunk_memory(sc, (fns, small), n, k, a.steps, a.devices)
             if mem is None:
                 print(f"| {res} | {n:,} | {blocked} | (no memory analysis) |")
                 continue
