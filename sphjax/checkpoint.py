@@ -5,7 +5,8 @@ One file ``DIR/checkpoint.npz`` (numpy ``.npz``, no pickles) holds
 * every ``SimState`` leaf under its field name (``particles.position``, ``velocity_prev``,
   ``density_prev``, ``time``, ``step``, ``dt``, ``status``, ``mass_in``, ...) with its
   dtype, so a resumed run continues bit for bit;
-* the neighbour list as the running one has it: ``neighbors.idx``,
+* the neighbour list as the running one has it, its rows by particle slot whatever
+  their order over the devices (``neighbors.rows_by_slot``): ``neighbors.idx``,
   ``neighbors.reference_position`` (jax-md rebuilds the list when a particle has moved
   half the skin from there), the error code, ``max_occupancy`` and the cell-list capacity,
   and the ``Runner``'s extra capacity and re-allocation count;

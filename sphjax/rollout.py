@@ -324,13 +324,18 @@ class Runner:
         return self.neighbors
 
     def _allocate(self, position, extra_capacity: int):
-        """``neighbor_fn.allocate`` of the whole scene's positions (a host array on
-        every process of a run over several). On several devices the sorted-cell build
-        runs under the mesh with the positions split by rows (``_placed``), and the
-        list's rows are split over the devices as they are built: the whole list is
-        never placed on one device. jax-md's build is not split
-        (``sharding.warn_unsplit``)."""
-        if self.mesh is None or self.spec.neighbors.build != "cells":
+        """``neighbor_fn.allocate`` of the whole scene's positions (whole on every
+        process of a run over several). On several devices the sorted-cell build runs
+        under the mesh with the positions split by rows (``_placed``), and the list's
+        rows are split over the devices as they are built: that list is never placed
+        whole on one device. jax-md's build (chosen, or the fallback of
+        ``neighbors.neighbor_fn``) runs as on one device (``sharding.warn_unsplit``)."""
+        from sphjax import cell_list
+
+        nb = self.spec.neighbors
+        sorted_cells = (nb.format == "dense" and nb.build == "cells" and
+                        cell_list.grid_for(self.spec.domain, nb.cutoff + nb.skin) is not None)
+        if self.mesh is None or not sorted_cells:
             return self.neighbor_fn.allocate(jnp.asarray(position),
                                              extra_capacity=extra_capacity)
         with sharding.using(self.mesh):
@@ -347,7 +352,8 @@ class Runner:
     def _placed(self, a, split: bool):
         """The array ``a`` (N, ...) on the runner's devices: split by rows
         (``split``) or whole on each (``sharding.place``); on the default device
-        without a mesh. Never whole on one device first."""
+        without a mesh. A host array goes to each device as its rows, not by way of
+        one device."""
         if self.mesh is None:
             return jnp.asarray(a)
         a = a if isinstance(a, jax.Array) else np.asarray(a)

@@ -109,6 +109,8 @@ def open_ends(config, overrides):
 def bend():
     """The Re 500 bend (``bend_re500_cpu`` at resolution 6) to t = 0.28 s; and its first
     list, allocated on 1 and on 4 devices."""
+    from sphjax.neighbors import rows_by_slot
+
     over = ["time.end_time=0.28", "geometry.resolution=6"]
     out = open_ends("bend_re500_cpu.toml", over)
     scene = sphjax.load(CONFIGS / "bend_re500_cpu.toml", over)
@@ -117,8 +119,9 @@ def bend():
         runner = sphjax.Runner(scene.spec, chunk_steps=1, devices=devices)
         lists[devices] = runner.allocate(scene.initial_state())
     one, four = lists[1], lists[4]
-    out["list_equal"] = bool(np.array_equal(np.asarray(one.idx), np.asarray(four.idx))
-                             and one.cell_list_capacity == four.cell_list_capacity
+    by_slot = dataclasses.replace(four.cell_list_capacity, layout=None)  # as on one device
+    out["list_equal"] = bool(np.array_equal(rows_by_slot(one), rows_by_slot(four))
+                             and one.cell_list_capacity == by_slot
                              and one.max_occupancy == four.max_occupancy)
     out["list_shard_rows"] = sorted({int(s.data.shape[0]) for s in four.idx.addressable_shards})
     out["n"] = int(scene.particles.n)
@@ -204,6 +207,26 @@ def overflow():
             "small_vs_large": spread(a.particles.position, b.particles.position,
                                      scene.spec.dx),
             "density_max": float(a.particles.density.max())}
+
+
+def overflow_walls():
+    """The blocked open channel on 4 devices (its list's rows laid out by device) with
+    rows sized exactly at allocation (``capacity_multiplier`` 1): the list overflows as
+    the flow develops and is re-allocated, laid out again; against a run allocated
+    large (float64)."""
+    from sphjax.neighbors import row_order
+
+    over = ['run.dtype="float64"', "time.end_time=0.2", "neighbors.blocked=true",
+            "neighbors.block_rows=97", "neighbors.capacity_multiplier=1.0",
+            "run.chunk_steps=20"]
+    scene, small, a = run("channel_open.toml", over, 4)
+    _, large, b = run("channel_open.toml", over, 4, extra_capacity=40)
+    return {"reallocations": [small.reallocations, large.reallocations],
+            "laid_out": [row_order(small.neighbors) is not None,
+                         row_order(large.neighbors) is not None],
+            "steps": [int(a.step), int(b.step)],
+            "small_vs_large": spread(a.particles.position, b.particles.position,
+                                     scene.spec.dx)}
 
 
 def gradient_float32():
@@ -294,7 +317,8 @@ def resume_walls():
 def uneven_build():
     """The sorted-cell build of a list whose 400 rows are 131 mobile and 269 wall rows
     (``NeighborSpec.wall_rows``), on 4 devices (``sharding.RowLayout``: mobile shares of
-    33, 33, 33 and 32 rows, blocks of 16 rows a device, so a share ends inside a block)
+    33, 33, 33 and 32 rows in blocks of 11 rows a device, so the last share's last block
+    is shifted back)
     against 1 device, at allocation and after a rebuild on moved positions (float64)."""
     from sphjax import cell_list
     from sphjax.neighbors import Domain, NeighborSpec, row_order, rows_by_slot
@@ -378,7 +402,7 @@ def local_rows():
 
 
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
-                                  carried, overflow,
+                                  carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
                                   resume_walls, uneven_build)}
 

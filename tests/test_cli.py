@@ -124,9 +124,20 @@ def _interrupt_after(monkeypatch, chunks, signum):
     monkeypatch.setattr(cli.Runner, "advance", interrupted)
 
 
+@pytest.fixture
+def shell_sigint():
+    """Ctrl-C handled as in a shell (Python's default handler raises KeyboardInterrupt)
+    for the test: in one full suite (2026-12-24, two workers) the SIGINT below did not
+    interrupt the run on one worker, not reproduced alone or after the notebook tests;
+    whatever another test left there is set aside and restored after."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
-        tmp_path, monkeypatch, capsys, signum):
+        tmp_path, monkeypatch, capsys, signum, shell_sigint):
     _interrupt_after(monkeypatch, 2, signum)
     code = _run_tg(tmp_path, "--set", "output.every_steps=1000")
     assert code == 130

@@ -121,6 +121,13 @@ def test_overflow_on_4_devices_is_recovered_and_matches_large_allocation():
     assert got["small_vs_large"] < 1e-9  # float64, only the padded slots differ
 
 
+def test_overflow_of_a_list_laid_out_by_device_is_recovered():
+    got = case("overflow_walls")
+    assert got["reallocations"][0] >= 1 and got["reallocations"][1] == 0
+    assert got["laid_out"] == [True, True] and got["steps"][0] == got["steps"][1]
+    assert got["small_vs_large"] < 1e-9  # float64 (measured 2e-13 dx)
+
+
 def test_float32_gradient_on_4_devices_equals_1_device():
     got = case("gradient_float32", x64=False)  # the mode users run
     assert not got["x64"] and got["dtype"] == "float32"
