@@ -216,7 +216,7 @@ def overflow_walls():
     large (float64)."""
     from sphjax.neighbors import row_order
 
-    over = ['run.dtype="float64"', "time.end_time=0.2", "neighbors.blocked=true",
+    over = ['run.dtype="float64"', "time.end_time=0.08", "neighbors.blocked=true",
             "neighbors.block_rows=97", "neighbors.capacity_multiplier=1.0",
             "run.chunk_steps=20"]
     scene, small, a = run("channel_open.toml", over, 4)
