@@ -486,29 +486,28 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         from jax.sharding import PartitionSpec
 
         per_device = max(-(-block // layout.d), 1)
-        shares = ((layout.mobile_start, layout.mobile_rows, np.zeros(layout.d, np.int64)),
-                  (layout.wall_start, layout.wall_rows, layout.mobile_rows))
         run = jnp.asarray(True) if n_iter is None else jnp.asarray(n_iter)
 
         def local(idx_l, position, sorted_cells, run):
             k = jax.lax.axis_index(AXIS)
             mosts, longests = [], []
-            for (lo, _, walls), (kk, width), (starts, rows_t, offsets) in zip(
-                    groups, sizes, shares, strict=True):
+            for (lo, _, walls), (kk, width) in zip(groups, sizes, strict=True):
+                begin, end, base = layout.rows_of(lo)  # this group's rows on each device
+                rows_t = end - begin
                 # blocks of equal size within the smallest share (shares differ by one
                 # row at most), the last shifted back to end at the share's last row
                 b = min(even_blocks(int(rows_t.max()), per_device)[0], int(rows_t.min()))
                 n_blocks = -(-int(rows_t.max()) // b)
-                start = jnp.asarray(starts, jnp.int32)[k]
                 held = jnp.asarray(rows_t, jnp.int32)[k]
-                at = jnp.asarray(offsets, jnp.int32)[k]
+                at = jnp.asarray(begin, jnp.int32)[k]  # its first local row
+                slot = jnp.asarray(base, jnp.int32)[k] + at  # and that row's slot
                 real = jnp.ones(b, bool)
 
-                def body(i, carry, lo=lo, walls=walls, kk=kk, width=width, b=b,
-                         start=start, held=held, at=at, real=real):
+                def body(i, carry, walls=walls, kk=kk, width=width, b=b, held=held, at=at,
+                         slot=slot, real=real):
                     idx_l, most, longest = carry
                     first = jnp.minimum(i * b, held - b).astype(jnp.int32)
-                    rows = lo + start + first + jnp.arange(b, dtype=jnp.int32)
+                    rows = slot + first + jnp.arange(b, dtype=jnp.int32)
                     out, m, lng = one_block(rows, real, position, sorted_cells, kk, width,
                                             walls)
                     idx_l = jax.lax.dynamic_update_slice(idx_l, out, (at + first,

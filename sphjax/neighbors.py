@@ -136,6 +136,17 @@ def make_space(domain: Domain):
     return displacement, shift
 
 
+def sorted_cell_build(domain: Domain, spec: NeighborSpec) -> bool:
+    """Whether ``neighbor_fn`` builds this list with ``sphjax.cell_list`` (a dense list,
+    ``build = "cells"``, and a box its stencil fits, ``cell_list.grid_for``), not
+    jax-md."""
+    if spec.format != "dense" or spec.build != "cells":
+        return False
+    from sphjax import cell_list
+
+    return cell_list.grid_for(domain, spec.cutoff + spec.skin) is not None
+
+
 def neighbor_fn(domain: Domain, spec: NeighborSpec):
     """jax-md ``NeighborListFns`` for this domain (cell list, skin, capacity).
 
@@ -146,11 +157,10 @@ def neighbor_fn(domain: Domain, spec: NeighborSpec):
         raise ValueError(f"neighbors.build: {spec.build!r}; accepted: 'cells', 'jax_md'")
     if spec.blocked and spec.format != "dense":
         raise ValueError("neighbors.blocked evaluates dense lists only")
-    if spec.format == "dense" and spec.build == "cells":
+    if sorted_cell_build(domain, spec):
         from sphjax import cell_list
 
-        if cell_list.grid_for(domain, spec.cutoff + spec.skin) is not None:
-            return cell_list.sorted_neighbor_fn(domain, spec)
+        return cell_list.sorted_neighbor_fn(domain, spec)
     if spec.once:
         raise ValueError("a list with each pair once needs the sorted-cell build "
                          "(neighbors.build = \"cells\", dense format, a periodic box at "

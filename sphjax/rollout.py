@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import reorder, sharding
-from sphjax.neighbors import capacity, row_order
+from sphjax.neighbors import capacity, row_order, rows_by_slot, sorted_cell_build
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status
@@ -330,12 +330,7 @@ class Runner:
         rows are split over the devices as they are built: that list is never placed
         whole on one device. jax-md's build (chosen, or the fallback of
         ``neighbors.neighbor_fn``) runs as on one device (``sharding.warn_unsplit``)."""
-        from sphjax import cell_list
-
-        nb = self.spec.neighbors
-        sorted_cells = (nb.format == "dense" and nb.build == "cells" and
-                        cell_list.grid_for(self.spec.domain, nb.cutoff + nb.skin) is not None)
-        if self.mesh is None or not sorted_cells:
+        if self.mesh is None or not sorted_cell_build(self.spec.domain, self.spec.neighbors):
             return self.neighbor_fn.allocate(jnp.asarray(position),
                                              extra_capacity=extra_capacity)
         with sharding.using(self.mesh):
@@ -437,13 +432,12 @@ class Runner:
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report
         the chunk's start state (the last good one) and the most crowded particle."""
-        idx = np.asarray(sharding.to_host(neighbors.idx))
-        state = sharding.to_host(state)
+        neighbors, state = sharding.to_host((neighbors, state))
         n = state.particles.n
         if self.spec.neighbors.format == "dense":
-            layout = row_order(neighbors)
-            counts = np.sum((idx if layout is None else layout.to_slots(idx)) < n, axis=1)
+            counts = np.sum(rows_by_slot(neighbors) < n, axis=1)
         else:
+            idx = np.asarray(neighbors.idx)
             counts = np.bincount(idx[0][idx[0] < n], minlength=n)
         failed = state._replace(
             status=jnp.asarray(int(Status.NEIGHBOR_OVERFLOW), jnp.int32),

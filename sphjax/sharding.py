@@ -254,6 +254,17 @@ class RowLayout:
     def wall_start(self) -> np.ndarray:
         return np.concatenate([[0], np.cumsum(self.wall_rows)[:-1]]).astype(np.int64)
 
+    def rows_of(self, lo: int):
+        """(begin, end, base), each (d,): the group starting at slot ``lo`` (0, the
+        mobile rows, or ``m``, the wall rows) holds device k's local rows
+        ``begin[k] .. end[k] - 1``, local row ``o`` being slot ``base[k] + o``."""
+        if lo == 0:
+            return np.zeros(self.d, np.int64), self.mobile_rows, self.mobile_start
+        if lo == self.m:
+            return (self.mobile_rows, np.full(self.d, self.local),
+                    self.m + self.wall_start - self.mobile_rows)
+        raise ValueError(f"slot {lo} starts neither the mobile nor the wall rows of {self}")
+
     def slot_of_row(self, r, xp=np):
         """The particle slot of list row ``r`` (an integer array)."""
         q, rem = divmod(self.m, self.d)

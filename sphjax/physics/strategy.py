@@ -104,12 +104,8 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
     elif (lo, count) not in ((0, layout.m), (layout.m, n - layout.m)):
         raise ValueError(f"rows {lo} .. {lo + count - 1} are neither the mobile nor the "
                          f"wall rows of the list's layout ({layout})")
-    elif lo == 0:  # the mobile rows: each device's first ones
-        begin, end = np.zeros(d, np.int64), layout.mobile_rows
-        base = layout.mobile_start
-    else:  # the wall rows, after each device's mobile ones
-        begin, end = layout.mobile_rows, np.full(d, local_n)
-        base = layout.m + layout.wall_start - layout.mobile_rows
+    else:  # each device's mobile rows, then its wall rows
+        begin, end, base = layout.rows_of(lo)
     held = [int(h) for h in end - begin]
     # a block's rows over all the devices, as where each device takes a share of each
     rows_a_block, n_blocks = even_blocks(max(max(held), 1), -(-block // d))
