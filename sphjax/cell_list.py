@@ -9,7 +9,7 @@ build finds the same pairs with a bounded, linear cost:
 1. cells of side >= (cut-off + skin) / s (``SUBDIVISION``) on a row-major grid, finer
    along the last axis where that adds few cells (``LAST_AXIS_REFINEMENT``); one
    ``argsort`` of the cell ids puts the particles in cell order, and a cell's first
-   particle in that order is a cumulative count (two arrays the size of the grid);
+   particle in that order is a cumulative count (one array the size of the grid);
 2. along the grid's last axis consecutive cells have consecutive ids, so each row of the
    (2s + 1)^(d - 1) rows of the stencil is one contiguous stretch of the sorted order
    (two where a periodic axis wraps). Each stretch is trimmed, per particle, to the
@@ -82,7 +82,7 @@ CANDIDATE_MARGIN_ONCE = 1.25
 #: (``benchmarks/bench_neighbors.py``), each pair once: 340 candidate slots unrefined
 #: with the split before, 252 at 4 with the split below; both ends: 432 and 374
 LAST_AXIS_REFINEMENT = (1, 2, 4)
-#: the most cells a particle the refinement may add up to (two int32 arrays a cell per
+#: the most cells a particle the refinement may add up to (one int32 array a cell per
 #: sorted order): a filled box has about 2.4 at 4; the bends' bounding boxes, mostly
 #: empty, have more than this already and keep the last axis unrefined
 MAX_CELLS_PER_PARTICLE = 4
@@ -261,11 +261,13 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             proj = proj + diff[k] * u[k]
         return (proj > 0) | ((proj == 0) & (rj > ri))
 
-    def stretches(x, c, start, count):
+    def stretches(x, c, start):
         """(first, length), each (B, 2R): the stretches of the sorted order a particle at
         ``x`` (B, d) in cell ``c`` must test, two per stencil row (the second is the part
         past the seam of a periodic last axis; (B, R), one a row, where that axis is
-        closed); length 0 for rows out of reach or off the grid."""
+        closed); length 0 for rows out of reach or off the grid. ``start`` (cells + 1):
+        each cell's first place in the sorted order, and the count of sorted particles
+        last."""
         dtype = x.dtype
         size = jnp.asarray(cell_size, dtype)
         frac = x / size - c  # position inside the own cell, in cells
@@ -309,7 +311,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             i0 = base + jnp.clip(first_cell, 0, last - 1)
             i1 = base + jnp.clip(last_cell, 0, last - 1)
             first = start[i0]
-            return first, jnp.where(used & live, start[i1] + count[i1] - first, 0)
+            return first, jnp.where(used & live, start[i1 + 1] - first, 0)
 
         a_first, a_len = stretch(a_lo, a_hi, a_hi >= a_lo)
         if not periodic[-1]:  # no seam along the stretches: one stretch a row
@@ -343,24 +345,27 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         return fill(position, sort_by_cell(position), sizes, mode, into, layout=layout)
 
     def sort_by_cell(position):
-        """(cells, rank, runs of every particle[, runs of the mobile ones]) of a rebuild:
-        a particle's cell, its place in the sorted order, and for each sorted order its
-        (order, count, start, sorted positions)."""
+        """(rank, runs of every particle[, runs of the mobile ones]) of a rebuild: a
+        particle's place in the sorted order, and for each sorted order its
+        (order, start, sorted positions): ``start`` (cells + 1) each cell's first place,
+        the particles sorted into cells last (one array the size of the grid; a cell's
+        count is the next cell's start less its own)."""
         n = position.shape[0]
-        c, cid = cells_of(position)
+        _, cid = cells_of(position)
 
         def runs(key):  # a key of n_cells leaves the particle out of every cell
             order = jnp.argsort(key).astype(jnp.int32)
             count = jnp.zeros(n_cells + 1, jnp.int32).at[key].add(1)[:n_cells]
-            start = (jnp.cumsum(count) - count).astype(jnp.int32)
-            return order, count, start, position[order]
+            start = jnp.concatenate([jnp.zeros(1, jnp.int32),
+                                     jnp.cumsum(count).astype(jnp.int32)])
+            return order, start, position[order]
 
         every = runs(cid)
         rank = jnp.zeros(n, jnp.int32).at[every[0]].set(jnp.arange(n, dtype=jnp.int32))
         if not n_wall:
-            return c, rank, every
+            return rank, every
         mobile = jnp.arange(n) < n - n_wall
-        return c, rank, every, runs(jnp.where(mobile, cid, n_cells))
+        return rank, every, runs(jnp.where(mobile, cid, n_cells))
 
     def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None,
              layout=None):
@@ -373,11 +378,13 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding. The
             arrays it reads whole are arguments, as ``map_rows`` passes them. ``walls``:
             wall rows, whose candidates are the mobile particles (never the row's own)."""
-            c, rank, every = sorted_cells[:3]
-            order, count, start, pos_s = sorted_cells[3] if walls else every
+            rank, every = sorted_cells[:2]
+            order, start, pos_s = sorted_cells[2] if walls else every
             t = jnp.arange(width, dtype=jnp.int32)
             x = position[rows]
-            first, length = stretches(x, c[rows], start, count)  # (B, 2R) or (B, R)
+            # its cell again (the sort's arithmetic on the same positions: the same
+            # cell), not a whole-scene array kept through the build
+            first, length = stretches(x, cells_of(x)[0], start)  # (B, 2R) or (B, R)
             total = jnp.sum(length, axis=-1)
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":

@@ -317,6 +317,11 @@ class Runner:
     def allocate(self, state: SimState):
         particles = sharding.to_host(state.particles)
         check_wall_rows(self.spec, particles)
+        if self.mesh is not None:  # at the start, the reservoir is open.reservoir's
+            parked = int(np.sum(np.asarray(particles.kind) == Kind.PARKED))
+            sharding.warn_uneven(int(particles.position.shape[0]), self.mesh.size,
+                                 self.spec.open is not None,
+                                 parked if int(state.step) == 0 else None)
         nbrs = self._allocate(particles.position, self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
         self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,

@@ -180,6 +180,25 @@ def warn_unsplit(spec, devices: int) -> None:
                       "split over the devices; the rates are", stacklevel=3)
 
 
+def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None
+                ) -> None:
+    """Warn that ``devices`` do not divide the ``n`` particles, so the state is held whole
+    on every device (JAX places only even splits): its memory does not fall with the
+    device count. An open scene's reservoir (``open.reservoir``; ``reservoir``: its size,
+    where known) can take the slots that make the count divisible."""
+    if devices <= 1 or n % devices == 0:
+        return
+    pad = -n % devices
+    if not open_scene:
+        fix = "choose a resolution, or a device count, that divides the particle count"
+    elif reservoir is None:
+        fix = f"raise open.reservoir by {pad} (parked slots) to split it"
+    else:
+        fix = f"set open.reservoir = {reservoir + pad} (it is {reservoir}) to split it"
+    warnings.warn(f"run.devices: {devices} devices do not divide the {n:,} particles, so "
+                  f"the state is held whole on every device; {fix}", stacklevel=3)
+
+
 def mesh_for(devices) -> Mesh | None:
     """A one-axis mesh (``AXIS``) of the first ``devices`` devices, None for one."""
     count = device_count(devices)

@@ -16,6 +16,7 @@ import json
 import os
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
@@ -63,7 +64,8 @@ def taylor_green():
     runs are compared with the float64 run too (float32's own round-off); and with
     blocked rates on a list holding both ends (``blocked_both``: each device walks the
     rows it holds in blocks, ``strategy.by_local_rows``). Also: whether the 4-device
-    state and list are split, and the chunk's temporaries a device."""
+    state and list are split, the chunk's temporaries a device, and the warnings that
+    the devices do not divide the particle count."""
     variants = {"float64": [], "float32": ['run.dtype="float32"'],
                 "uneven": ["geometry.resolution=31"], "whole": ["neighbors.blocked=false"],
                 "blocked_both": ['neighbors.pairs="both"', "neighbors.blocked=true",
@@ -72,7 +74,11 @@ def taylor_green():
     for name, extra in variants.items():
         over = TG + ['run.dtype="float64"'] + extra
         for devices in (1, 4):
-            scene, r, end = run("taylor_green.toml", over, devices)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                scene, r, end = run("taylor_green.toml", over, devices)
+            out[f"warned_uneven_{name}_{devices}"] = [
+                str(w.message) for w in caught if "do not divide" in str(w.message)]
             pos[(name, devices)] = end.particles.position
             out[f"steps_{name}_{devices}"] = int(end.step)
             out[f"split_{name}_{devices}"] = not end.particles.position.sharding \
@@ -130,8 +136,23 @@ def bend():
 
 def channel():
     """The 2D open channel (``channel_open``) to t = 0.4 s: particles enter, leave and are
-    recycled through the reservoir."""
-    return open_ends("channel_open.toml", ["time.end_time=0.4"])
+    recycled through the reservoir. Also: with one more parked particle than its default
+    reservoir, 4 devices do not divide its particles; what the warning asks for, and
+    whether that reservoir makes the count divisible."""
+    out = open_ends("channel_open.toml", ["time.end_time=0.4"])
+    scene = sphjax.load(CONFIGS / "channel_open.toml", [])
+    odd = int(np.sum(np.asarray(scene.particles.kind) == sphjax.Kind.PARKED)) + 1
+    scene = sphjax.load(CONFIGS / "channel_open.toml", [f"open.reservoir={odd}"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sphjax.Runner(scene.spec, chunk_steps=1, devices=4).allocate(scene.initial_state())
+    said = [str(w.message) for w in caught if "do not divide" in str(w.message)]
+    out.update(odd_reservoir=odd, odd_n=int(scene.particles.n), odd_warned=said)
+    asked = said[0].split("set open.reservoir = ")[1].split(" ")[0] if said else None
+    if asked is not None:
+        fixed = sphjax.load(CONFIGS / "channel_open.toml", [f"open.reservoir={asked}"])
+        out["fixed_n"] = int(fixed.particles.n)
+    return out
 
 
 def channel_blocked():

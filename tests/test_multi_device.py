@@ -40,6 +40,11 @@ def test_taylor_green_on_4_devices_equals_1_device():
     for name in ("float64", "float32", "whole", "blocked_both"):
         assert got[f"split_{name}_4"], name
     assert not got["split_uneven_4"]
+    # and that one run says so, naming the fix (a closed scene: another resolution)
+    assert [w for w in got["warned_uneven_uneven_4"] if "the 961 particles" in w
+            and "choose a resolution" in w], got["warned_uneven_uneven_4"]
+    assert not any(got[f"warned_uneven_{name}_{d}"] for name in ("float64", "whole")
+                   for d in (1, 4))
     # the list too, except where blocked rates walk a list holding each pair once
     assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
     assert not got["list_split_float64_4"]
@@ -57,6 +62,24 @@ def test_taylor_green_on_4_devices_equals_1_device():
     assert got["float32_4_vs_1"] < 1e-2
 
 
+def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
+    """The paper's 16 M bend (N = 16,303,772) on 8 devices: 4 slots short of an even
+    split, which its reservoir can take; an even count says nothing."""
+    import warnings
+
+    from sphjax import sharding
+
+    with pytest.warns(UserWarning, match=r"8 devices do not divide the 16,303,772 "
+                      r"particles.*whole on every device; raise open.reservoir by 4 "):
+        sharding.warn_uneven(16_303_772, 8, True)
+    with pytest.warns(UserWarning, match=r"set open.reservoir = 1004 \(it is 1000\)"):
+        sharding.warn_uneven(16_303_772, 8, True, 1000)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sharding.warn_uneven(4_062_144, 8, True, 1000)
+        sharding.warn_uneven(961, 1, False)
+
+
 @pytest.mark.parametrize("name", ["channel", "channel_blocked"])
 def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
     got = case(name)
@@ -67,6 +90,11 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
     assert got["mass_in"][0] == got["mass_in"][1]  # sums of whole particle masses:
     assert got["mass_out"][0] == got["mass_out"][1]  # the same crossings, exactly
     assert got["positions"] < 1e-2  # float32 (measured 4e-4 dx after 579 steps)
+    if name == "channel":  # one parked slot more: asked for the reservoir that splits it
+        assert got["odd_n"] % 4, got["odd_n"]
+        assert len(got["odd_warned"]) == 1, got["odd_warned"]
+        assert f"(it is {got['odd_reservoir']})" in got["odd_warned"][0]
+        assert got["fixed_n"] % 4 == 0 and got["fixed_n"] > got["odd_n"]
     if name == "channel_blocked":  # the list's rows: each device's mobile, then wall rows
         assert got["layout"] == [1436, 1088, 4] and got["by_slot_equal"]
         assert "laid out for 4 devices" in got["off_mesh"]
