@@ -30,6 +30,11 @@ then one device's, per particle of the whole scene:
 
     python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
         --block-rows 16384 --devices 4
+
+``--set KEY=VALUE`` overrides the measured scenes' config (not the capacity's
+allocation; no ``neighbors.*`` keys), as ``sphjax run --set`` does: ``--set
+open.reservoir=R`` with one resolution gives that scene the parked slots that let the
+devices divide its particle count (the reservoir that does depends on the resolution).
 """
 
 from __future__ import annotations
@@ -104,6 +109,9 @@ def main(argv=None):
                     "geometry.resolution set from --resolutions)")
     ap.add_argument("--devices", type=int, default=1,
                     help="compile for this many devices and report one device's memory")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override of the measured scenes (with --config; not of "
+                    "the capacity's allocation), e.g. open.reservoir=R")
     a = ap.parse_args(argv)
     os.environ.setdefault("JAX_ENABLE_X64", "0")
     if a.devices > 1 and "host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
@@ -115,19 +123,27 @@ def main(argv=None):
     from sphjax.neighbors import neighbor_fn
     from sphjax.scene import from_dict
 
-    def scene(res, blocked):
+    if a.set and not a.config:
+        raise SystemExit("bench_memory: --set needs --config")
+    for kv in a.set:
+        if kv.split("=", 1)[0].strip().startswith("neighbors."):
+            raise SystemExit(f"bench_memory: --set {kv}: the list's capacity comes from an "
+                             "allocation without --set; neighbors.* keys are not accepted")
+
+    def scene(res, blocked, measured=True):
         if a.config:
             from sphjax.scene import load
 
             return load(a.config, [f"geometry.resolution={res}", 'run.dtype="float32"',
                                    f"neighbors.blocked={str(blocked).lower()}",
-                                   f"neighbors.block_rows={a.block_rows}"])
+                                   f"neighbors.block_rows={a.block_rows}"]
+                        + (a.set if measured else []))
         cfg = bend_config(res)
         cfg["neighbors"] = {**cfg["neighbors"], "blocked": blocked,
                             "block_rows": a.block_rows}
         return from_dict(cfg)
 
-    ref = scene(a.capacity_resolution, True)
+    ref = scene(a.capacity_resolution, True, measured=False)
     ref_list = neighbor_fn(ref.spec.domain, ref.spec.neighbors).allocate(ref.particles.position)
     k, cap = int(ref_list.idx.shape[1]), int(ref_list.cell_list_capacity)
     print(f"capacity from resolution {a.capacity_resolution}: K = {k} slots a row, "

@@ -307,6 +307,7 @@ class Runner:
 
     def __post_init__(self):
         self.mesh = sharding.mesh_for(self.devices)
+        self._told_uneven = False  # sharding.warn_uneven, before the first chunk
         sharding.warn_unsplit(self.spec, 1 if self.mesh is None else self.mesh.size)
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
@@ -317,11 +318,6 @@ class Runner:
     def allocate(self, state: SimState):
         particles = sharding.to_host(state.particles)
         check_wall_rows(self.spec, particles)
-        if self.mesh is not None:  # at the start, the reservoir is open.reservoir's
-            parked = int(np.sum(np.asarray(particles.kind) == Kind.PARKED))
-            sharding.warn_uneven(int(particles.position.shape[0]), self.mesh.size,
-                                 self.spec.open is not None,
-                                 parked if int(state.step) == 0 else None)
         nbrs = self._allocate(particles.position, self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
         self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,
@@ -429,10 +425,25 @@ class Runner:
         if self.mesh is None:
             return state
         n = state.particles.n
+        if not self._told_uneven:  # once a runner: a fresh run, a resumed one
+            self._told_uneven = True
+            self._warn_uneven(state)
         rows = n if self._list_split() else None
         self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
+
+    def _warn_uneven(self, state: SimState) -> None:
+        """``sharding.warn_uneven`` (on the first process) where the devices do not
+        divide the particles; at step 0 the reservoir is ``open.reservoir``'s."""
+        n = state.particles.n
+        if n % self.mesh.size == 0 or not sharding.is_lead():
+            return
+        open_scene = self.spec.open is not None
+        reservoir = None
+        if open_scene and int(state.step) == 0:
+            reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))
+        sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
 
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report

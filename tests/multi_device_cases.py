@@ -145,7 +145,10 @@ def channel():
     scene = sphjax.load(CONFIGS / "channel_open.toml", [f"open.reservoir={odd}"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sphjax.Runner(scene.spec, chunk_steps=1, devices=4).allocate(scene.initial_state())
+        runner = sphjax.Runner(scene.spec, chunk_steps=1, devices=4)
+        runner.allocate(scene.initial_state())
+        for _ in range(2):  # before each chunk: said once
+            runner.place(scene.initial_state())
     said = [str(w.message) for w in caught if "do not divide" in str(w.message)]
     out.update(odd_reservoir=odd, odd_n=int(scene.particles.n), odd_warned=said)
     asked = said[0].split("set open.reservoir = ")[1].split(" ")[0] if said else None

@@ -41,10 +41,13 @@ def test_taylor_green_on_4_devices_equals_1_device():
         assert got[f"split_{name}_4"], name
     assert not got["split_uneven_4"]
     # and that one run says so, naming the fix (a closed scene: another resolution)
-    assert [w for w in got["warned_uneven_uneven_4"] if "the 961 particles" in w
-            and "choose a resolution" in w], got["warned_uneven_uneven_4"]
-    assert not any(got[f"warned_uneven_{name}_{d}"] for name in ("float64", "whole")
+    assert len(got["warned_uneven_uneven_4"]) == 1, got["warned_uneven_uneven_4"]
+    assert "the 961 particles" in got["warned_uneven_uneven_4"][0]
+    assert "choose a resolution" in got["warned_uneven_uneven_4"][0]
+    assert not any(got[f"warned_uneven_{name}_{d}"] for name in ("float64", "float32",
+                                                               "whole", "blocked_both")
                    for d in (1, 4))
+    assert not got["warned_uneven_uneven_1"]
     # the list too, except where blocked rates walk a list holding each pair once
     assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
     assert not got["list_split_float64_4"]
@@ -70,10 +73,15 @@ def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
     from sphjax import sharding
 
     with pytest.warns(UserWarning, match=r"8 devices do not divide the 16,303,772 "
-                      r"particles.*whole on every device; raise open.reservoir by 4 "):
-        sharding.warn_uneven(16_303_772, 8, True)
-    with pytest.warns(UserWarning, match=r"set open.reservoir = 1004 \(it is 1000\)"):
+                      r"particles.*whole on every device; set open.reservoir = 1004 "
+                      r"\(it is 1000\)"):
         sharding.warn_uneven(16_303_772, 8, True, 1000)
+    # resumed (its reservoir's size unknown): for a new run, as a checkpoint keeps its count
+    with pytest.warns(UserWarning, match=r"for a new run, raise open.reservoir by 4 .*"
+                      r"resumes only into a scene of its own particle count"):
+        sharding.warn_uneven(16_303_772, 8, True)
+    with pytest.warns(UserWarning, match=r"choose a resolution"):
+        sharding.warn_uneven(961, 4, False)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sharding.warn_uneven(4_062_144, 8, True, 1000)
