@@ -425,17 +425,19 @@ class Runner:
         if self.mesh is None:
             return state
         n = state.particles.n
-        if not self._told_uneven:  # once a runner: a fresh run, a resumed one
-            self._told_uneven = True
-            self._warn_uneven(state)
+        self.check_split(state)
         rows = n if self._list_split() else None
         self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 
-    def _warn_uneven(self, state: SimState) -> None:
-        """``sharding.warn_uneven`` (on the first process) where the devices do not
-        divide the particles; at step 0 the reservoir is ``open.reservoir``'s."""
+    def check_split(self, state: SimState) -> None:
+        """Warn, once a runner (on the first process), where the devices do not divide
+        the particles of ``state`` (``sharding.warn_uneven``); at step 0 its reservoir is
+        ``open.reservoir``'s. Before the first chunk (``place``), or earlier by hand."""
+        if self.mesh is None or self._told_uneven:
+            return
+        self._told_uneven = True
         n = state.particles.n
         if n % self.mesh.size == 0 or not sharding.is_lead():
             return
