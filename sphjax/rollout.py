@@ -439,13 +439,14 @@ class Runner:
             return
         self._told_uneven = True
         n = state.particles.n
-        if n % self.mesh.size == 0 or not sharding.is_lead():
+        if n % self.mesh.size == 0:
             return
         open_scene = self.spec.open is not None
         reservoir = None
-        if open_scene and int(state.step) == 0:
+        if open_scene and int(state.step) == 0:  # every process: a state may be global
             reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))
-        sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
+        if sharding.is_lead():
+            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
 
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report
