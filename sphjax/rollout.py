@@ -431,10 +431,11 @@ class Runner:
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 
-    def check_split(self, state: SimState) -> None:
+    def check_split(self, state: SimState, resumed: bool = False) -> None:
         """Warn, once a runner (on the first process), where the devices do not divide
-        the particles of ``state`` (``sharding.warn_uneven``); at step 0 its reservoir is
-        ``open.reservoir``'s. Before the first chunk (``place``), or earlier by hand."""
+        the particles of ``state`` (``sharding.warn_uneven``); at step 0 of a run not
+        ``resumed`` its reservoir is ``open.reservoir``'s. Before the first chunk
+        (``place``), or earlier by hand."""
         if self.mesh is None or self._told_uneven:
             return
         self._told_uneven = True
@@ -443,10 +444,11 @@ class Runner:
             return
         open_scene = self.spec.open is not None
         reservoir = None
-        if open_scene and int(state.step) == 0:  # every process: a state may be global
-            reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))
+        if open_scene and not resumed and int(state.step) == 0:  # on every process: a
+            reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))  # global state
         if sharding.is_lead():
-            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
+            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir,
+                                 self._list_split())
 
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report

@@ -180,27 +180,28 @@ def warn_unsplit(spec, devices: int) -> None:
                       "split over the devices; the rates are", stacklevel=3)
 
 
-def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None
-                ) -> None:
-    """Warn that ``devices`` do not divide the ``n`` particles, so the state and the list
-    are held whole on every device (JAX places only even splits): their memory does not
-    fall with the device count. An open scene's reservoir (``open.reservoir``;
-    ``reservoir``: its size at the start of a run, where known) can take the slots that
-    make the count divisible."""
+def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None,
+                list_split: bool = True) -> None:
+    """Warn that ``devices`` do not divide the ``n`` particles, so the state (and the list,
+    where it would be split: ``list_split``) is held whole on every device (JAX places
+    only even splits): its memory does not fall with the device count. An open scene's
+    reservoir (``open.reservoir``; ``reservoir``: its size at the start of a new run,
+    None where unknown or resumed) can take the slots that make the count divisible."""
     if devices <= 1 or n % devices == 0:
         return
     pad = -n % devices
-    spots = " (and open.parking_spots, if set, to at least that)"
+    spots = "and open.parking_spots, if set, to at least the new reservoir"
     if not open_scene:
-        fix = "choose a resolution, or a device count, that divides the particle count"
+        fix = ("choose a resolution or a device count so that the devices divide the "
+               "particle count")
     elif reservoir is None:  # a resumed run: its checkpoint holds its own count
-        fix = (f"for a new run, raise open.reservoir by {pad} (parked slots){spots}; a "
+        fix = (f"for a new run, raise open.reservoir by {pad} parked slots, {spots}; a "
                "checkpoint resumes only into a scene of its own particle count")
     else:
-        fix = f"set open.reservoir = {reservoir + pad} (it is {reservoir}){spots}"
+        fix = f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}"
+    held = "the state and the list are" if list_split else "the state is"
     warnings.warn(f"run.devices: {devices} devices do not divide the {n:,} particles, so "
-                  f"the state and the list are held whole on every device; {fix}",
-                  stacklevel=3)
+                  f"{held} held whole on every device; {fix}", stacklevel=3)
 
 
 def mesh_for(devices) -> Mesh | None:

@@ -151,6 +151,12 @@ def channel():
             runner.place(scene.initial_state())
     said = [str(w.message) for w in caught if "do not divide" in str(w.message)]
     out.update(odd_reservoir=odd, odd_n=int(scene.particles.n), odd_warned=said)
+    later = scene.initial_state()
+    later = later._replace(step=later.step + 5)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sphjax.Runner(scene.spec, chunk_steps=1, devices=4).check_split(later)
+    out["later_warned"] = [str(w.message) for w in caught if "do not divide" in str(w.message)]
     asked = said[0].split("set open.reservoir = ")[1].split(" ")[0] if said else None
     if asked is not None:
         fixed = sphjax.load(CONFIGS / "channel_open.toml", [f"open.reservoir={asked}"])

@@ -73,9 +73,11 @@ def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
     from sphjax import sharding
 
     with pytest.warns(UserWarning, match=r"8 devices do not divide the 16,303,772 "
-                      r"particles.*whole on every device; set open.reservoir = 1004 "
-                      r"\(it is 1000\)"):
+                      r"particles, so the state and the list are held whole on every "
+                      r"device; set open.reservoir = 1004 \(it is 1000\)"):
         sharding.warn_uneven(16_303_772, 8, True, 1000)
+    with pytest.warns(UserWarning, match=r"so the state is held whole"):  # a list held
+        sharding.warn_uneven(16_303_772, 8, True, 1000, list_split=False)  # whole anyway
     # resumed (its reservoir's size unknown): for a new run, as a checkpoint keeps its count
     with pytest.warns(UserWarning, match=r"for a new run, raise open.reservoir by 4 .*"
                       r"resumes only into a scene of its own particle count"):
@@ -103,6 +105,9 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
         assert len(got["odd_warned"]) == 1, got["odd_warned"]
         assert f"(it is {got['odd_reservoir']})" in got["odd_warned"][0]
         assert got["fixed_n"] % 4 == 0 and got["fixed_n"] > got["odd_n"]
+        # a state past its start (a resumed run): the fix is for a new run
+        assert len(got["later_warned"]) == 1 and "for a new run" in got["later_warned"][0]
+        assert "(it is" not in got["later_warned"][0]
     if name == "channel_blocked":  # the list's rows: each device's mobile, then wall rows
         assert got["layout"] == [1436, 1088, 4] and got["by_slot_equal"]
         assert "laid out for 4 devices" in got["off_mesh"]
