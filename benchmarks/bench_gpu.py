@@ -13,7 +13,9 @@ chunk per particle, and the device's peak bytes in use where the backend reports
 Cases: ``box:SIDE`` (3D periodic Taylor-Green box, SIDE^3 particles, support 3 dx,
 viscosity + summation_density), ``bend:RES`` (``configs/bend_re43000.toml`` at
 ``geometry.resolution = RES``: 60 is the paper's 4.06 M-particle run, 38 about 1 M; the
-full bend physics, blocked rates).
+full bend physics, blocked rates, and the station sampling after every 10 steps as
+``sphjax run`` compiles it: the memory includes it; the time does not, as sampling
+starts after the spin-up, t = 1 s).
 """
 
 from __future__ import annotations
@@ -60,7 +62,15 @@ def run_case(case: str, steps: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     scene, state = scene_of(case)
     layout_s = time.perf_counter() - t0
-    runner = sphjax.Runner(scene.spec, chunk_steps=steps)
+    observed = {}
+    if scene.stations is not None:  # a bend samples its stations, as `sphjax run` does
+        from sphjax import diagnostics
+
+        st = scene.stations
+        steps = -(-steps // st.sample_every) * st.sample_every  # whole sampling intervals
+        observed = dict(observe=diagnostics.make_observer(st), sample_every=st.sample_every,
+                        acc=diagnostics.Accumulators.zeros(st, state.particles.position.dtype))
+    runner = sphjax.Runner(scene.spec, chunk_steps=steps, **observed)
     runner.allocate(state)
     chunk = runner._chunk
     args = (scene.params, state, runner.neighbors, runner.acc,

@@ -8,14 +8,16 @@ blocked rates.
     python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
         --block-rows 65536
 
-For each size the bend of ``bench_throughput.bend_config`` (every effect of the Re 43,000
-scene, float32, symplectic) is laid out on the host and a chunk of 2 steps is compiled
-with abstract arguments (``jax.ShapeDtypeStruct``): nothing of size N is allocated on the
-device, so the paper's 4 M particles (resolution 60) can be analysed on a laptop. Printed:
-XLA's ``memory_analysis`` of the compiled chunk per particle (arguments, outputs,
-temporaries, the donated list buffers that outputs reuse, and the total, arguments +
-outputs + temporaries - aliased) for ``neighbors.blocked`` = false (whole-list rates) and
-true (rates in blocks of ``--block-rows`` rows).
+For each size the bend of ``bench_throughput.bend_config`` (every effect of the Re
+43,000 scene, float32, symplectic) is laid out on the host and a chunk of 2 steps is
+compiled (rounded up to whole sampling intervals, each followed by the station sampling,
+as ``sphjax run`` compiles a bend's chunk) with abstract arguments
+(``jax.ShapeDtypeStruct``): nothing of size N is allocated on the device, so the paper's
+4 M particles (resolution 60) can be analysed on a laptop. Printed: XLA's
+``memory_analysis`` of the compiled chunk per particle (arguments, outputs, temporaries,
+the donated list buffers that outputs reuse, and the total, arguments + outputs +
+temporaries - aliased) for ``neighbors.blocked`` = false (whole-list rates) and true
+(rates in blocks of ``--block-rows`` rows).
 
 The list capacity K (slots per row) and the cell capacity are taken from a real
 allocation at ``--capacity-resolution`` (default 14: K = 272, as measured at 10 and 14),
@@ -90,8 +92,17 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1)
                     cell_list_capacity=cap)
     state = jax.tree.map(lambda x: like(x.shape, x.dtype), scene.initial_state())
     params = jax.tree.map(lambda x: like(x.shape, x.dtype), scene.params)
-    acc = None
-    chunk = make_chunk(spec, fns, steps, donate_neighbors=True)  # as Runner compiles it
+    observe, every, acc = None, 1, None
+    if scene.stations is not None:  # a bend samples its stations, as `sphjax run` does
+        from sphjax import diagnostics
+
+        st = scene.stations
+        observe, every = diagnostics.make_observer(st), st.sample_every
+        acc = jax.tree.map(lambda x: like(x.shape, x.dtype), diagnostics.Accumulators.zeros(
+            st, scene.particles.position.dtype))
+    steps = -(-steps // every) * every  # whole sampling intervals
+    chunk = make_chunk(spec, fns, steps, observe, every,
+                       donate_neighbors=True)  # as Runner compiles it
     with sharding.using(mesh):
         exe = chunk.lower(params, state, nbrs, acc,
                           jnp.asarray(1e9, state.time.dtype)).compile()

@@ -98,8 +98,18 @@ class Accumulators(NamedTuple):
                    jnp.zeros((S, A), dtype))
 
 
-def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
-    """Shepard-interpolated frame velocity (3, M, M) and the denominator (M, M)."""
+#: particles one block of the station sampling deposits at once. A particle reaches
+#: (2K + 1)^2 nodes (81 on the bend configs' grids), so depositing every particle at
+#: once held (N, 81) temporaries: about 2 KB a particle, 7.8 GiB for the paper's 4.06 M
+#: bend, more than the whole step (``tests/test_bend.py`` bounds the blocked sample's).
+#: A block holds them for this many particles; a block with no fluid within h of a
+#: station skips that station (``lax.cond``).
+STATION_BLOCK = 16_384
+
+
+def _grid_sums(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
+    """The Shepard sums of one station over some particles: the numerator (M * M, 3) of
+    the frame velocity and the denominator (M * M,)."""
     M, D, h = st.grid, st.diameter, st.h
     g = D / M
     K = math.ceil(h / g)
@@ -108,7 +118,7 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
     s, u, w = rel @ tangent, rel @ outer, rel @ ez
     near = fluid & (jnp.abs(s) < h)
     offs = jnp.arange(-K, K + 1)
-    iu = jnp.floor((u + D / 2) / g).astype(jnp.int32)[:, None] + offs  # (N, 2K+1)
+    iu = jnp.floor((u + D / 2) / g).astype(jnp.int32)[:, None] + offs  # (B, 2K+1)
     iw = jnp.floor((w + D / 2) / g).astype(jnp.int32)[:, None] + offs
     du = u[:, None] - ((iu + 0.5) * g - D / 2)
     dw = w[:, None] - ((iw + 0.5) * g - D / 2)
@@ -118,45 +128,72 @@ def _station_grid(st: StationSpec, point, tangent, outer, pos, vel, vol, fluid):
                        vol[:, None, None] * kernels.w(safe_sqrt(r2), h, 3), 0.0)
     flat = (jnp.clip(iu, 0, M - 1)[:, :, None] * M + jnp.clip(iw, 0, M - 1)[:, None, :])
     flat = flat.reshape(-1)
-    wflat = weight.reshape(-1)
-    frame_v = jnp.stack([vel @ tangent, vel @ outer, vel @ ez], axis=-1)  # (N, 3)
+    frame_v = jnp.stack([vel @ tangent, vel @ outer, vel @ ez], axis=-1)  # (B, 3)
     contrib = (weight[..., None] * frame_v[:, None, None, :]).reshape(-1, 3)
-    den = jnp.zeros(M * M, pos.dtype).at[flat].add(wflat)
+    den = jnp.zeros(M * M, pos.dtype).at[flat].add(weight.reshape(-1))
     num = jnp.zeros((M * M, 3), pos.dtype).at[flat].add(contrib)
-    vel_grid = safe_divide(num, den[:, None])
-    return vel_grid.T.reshape(3, M, M), den.reshape(M, M)
+    return num, den
 
 
-def _taps(st: StationSpec, point, outer, pos, vol, pressure, fluid):
-    """Shepard-interpolated pressure (A,) at the wall taps of one station."""
+def _tap_sums(st: StationSpec, point, outer, pos, vol, pressure, fluid):
+    """The Shepard sums of the pressure at one station's wall taps over some particles:
+    the numerator (A,) and the denominator (A,)."""
     ez = jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
     az = jnp.asarray(np.radians(bend_mod.CP_AZIMUTHS), pos.dtype)
     dirs = (-jnp.cos(az)[:, None] * outer[None, :] + jnp.sin(az)[:, None] * ez[None, :])
     taps = point + st.tap_radius * dirs  # (A, 3)
     r2 = jnp.sum((taps[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
     weight = jnp.where(fluid[None, :], vol[None, :] * kernels.w(safe_sqrt(r2), st.h, 3), 0.0)
-    den = jnp.sum(weight, axis=1)
-    return safe_divide(weight @ pressure, den)
+    return weight @ pressure, jnp.sum(weight, axis=1)
 
 
-def sample(st: StationSpec, params: Params, particles):
-    """One sample: (velocity (S, 3, M, M), coverage (S, M, M), wall pressure (S, A))."""
+def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOCK):
+    """One sample: (velocity (S, 3, M, M), coverage (S, M, M), wall pressure (S, A)).
+
+    The particles are deposited ``block`` at a time (``STATION_BLOCK``), so the
+    temporaries do not grow with N; the sums are those of every particle at once, in
+    another order. A station skips a block with no fluid within h of its plane: every
+    node and tap lies in the plane, so no particle of that block reaches one."""
     pos, vel = particles.position, particles.velocity
     dtype = pos.dtype
+    n = pos.shape[0]
     fluid = particles.kind == Kind.FLUID
     vol = particles.mass / particles.density
     pressure = eos.pressure(particles.density, params)
-    pts = jnp.asarray(st.points, dtype)
-    tans = jnp.asarray(st.tangents, dtype)
-    outs = jnp.asarray(st.outers, dtype)
+    frames = [tuple(jnp.asarray(v, dtype) for v in f)
+              for f in zip(st.points, st.tangents, st.outers, strict=True)]
+    M, A = st.grid, len(bend_mod.CP_AZIMUTHS)
+    b = max(min(int(block), n), 1)
+    n_blocks = -(-n // b)
 
-    def one(frame):
-        point, tangent, outer = frame
-        v, den = _station_grid(st, point, tangent, outer, pos, vel, vol, fluid)
-        p = _taps(st, point, outer, pos, vol, pressure, fluid)
-        return v, den, p
+    def body(i, sums):
+        # the last block is shifted back to end at the last particle; the rows it shares
+        # with the block before are masked out
+        start = jnp.minimum(i * b, n - b)
+        fresh = start + jnp.arange(b) >= i * b
+        p, v, vo, pr, f = (jax.lax.dynamic_slice_in_dim(a, start, b)
+                           for a in (pos, vel, vol, pressure, fluid))
+        f = f & fresh
+        out = []
+        for (point, tangent, outer), acc in zip(frames, sums, strict=True):
 
-    return jax.lax.map(one, (pts, tans, outs))
+            def add(acc, point=point, tangent=tangent, outer=outer):
+                num, den = _grid_sums(st, point, tangent, outer, p, v, vo, f)
+                tnum, tden = _tap_sums(st, point, outer, p, vo, pr, f)
+                return acc[0] + num, acc[1] + den, acc[2] + tnum, acc[3] + tden
+
+            close = jnp.any(f & (jnp.abs((p - point) @ tangent) < st.h))
+            out.append(jax.lax.cond(close, add, lambda acc: acc, acc))
+        return out
+
+    zero = [(jnp.zeros((M * M, 3), dtype), jnp.zeros(M * M, dtype), jnp.zeros(A, dtype),
+             jnp.zeros(A, dtype)) for _ in frames]
+    sums = jax.lax.fori_loop(0, n_blocks, body, zero)
+    vel_grid = jnp.stack([safe_divide(num, den[:, None]).T.reshape(3, M, M)
+                          for num, den, _, _ in sums])
+    coverage = jnp.stack([den.reshape(M, M) for _, den, _, _ in sums])
+    taps = jnp.stack([safe_divide(tnum, tden) for _, _, tnum, tden in sums])
+    return vel_grid, coverage, taps
 
 
 def make_observer(st: StationSpec):

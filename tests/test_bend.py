@@ -207,6 +207,42 @@ def test_station_frame_turns_with_the_bend(res8):
         assert np.abs(v[k, 1:][:, inside]).max() < 0.03 * U, name
 
 
+
+def test_station_sample_in_blocks_equals_one_block_and_holds_a_block_of_temporaries(res8):
+    """Sampling the stations ``block`` particles at a time (the last block shifted back
+    over rows already read, stations skipping blocks with no fluid near their plane)
+    gives the sums of all the particles at once: float32 round-off, 1e-5 of each
+    output's scale, on a random field with random densities (the order of the sums
+    differs). Its temporaries are a block's: compiled for 1,000-particle blocks they are
+    under a tenth of the one-block sample's (each particle's deposit reaches 81 nodes,
+    about 2 KB a particle of the paper's bend when every particle is deposited at once)."""
+    import jax
+
+    lay, b = res8
+    rng = np.random.default_rng(3)
+    st = diagnostics.StationSpec.for_bend(b, 9, 3 * lay.dx, lay.dx, 0.0, 1)
+    n = lay.n
+    particles = Particles(
+        jnp.asarray(lay.position, jnp.float32),
+        jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+        jnp.asarray(1000.0 * (1 + 0.01 * rng.normal(size=n)), jnp.float32),
+        jnp.asarray(lay.volume * 1e3, jnp.float32), jnp.asarray(lay.kind))
+    params = load("bend_re500_cpu").params
+
+    def at(block):
+        return jax.jit(lambda p, q: diagnostics.sample(st, p, q, block))
+
+    whole = at(n)(params, particles)
+    assert n % 1000 != 0  # the last block is shifted back
+    for got, ref in zip(at(1000)(params, particles), whole, strict=True):
+        ref = np.asarray(ref)
+        assert np.abs(ref).max() > 0
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0,
+                                   atol=1e-5 * np.abs(ref).max())
+    temp = {blk: at(blk).lower(params, particles).compile().memory_analysis()
+            .temp_size_in_bytes for blk in (1000, n)}
+    assert temp[1000] < 0.1 * temp[n], temp
+
 def test_statistics_rms_and_cp_from_running_sums():
     """Two samples U(1 + e) and U(1 - e): mean U, rms e U (eqs. 27-30); the taps at S1 set
     p_ref so Cp there averages 0."""
