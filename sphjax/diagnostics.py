@@ -151,8 +151,9 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
     """One sample: (velocity (S, 3, M, M), coverage (S, M, M), wall pressure (S, A)).
 
     The particles are deposited ``block`` at a time (``STATION_BLOCK``), so the
-    temporaries do not grow with N; the sums are those of every particle at once, in
-    another order. A station skips a block with no fluid within h of its plane: every
+    temporaries do not grow with N, nor, as each block is recomputed for a gradient
+    (``jax.checkpoint``), those of its gradient; the sums are those of every particle
+    at once, in another order. A station skips a block with no fluid within h of its plane: every
     node and tap lies in the plane, so no particle of that block reaches one."""
     pos, vel = particles.position, particles.velocity
     dtype = pos.dtype
@@ -188,7 +189,8 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
 
     zero = [(jnp.zeros((M * M, 3), dtype), jnp.zeros(M * M, dtype), jnp.zeros(A, dtype),
              jnp.zeros(A, dtype)) for _ in frames]
-    sums = jax.lax.fori_loop(0, n_blocks, body, zero)
+    # a gradient recomputes each block's deposit rather than keeping it for every block
+    sums = jax.lax.fori_loop(0, n_blocks, jax.checkpoint(body), zero)
     vel_grid = jnp.stack([safe_divide(num, den[:, None]).T.reshape(3, M, M)
                           for num, den, _, _ in sums])
     coverage = jnp.stack([den.reshape(M, M) for _, den, _, _ in sums])

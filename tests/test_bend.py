@@ -215,7 +215,10 @@ def test_station_sample_in_blocks_equals_one_block_and_holds_a_block_of_temporar
     output's scale, on a random field with random densities (the order of the sums
     differs). Its temporaries are a block's: compiled for 1,000-particle blocks they are
     under a tenth of the one-block sample's (each particle's deposit reaches 81 nodes,
-    about 2 KB a particle of the paper's bend when every particle is deposited at once)."""
+    about 2 KB a particle of the paper's bend when every particle is deposited at once).
+    The same for the gradient of a loss of the sample with respect to the velocities
+    (each block recomputed, not kept): equal to the one-block gradient to 1e-5 of its
+    scale, its temporaries under a fifth."""
     import jax
 
     lay, b = res8
@@ -242,6 +245,22 @@ def test_station_sample_in_blocks_equals_one_block_and_holds_a_block_of_temporar
     temp = {blk: at(blk).lower(params, particles).compile().memory_analysis()
             .temp_size_in_bytes for blk in (1000, n)}
     assert temp[1000] < 0.1 * temp[n], temp
+
+    def grad_at(block):  # d(a loss of the sample)/d(velocities), each block recomputed
+        def loss(v):
+            vel, _, taps = diagnostics.sample(st, params, particles._replace(velocity=v),
+                                              block)
+            return jnp.sum(vel**2) + jnp.sum(taps)
+
+        return jax.jit(jax.grad(loss))
+
+    g_ref = np.asarray(grad_at(n)(particles.velocity))
+    assert np.abs(g_ref).max() > 0
+    np.testing.assert_allclose(np.asarray(grad_at(1000)(particles.velocity)), g_ref, rtol=0,
+                               atol=1e-5 * np.abs(g_ref).max())
+    g_temp = {blk: grad_at(blk).lower(particles.velocity).compile().memory_analysis()
+              .temp_size_in_bytes for blk in (1000, n)}
+    assert g_temp[1000] < 0.2 * g_temp[n], g_temp
 
 def test_statistics_rms_and_cp_from_running_sums():
     """Two samples U(1 + e) and U(1 - e): mean U, rms e U (eqs. 27-30); the taps at S1 set
