@@ -405,6 +405,9 @@ class Runner:
                 raise self._overflow_error(state, new_neighbors, tries)
             tries += 1
             old = capacity(new_neighbors)
+            # the overflowed chunk's outputs go before the larger list is allocated: two
+            # (N, K) lists at once would be a device's peak (18 GB each at 16 M particles)
+            new_state = new_neighbors = new_acc = None
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
             self.extra_capacity += max(4, per_particle // 2)
