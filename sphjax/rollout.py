@@ -377,9 +377,12 @@ class Runner:
                 strict=True)))
         idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
         layout = row_order(fresh)
+        idx = idx if layout is None else layout.from_slots(idx)
+        # the fresh list's rows go before the saved ones are placed: one (N, K) list on a
+        # device at a time (the fresh list gives the sizes, layout and functions only)
+        fresh = fresh.set(idx=None)
         self.neighbors = fresh.set(
-            idx=self._placed(idx if layout is None else layout.from_slots(idx),
-                             self._list_split()),
+            idx=self._placed(idx, self._list_split()),
             reference_position=ref,
             error=type(fresh.error)(jnp.asarray(saved["error"])),
             max_occupancy=int(saved["max_occupancy"]),
