@@ -67,7 +67,11 @@ def run_case(case: str, steps: int, repeats: int) -> dict:
         from sphjax import diagnostics
 
         st = scene.stations
-        steps = -(-steps // st.sample_every) * st.sample_every  # whole sampling intervals
+        whole = -(-steps // st.sample_every) * st.sample_every  # whole sampling intervals
+        if whole != steps:
+            print(f"{case}: --steps {steps} rounded up to {whole}, whole intervals of the "
+                  f"station sampling (every {st.sample_every} steps)", flush=True)
+        steps = whole
         observed = dict(observe=diagnostics.make_observer(st), sample_every=st.sample_every,
                         acc=diagnostics.Accumulators.zeros(st, state.particles.position.dtype))
     runner = sphjax.Runner(scene.spec, chunk_steps=steps, **observed)

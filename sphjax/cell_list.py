@@ -87,6 +87,14 @@ LAST_AXIS_REFINEMENT = (1, 2, 4)
 #: empty, have more than this already and keep the last axis unrefined
 MAX_CELLS_PER_PARTICLE = 4
 
+#: headroom of the grid columns a list with wall rows of its own holds over the occupied
+#: columns at allocation (``Widths.columns``): a column is the cells along the last
+#: axis at one place of the others. A bend's bounding box is mostly empty (the paper's
+#: 4.06 M bend occupies 20 % of its 327,362 columns), so its sorts keep their cells'
+#: first places for the occupied columns only; more occupied columns than this at a
+#: rebuild overflow (CELL_LIST_OVERFLOW) and re-allocate, as too many candidates do
+COLUMN_MARGIN = 1.1
+
 #: the direction that splits each pair's two ends in a list with each pair once
 #: (``ahead``): close to the last axis, so that the half space ahead trims a stretch
 #: along it to about half; irrational ratios (1 : phi : 20), so that no lattice vector
@@ -136,6 +144,8 @@ class Widths:
     #: the order of the list's rows over the devices it was allocated on (where rows are
     #: walked by each device in blocks: ``sharding.row_layout``); None: by slot
     layout: RowLayout | None = None
+    #: the grid columns the sorts hold cells for (``COLUMN_MARGIN``); None: every column
+    columns: int | None = None
 
     def __int__(self) -> int:
         return self.candidates
@@ -236,6 +246,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         rows_off = rows_off[(rows_off + 1) @ split_m + split[-1] * reach > 0]
     displacement, _ = make_space(domain)
     block = int(spec.block_rows)
+    last = int(grid[-1])  # cells along the last axis: a column's
+    n_cols = n_cells // last
+    col_strides = (strides[:-1] // last).astype(np.int64)  # a column's id from its cell
     reach2 = reach**2
     reach2_pad = (reach * (1 + 1e-5)) ** 2  # the trimming errs on the side of keeping
     g = grid.astype(np.int32)
@@ -261,13 +274,14 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             proj = proj + diff[k] * u[k]
         return (proj > 0) | ((proj == 0) & (rj > ri))
 
-    def stretches(x, c, start):
+    def stretches(x, c, start, cmap=None):
         """(first, length), each (B, 2R): the stretches of the sorted order a particle at
         ``x`` (B, d) in cell ``c`` must test, two per stencil row (the second is the part
         past the seam of a periodic last axis; (B, R), one a row, where that axis is
         closed); length 0 for rows out of reach or off the grid. ``start`` (cells + 1):
         each cell's first place in the sorted order, and the count of sorted particles
-        last."""
+        last. ``cmap`` (columns,): each grid column's place among the columns the sort
+        holds, -1 for one it does not (no particle there); None: every column."""
         dtype = x.dtype
         size = jnp.asarray(cell_size, dtype)
         frac = x / size - c  # position inside the own cell, in cells
@@ -281,8 +295,12 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         slow = jnp.where(per, slow % jnp.asarray(g[:-1]), slow)
         live = (jnp.all((slow >= 0) & (slow < jnp.asarray(g[:-1])), axis=-1)
                 & (gap2 < reach2_pad))
-        base = jnp.clip(slow, 0, jnp.asarray(g[:-1] - 1)) @ jnp.asarray(strides[:-1],
-                                                                          jnp.int32)
+        col = jnp.clip(slow, 0, jnp.asarray(g[:-1] - 1)) @ jnp.asarray(col_strides,
+                                                                         jnp.int32)
+        if cmap is not None:  # the column's place among those the sort holds
+            col = cmap[col]
+            live = live & (col >= 0)  # an empty column: no stretch
+        base = jnp.maximum(col, 0) * last  # its first cell
         xl = x[:, None, -1]
         lo = jnp.floor((xl - half) / size[-1]).astype(jnp.int32)
         hi = jnp.floor((xl + half) / size[-1]).astype(jnp.int32)
@@ -297,7 +315,6 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             back = top / u_last + slack
             lo = jnp.maximum(lo, jnp.floor((xl - back) / size[-1]).astype(jnp.int32))
             live = live & (top + u_last * half + slack > 0)
-        last = int(g[-1])
         if periodic[-1]:
             # the padded reach may span more cells than the axis has: never a cell twice
             hi = jnp.minimum(hi, lo + last - 1)
@@ -335,37 +352,60 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return ((0, n, False),)
         return ((0, n - n_wall, False), (n - n_wall, n_wall, True))
 
-    def build(position, sizes, mode: str = "full", into=None, layout=None):
+    def build(position, sizes, mode: str = "full", into=None, layout=None, columns=None):
         """``sizes``: (K, candidate slots) of each group (``groups_of``). mode "size": the
         most candidates of a particle, per group; "count": (None, most pairs of a row,
         most candidates), each per group; "full": (idx (N, K), the same), written block
         by block into ``into`` (the previous list, whose buffer the new one reuses: no
         second N x K array) or a fresh array, its rows in ``layout``
-        (``sharding.RowLayout``; None: by slot)."""
-        return fill(position, sort_by_cell(position), sizes, mode, into, layout=layout)
+        (``sharding.RowLayout``; None: by slot); ``columns``: as ``sort_by_cell``."""
+        return fill(position, sort_by_cell(position, columns), sizes, mode, into,
+                    layout=layout)
 
-    def sort_by_cell(position):
-        """(rank, runs of every particle[, runs of the mobile ones]) of a rebuild: a
-        particle's place in the sorted order, and for each sorted order its
+    def occupied_columns(position):
+        """The grid columns holding a particle (a scalar)."""
+        col = cells_of(position)[1] // last
+        return jnp.sum(jnp.zeros(n_cols, jnp.int32).at[col].set(1))
+
+    def sort_by_cell(position, columns=None):
+        """(rank, runs of every particle[, runs of the mobile ones][, (cmap, used)]) of
+        a rebuild: a particle's place in the sorted order, and for each sorted order its
         (order, start, sorted positions): ``start`` (cells + 1) each cell's first place,
         the particles sorted into cells last (one array the size of the grid; a cell's
-        count is the next cell's start less its own)."""
+        count is the next cell's start less its own). ``columns`` (static): the sorts
+        hold the cells of that many grid columns, those a particle is in, in grid order
+        (``cmap``: each column's place among them, -1 for an empty one; ``used``: how
+        many are occupied, more than ``columns`` an overflow); None: every column."""
         n = position.shape[0]
-        _, cid = cells_of(position)
+        c, cid = cells_of(position)
+        n_keys = n_cells if columns is None else int(columns) * last
+        cmap = used = None
+        key = cid
+        if columns is not None:  # the occupied columns' cells only, in the grid's order
+            col = cid // last
+            occupied = jnp.zeros(n_cols, jnp.int32).at[col].set(1)
+            place = jnp.cumsum(occupied).astype(jnp.int32)
+            used = place[-1]
+            cmap = jnp.where(occupied > 0, place - 1, -1).astype(jnp.int32)
+            # past ``columns`` (an overflow, flagged) the last column's cells take them
+            key = jnp.minimum(cmap[col], int(columns) - 1) * last + c[:, -1]
 
-        def runs(key):  # a key of n_cells leaves the particle out of every cell
+        def runs(key):  # a key of n_keys leaves the particle out of every cell
             order = jnp.argsort(key).astype(jnp.int32)
-            count = jnp.zeros(n_cells + 1, jnp.int32).at[key].add(1)[:n_cells]
+            count = jnp.zeros(n_keys + 1, jnp.int32).at[key].add(1)[:n_keys]
             start = jnp.concatenate([jnp.zeros(1, jnp.int32),
                                      jnp.cumsum(count).astype(jnp.int32)])
             return order, start, position[order]
 
-        every = runs(cid)
+        every = runs(key)
         rank = jnp.zeros(n, jnp.int32).at[every[0]].set(jnp.arange(n, dtype=jnp.int32))
-        if not n_wall:
-            return rank, every
-        mobile = jnp.arange(n) < n - n_wall
-        return rank, every, runs(jnp.where(mobile, cid, n_cells))
+        out = (rank, every)
+        if n_wall:
+            mobile = jnp.arange(n) < n - n_wall
+            out += (runs(jnp.where(mobile, key, n_keys)),)
+        if columns is not None:
+            out += ((cmap, used),)
+        return out
 
     def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None,
              layout=None):
@@ -380,11 +420,12 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             wall rows, whose candidates are the mobile particles (never the row's own)."""
             rank, every = sorted_cells[:2]
             order, start, pos_s = sorted_cells[2] if walls else every
+            cmap = sorted_cells[3][0] if len(sorted_cells) > 3 else None
             t = jnp.arange(width, dtype=jnp.int32)
             x = position[rows]
             # its cell again (the sort's arithmetic on the same positions: the same
             # cell), not a whole-scene array kept through the build
-            first, length = stretches(x, cells_of(x)[0], start)  # (B, 2R) or (B, R)
+            first, length = stretches(x, cells_of(x)[0], start, cmap)  # (B, 2R) or (B, R)
             total = jnp.sum(length, axis=-1)
             most_candidates = jnp.max(jnp.where(real, total, 0))
             if mode == "size":
@@ -535,7 +576,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             out_specs=(split, whole, whole))(idx, position, sorted_cells, run)
 
     # one compile per capacity and layout
-    build_jit = jax.jit(build, static_argnames=("sizes", "mode", "layout"))
+    build_jit = jax.jit(build, static_argnames=("sizes", "mode", "layout", "columns"))
+    occupied_jit = jax.jit(occupied_columns)
 
     def sizes_of(nbrs):
         """(K, candidate slots) of each group of a list's rows."""
@@ -544,29 +586,37 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return ((nbrs.max_occupancy, int(cap)),)
         return ((nbrs.max_occupancy, cap.candidates), (cap.wall_k, cap.wall_candidates))
 
-    def flags(error_code, most, longest, sizes):
+    def flags(error_code, most, longest, sizes, used=None, columns=None):
         err = partition.PartitionError(error_code)
         for m, lng, (k, width) in zip(most, longest, sizes, strict=True):
             err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, m > k)
             err = err.update(PEC.CELL_LIST_OVERFLOW, lng > width)
+        if columns is not None:  # more occupied grid columns than the sorts hold
+            err = err.update(PEC.CELL_LIST_OVERFLOW, used > columns)
         return err
 
     def allocate(position, extra_capacity: int = 0, **_):
         position = jnp.asarray(position)
         groups = groups_of(position.shape[0])
         ones = tuple((1, 1) for _ in groups)
-        most_candidates = build_jit(position, ones, "size")
+        columns = None
+        if n_wall:  # a bend's box is mostly empty: the sorts hold the occupied columns
+            columns = int(int(occupied_jit(position)) * COLUMN_MARGIN) + extra_capacity + 1
+            columns = None if columns >= n_cols else columns
+        most_candidates = build_jit(position, ones, "size", columns=columns)
         margin = CANDIDATE_MARGIN_ONCE if once else CANDIDATE_MARGIN
         widths = [max(int(int(mc) * margin + extra_capacity), 1) for mc in most_candidates]
-        _, most, _ = build_jit(position, tuple((1, w) for w in widths), "count")
+        _, most, _ = build_jit(position, tuple((1, w) for w in widths), "count",
+                               columns=columns)
         # sized as jax-md sizes its rows, so the two builds give the same shapes
         ks = [max(int(int(m) * spec.capacity_multiplier + extra_capacity), 1) for m in most]
         k_all = max(ks)  # the list's columns; wall rows fill their first ks[1]
         sizes = ((k_all, widths[0]),) + tuple(zip(ks[1:], widths[1:], strict=True))
         # on several devices (a mesh), each builds and holds its share of each group
         layout = row_layout(spec, position.shape[0]) if n_wall else None
-        idx, most, longest = build_jit(position, sizes, layout=layout)
-        cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1], layout)
+        idx, most, longest = build_jit(position, sizes, layout=layout, columns=columns)
+        cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1], layout,
+                                                  columns)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
@@ -582,14 +632,17 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         moved = displacement(position, nbrs.reference_position)
         stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
         sizes = sizes_of(nbrs)
-        skipped = jax.eval_shape(sort_by_cell, position)
+        columns = getattr(nbrs.cell_list_capacity, "columns", None)
+        sort = functools.partial(sort_by_cell, columns=columns)
+        skipped = jax.eval_shape(sort, position)
         sorted_cells = jax.lax.cond(
-            stale, sort_by_cell,
+            stale, sort,
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
         idx, most, longest = fill(position, sorted_cells, sizes, "full", nbrs.idx, stale,
                                   getattr(nbrs.cell_list_capacity, "layout", None))
-        error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes).code,
-                          nbrs.error.code)
+        used = sorted_cells[3][1] if columns is not None else None
+        error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes, used,
+                                       columns).code, nbrs.error.code)
         reference = jnp.where(stale, position, nbrs.reference_position)
         return nbrs.set(idx=idx, reference_position=reference,
                         error=partition.PartitionError(error))

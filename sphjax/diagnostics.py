@@ -153,14 +153,42 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
     The particles are deposited ``block`` at a time (``STATION_BLOCK``), so the
     temporaries do not grow with N, nor, as each block is recomputed for a gradient
     (``jax.checkpoint``), those of its gradient; the sums are those of every particle
-    at once, in another order. A station skips a block with no fluid within h of its plane: every
-    node and tap lies in the plane, so no particle of that block reaches one."""
-    pos, vel = particles.position, particles.velocity
-    dtype = pos.dtype
+    at once, in another order. A station skips a block with no fluid within h of its
+    plane: every node and tap lies in the plane, so no particle of that block reaches
+    one. On several devices (``sphjax.sharding``; D dividing N) each device deposits
+    the particles it holds and the sums are added over the devices."""
+    from jax.sharding import PartitionSpec
+
+    from sphjax.sharding import AXIS, row_devices
+
+    dtype = particles.position.dtype
+    n = particles.position.shape[0]
+    columns = (particles.position, particles.velocity,
+               particles.mass / particles.density,
+               eos.pressure(particles.density, params), particles.kind == Kind.FLUID)
+    d = row_devices()
+    if d == 1 or n % d:
+        sums = _sums(st, columns, block, dtype)
+    else:
+        def local(*columns):
+            return jax.lax.psum(_sums(st, columns, block, dtype, varying=True), AXIS)
+
+        sums = jax.shard_map(local, in_specs=(PartitionSpec(AXIS),) * len(columns),
+                             out_specs=PartitionSpec())(*columns)
+    M = st.grid
+    vel_grid = jnp.stack([safe_divide(num, den[:, None]).T.reshape(3, M, M)
+                          for num, den, _, _ in sums])
+    coverage = jnp.stack([den.reshape(M, M) for _, den, _, _ in sums])
+    taps = jnp.stack([safe_divide(tnum, tden) for _, _, tnum, tden in sums])
+    return vel_grid, coverage, taps
+
+
+def _sums(st: StationSpec, columns, block: int, dtype, varying: bool = False):
+    """Each station's (grid numerator, grid denominator, tap numerator, tap denominator)
+    over the particles of ``columns`` (position, velocity, volume, pressure, fluid),
+    ``block`` at a time. ``varying``: inside a ``shard_map``, each device's own sums."""
+    pos = columns[0]
     n = pos.shape[0]
-    fluid = particles.kind == Kind.FLUID
-    vol = particles.mass / particles.density
-    pressure = eos.pressure(particles.density, params)
     frames = [tuple(jnp.asarray(v, dtype) for v in f)
               for f in zip(st.points, st.tangents, st.outers, strict=True)]
     M, A = st.grid, len(bend_mod.CP_AZIMUTHS)
@@ -172,8 +200,7 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
         # with the block before are masked out
         start = jnp.minimum(i * b, n - b)
         fresh = start + jnp.arange(b) >= i * b
-        p, v, vo, pr, f = (jax.lax.dynamic_slice_in_dim(a, start, b)
-                           for a in (pos, vel, vol, pressure, fluid))
+        p, v, vo, pr, f = (jax.lax.dynamic_slice_in_dim(a, start, b) for a in columns)
         f = f & fresh
         out = []
         for (point, tangent, outer), acc in zip(frames, sums, strict=True):
@@ -189,13 +216,12 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
 
     zero = [(jnp.zeros((M * M, 3), dtype), jnp.zeros(M * M, dtype), jnp.zeros(A, dtype),
              jnp.zeros(A, dtype)) for _ in frames]
+    if varying:  # the loop's sums differ between devices
+        from sphjax.sharding import AXIS
+
+        zero = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), zero)
     # a gradient recomputes each block's deposit rather than keeping it for every block
-    sums = jax.lax.fori_loop(0, n_blocks, jax.checkpoint(body), zero)
-    vel_grid = jnp.stack([safe_divide(num, den[:, None]).T.reshape(3, M, M)
-                          for num, den, _, _ in sums])
-    coverage = jnp.stack([den.reshape(M, M) for _, den, _, _ in sums])
-    taps = jnp.stack([safe_divide(tnum, tden) for _, _, tnum, tden in sums])
-    return vel_grid, coverage, taps
+    return jax.lax.fori_loop(0, n_blocks, jax.checkpoint(body), zero)
 
 
 def make_observer(st: StationSpec):

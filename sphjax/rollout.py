@@ -411,6 +411,7 @@ class Runner:
             # the overflowed chunk's outputs go before the larger list is allocated: two
             # (N, K) lists at once would be a device's peak (18 GB each at 16 M particles)
             new_state = new_neighbors = new_acc = None
+            self.neighbors = None  # the chunk's input list (donated, unless not honoured)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
             self.extra_capacity += max(4, per_particle // 2)

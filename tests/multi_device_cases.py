@@ -431,10 +431,49 @@ def local_rows():
     return {name: compare(*g) for name, g in groups.items()}
 
 
+def stations():
+    """The bend's station sampling (``diagnostics.sample``, float32, random velocities) on
+    4 devices, the particles split as a run's state is, against 1 device: the outputs
+    and the gradient of a loss of them with respect to the velocities; and whether the
+    4-device program gathers particle arrays whole (it should not: each device samples
+    the particles it holds)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from sphjax import diagnostics
+
+    scene = sphjax.load(CONFIGS / "bend_re500_cpu.toml", ['run.dtype="float32"',
+                                                          "geometry.resolution=6"])
+    st, params, p = scene.stations, scene.params, scene.particles
+    n = p.n
+    keep = n - n % 4  # the devices divide the particles sampled
+    rng = np.random.default_rng(5)
+    p = jax.tree.map(lambda a: a[:keep], p)
+    p = p._replace(velocity=jnp.asarray(rng.normal(size=(keep, 3)), jnp.float32))
+
+    def loss(v, q):
+        vel, cov, taps = diagnostics.sample(st, params, q._replace(velocity=v), 1000)
+        return jnp.sum(vel**2) + jnp.sum(cov) + jnp.sum(taps), (vel, cov, taps)
+
+    grad = jax.jit(jax.grad(loss, has_aux=True))
+    g1, out1 = grad(p.velocity, p)
+    mesh = sharding.mesh_for(4)
+    with sharding.using(mesh):
+        split = jax.tree.map(lambda a: jax.device_put(a, NamedSharding(
+            mesh, PartitionSpec(sharding.AXIS))), p)
+        g4, out4 = grad(split.velocity, split)
+        hlo = jax.jit(lambda q: diagnostics.sample(st, params, q, 1000)).lower(
+            split).compile().as_text()
+    rel = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+           for a, b in zip(out4, out1, strict=True)]
+    return {"out": rel, "grad": float(np.max(np.abs(np.asarray(g4) - np.asarray(g1)))
+                                      / np.max(np.abs(np.asarray(g1)))),
+            "gathers": hlo.count(" all-gather("), "n": keep}
+
+
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
                                   carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
-                                  resume_walls, uneven_build)}
+                                  resume_walls, uneven_build, stations)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

@@ -128,6 +128,18 @@ def test_each_device_walking_its_own_rows_equals_one_device():
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-12 * g["grad_scale"], name
 
 
+def test_station_sampling_on_4_devices_equals_1_device():
+    """The bend's station sampling on 4 devices, each depositing the particles it holds,
+    the sums added over the devices: the velocity grids, coverage and wall pressures and
+    the gradient of a loss of them equal one device's to float32 round-off (1e-5 of each
+    scale: the sums add in another order), and no particle array is gathered whole."""
+    got = case("stations", x64=False)
+    assert got["n"] > 1000
+    assert max(got["out"]) <= 1e-5, got["out"]
+    assert got["grad"] <= 1e-5, got["grad"]
+    assert got["gathers"] == 0
+
+
 def test_bend_on_4_devices_keeps_kinds_and_positions():
     """The issue's case: the Re 500 bend at resolution 6 to t = 0.28 s (16 steps; 45 s
     for both runs on 2 cores, measured). Its particles move less than a spacing in that

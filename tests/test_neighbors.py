@@ -130,7 +130,10 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
     """``NeighborSpec.wall_rows`` (the bend's default): a mobile row lists what jax-md's
     does, a wall row what jax-md's does less the walls, within its first ``wall_k``
     columns (the rest padding), at allocation and after a rebuild; a wall row or its
-    candidates beyond their own sizes are flagged as overflow, each alone."""
+    candidates beyond their own sizes are flagged as overflow, each alone. The sorts hold
+    the occupied grid columns with headroom (``cell_list.COLUMN_MARGIN``): a particle
+    moved into an empty column is listed as jax-md lists it, and with no headroom the
+    rebuild overflows."""
     import dataclasses
 
     from helpers import load
@@ -167,6 +170,30 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
                         (dataclasses.replace(cap, wall_candidates=8), PEC.CELL_LIST_OVERFLOW)):
         over = jax.jit(new.update)(pos, b.set(cell_list_capacity=small))
         assert int(over.error.code) == int(flag), flag
+
+    # the sorts hold the occupied grid columns only (the bend's box is mostly empty): a
+    # particle moved into a column no particle was in takes one of the headroom's
+    # columns; with none to spare the rebuild overflows
+    grid, _ = cell_list.grid_for(sc.spec.domain, nspec.cutoff + nspec.skin, n=n)
+    size = np.asarray(sc.spec.domain.box) / grid
+    cols = np.floor(np.asarray(pos)[:, :-1] / size[:-1]).astype(int)
+    held = {tuple(c) for c in cols}
+    assert cap.columns is not None and cap.columns < 0.5 * np.prod(grid[:-1])
+    assert len(held) < cap.columns
+    empty = next((i, j) for i in range(grid[0]) for j in range(grid[1])
+                 if (i, j) not in held)
+    away = np.asarray(pos).copy()
+    away[0, :-1] = (np.asarray(empty) + 0.5) * size[:-1]  # a fluid particle (slot 0)
+    away = jnp.asarray(away, pos.dtype)
+    assert sc.particles.kind[0] == Kind.FLUID
+    fine = jax.jit(new.update)(away, new.allocate(pos))
+    assert not bool(fine.did_buffer_overflow)
+    assert neighbour_sets(fine.idx, n)[1:m] == neighbour_sets(
+        jax.jit(ref.update)(away, ref.allocate(pos)).idx, n)[1:m]
+    tight = new.allocate(pos)
+    tight = tight.set(cell_list_capacity=dataclasses.replace(tight.cell_list_capacity,
+                                                             columns=len(held)))
+    assert int(jax.jit(new.update)(away, tight).error.code) == int(PEC.CELL_LIST_OVERFLOW)
 
 
 @pytest.mark.parametrize("dim, n_side", [(2, 12), (3, 8)])
