@@ -51,7 +51,8 @@ def main(argv=None):
     # in the laid-out order each block of slots lies along a short piece of the pipe, so
     # most blocks are near no station; in a random order (as recycling and mixing
     # spread the slots over a long run) every block is near every station
-    shuffled = jax.tree.map(lambda x: x[rng.permutation(n)], p)
+    perm = rng.permutation(n)
+    shuffled = jax.tree.map(lambda x: x[perm], p)
     variants = {f"blocks of {diagnostics.STATION_BLOCK:,}": (diagnostics.STATION_BLOCK, p),
                 f"blocks of {diagnostics.STATION_BLOCK:,}, slots in a random order":
                     (diagnostics.STATION_BLOCK, shuffled),

@@ -132,8 +132,9 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
     columns (the rest padding), at allocation and after a rebuild; a wall row or its
     candidates beyond their own sizes are flagged as overflow, each alone. The sorts hold
     the occupied grid columns with headroom (``cell_list.COLUMN_MARGIN``): a particle
-    moved into an empty column is listed as jax-md lists it, and with no headroom the
-    rebuild overflows."""
+    moved into an empty column is listed as jax-md lists it, with no headroom the
+    rebuild overflows, and the lists equal those of sorts over every column bit for
+    bit."""
     import dataclasses
 
     from helpers import load
@@ -194,6 +195,14 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
     tight = tight.set(cell_list_capacity=dataclasses.replace(tight.cell_list_capacity,
                                                              columns=len(held)))
     assert int(jax.jit(new.update)(away, tight).error.code) == int(PEC.CELL_LIST_OVERFLOW)
+    # the occupied columns in the grid's order keep the sorted order: the same list, bit
+    # for bit, as the sorts over every column of the grid
+    every = tight.set(cell_list_capacity=dataclasses.replace(cap, columns=None))
+    for x in (moved, away):
+        got = jax.jit(new.update)(x, new.allocate(pos))
+        assert not bool(got.did_buffer_overflow)
+        np.testing.assert_array_equal(np.asarray(got.idx),
+                                      np.asarray(jax.jit(new.update)(x, every).idx))
 
 
 @pytest.mark.parametrize("dim, n_side", [(2, 12), (3, 8)])
