@@ -207,7 +207,6 @@ def test_station_frame_turns_with_the_bend(res8):
         assert np.abs(v[k, 1:][:, inside]).max() < 0.03 * U, name
 
 
-
 def test_station_sample_in_blocks_equals_one_block_and_holds_a_block_of_temporaries(res8):
     """Sampling the stations ``block`` particles at a time (the last block shifted back
     over rows already read, stations skipping blocks with no fluid near their plane)
@@ -261,6 +260,7 @@ def test_station_sample_in_blocks_equals_one_block_and_holds_a_block_of_temporar
     g_temp = {blk: grad_at(blk).lower(particles.velocity).compile().memory_analysis()
               .temp_size_in_bytes for blk in (1000, n)}
     assert g_temp[1000] < 0.2 * g_temp[n], g_temp
+
 
 def test_statistics_rms_and_cp_from_running_sums():
     """Two samples U(1 + e) and U(1 - e): mean U, rms e U (eqs. 27-30); the taps at S1 set
