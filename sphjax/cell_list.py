@@ -418,6 +418,11 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding. The
             arrays it reads whole are arguments, as ``map_rows`` passes them. ``walls``:
             wall rows, whose candidates are the mobile particles (never the row's own)."""
+            # flat indices of a block (its candidate slots, stretches and packed rows)
+            # are int32, in every mode
+            if rows.shape[0] * max(k, width, 2 * len(rows_off)) >= 2**31:
+                raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
+                                 f"{max(k, width)} slots exceed int32 indices; lower it")
             rank, every = sorted_cells[:2]
             order, start, pos_s = sorted_cells[2] if walls else every
             cmap = sorted_cells[3][0] if len(sorted_cells) > 3 else None
@@ -461,9 +466,6 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                 return most, most_candidates
             # pack the pairs into the row's K slots (one flat scatter of sorted slots;
             # the particle ids are read for the K kept ones only)
-            if rows.shape[0] * max(k, first.shape[1]) >= 2**31:
-                raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
-                                 f"{k} slots exceed int32 indices; lower it")
             place = row_cumsum(near.astype(jnp.int32)) - 1
             keep = near & (place < k)
             rows_k = rows.shape[0] * k
