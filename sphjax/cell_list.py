@@ -92,8 +92,12 @@ MAX_CELLS_PER_PARTICLE = 4
 #: axis at one place of the others. A bend's bounding box is mostly empty (the paper's
 #: 4.06 M bend occupies 20 % of its 327,362 columns), so its sorts keep their cells'
 #: first places for the occupied columns only; more occupied columns than this at a
-#: rebuild overflow (CELL_LIST_OVERFLOW) and re-allocate, as too many candidates do
-COLUMN_MARGIN = 1.1
+#: rebuild overflow (CELL_LIST_OVERFLOW) and re-allocate, as too many candidates do,
+#: which also widens the rows (the extra capacity is one number), so the headroom is
+#: wide: walled scenes keep their fluid inside the columns their walls span
+COLUMN_MARGIN = 1.5
+#: and at least this many columns more
+COLUMN_EXTRA = 64
 
 #: the direction that splits each pair's two ends in a list with each pair once
 #: (``ahead``): close to the last axis, so that the half space ahead trims a stretch
@@ -422,7 +426,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             # are int32, in every mode
             if rows.shape[0] * max(k, width, 2 * len(rows_off)) >= 2**31:
                 raise ValueError(f"neighbors.block_rows: {rows.shape[0]} rows of "
-                                 f"{max(k, width)} slots exceed int32 indices; lower it")
+                                 f"{max(k, width, 2 * len(rows_off))} slots exceed int32 "
+                                 "indices; lower it")
             rank, every = sorted_cells[:2]
             order, start, pos_s = sorted_cells[2] if walls else every
             cmap = sorted_cells[3][0] if len(sorted_cells) > 3 else None
@@ -603,7 +608,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         ones = tuple((1, 1) for _ in groups)
         columns = None
         if n_wall:  # a bend's box is mostly empty: the sorts hold the occupied columns
-            columns = int(int(occupied_jit(position)) * COLUMN_MARGIN) + extra_capacity + 1
+            columns = (int(int(occupied_jit(position)) * COLUMN_MARGIN) + COLUMN_EXTRA
+                       + extra_capacity)
             columns = None if columns >= n_cols else columns
         most_candidates = build_jit(position, ones, "size", columns=columns)
         margin = CANDIDATE_MARGIN_ONCE if once else CANDIDATE_MARGIN

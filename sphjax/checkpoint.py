@@ -123,12 +123,16 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
 
 
 def _capacity(cap):
-    """A list's ``cell_list_capacity`` as JSON: None, an int, or the three sizes of a
-    ``cell_list.Widths`` (wall rows of their own) as a list."""
+    """A list's ``cell_list_capacity`` as JSON: None, an int, or the sizes of a
+    ``cell_list.Widths`` (wall rows of their own) as a list: candidates, wall
+    candidates, wall columns and the grid columns its sorts hold (-1: every column;
+    checkpoints before it have the first three)."""
     if cap is None:
         return None
     if hasattr(cap, "wall_k"):
-        return [int(cap.candidates), int(cap.wall_candidates), int(cap.wall_k)]
+        columns = getattr(cap, "columns", None)
+        return [int(cap.candidates), int(cap.wall_candidates), int(cap.wall_k),
+                -1 if columns is None else int(columns)]
     return int(cap)
 
 

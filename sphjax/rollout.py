@@ -372,9 +372,11 @@ class Runner:
             self.neighbors = fresh
             return fresh
         if walls:  # the saved sizes, the fresh list's layout over this run's devices
-            cap = dataclasses.replace(fresh.cell_list_capacity, **dict(zip(
-                ("candidates", "wall_candidates", "wall_k"), (int(c) for c in cap),
-                strict=True)))
+            sizes = dict(zip(("candidates", "wall_candidates", "wall_k"),
+                             (int(c) for c in cap[:3]), strict=True))
+            if len(cap) > 3:  # the grid columns its sorts held (older checkpoints: fresh)
+                sizes["columns"] = None if int(cap[3]) < 0 else int(cap[3])
+            cap = dataclasses.replace(fresh.cell_list_capacity, **sizes)
         idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
         layout = row_order(fresh)
         idx = idx if layout is None else layout.from_slots(idx)

@@ -154,18 +154,21 @@ def test_a_walled_scene_resumes_bit_for_bit_with_its_wall_rows_own_columns(tmp_p
     """The open channel (walls, inflow, outflow), whose wall rows list their mobile
     neighbours in columns of their own width: the checkpoint keeps those sizes, the
     resumed run continues bit for bit; a checkpoint from before they existed (one
-    candidate width) resumes on a fresh list."""
+    candidate width) resumes on a fresh list, and one from before the list kept its
+    sorts' grid columns (three sizes) resumes with the fresh list's columns."""
     cfg = str(CONFIGS / "channel_open.toml")
     sets = ["--set", "run.chunk_steps=20", "--set", "output.every_steps=40", "--no-progress"]
     straight, split = tmp_path / "straight", tmp_path / "split"
     assert cli.main(["run", cfg, "--out", str(straight), "--max-steps", "80", *sets]) == 0
     assert cli.main(["run", cfg, "--out", str(split), "--max-steps", "40", *sets]) == 0
-    old = tmp_path / "old"
+    old, three = tmp_path / "old", tmp_path / "three"
     shutil.copytree(split, old)
+    shutil.copytree(split, three)
     with np.load(checkpoint.path_in(split)) as data:
         meta = json.loads(str(data["meta"]))
-    width, wall_width, wall_k = meta["cell_list_capacity"]
+    width, wall_width, wall_k, columns = meta["cell_list_capacity"]
     assert wall_k < meta["max_occupancy"] and wall_width < width
+    assert columns == -1 or columns > 0  # the grid columns its sorts hold (-1: all)
     assert cli.main(["run", "--resume", str(split), "--max-steps", "40", "--no-progress"]) == 0
     a, b = arrays(straight), arrays(split)
     assert int(a["step"]) == int(b["step"]) == 80
@@ -182,3 +185,16 @@ def test_a_walled_scene_resumes_bit_for_bit_with_its_wall_rows_own_columns(tmp_p
     c = arrays(old)
     assert int(c["step"]) == 80
     assert np.allclose(c["particles.position"], a["particles.position"], atol=1e-4)
+    # the format before the grid columns were kept: three sizes; the columns are the
+    # fresh list's, from the saved reference positions, and the run goes on
+    with np.load(checkpoint.path_in(three)) as data:
+        saved = {k: data[k] for k in data.files}
+    meta["cell_list_capacity"] = [width, wall_width, wall_k]
+    saved["meta"] = np.asarray(json.dumps(meta))
+    with open(checkpoint.path_in(three), "wb") as f:
+        np.savez(f, **saved)
+    assert cli.main(["run", "--resume", str(three), "--max-steps", "40",
+                     "--no-progress"]) == 0
+    d = arrays(three)
+    assert int(d["step"]) == 80
+    assert np.allclose(d["particles.position"], a["particles.position"], atol=1e-4)
