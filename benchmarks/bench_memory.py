@@ -19,6 +19,9 @@ the donated list buffers that outputs reuse, and the total, arguments + outputs 
 temporaries - aliased) for ``neighbors.blocked`` = false (whole-list rates) and true
 (rates in blocks of ``--block-rows`` rows).
 
+For a scene with wall rows of their own (the bends) it also prints how many of the
+sorted-cell grid's columns the particles occupy, those its sorts keep cells for.
+
 The list capacity K (slots per row) and the cell capacity are taken from a real
 allocation at ``--capacity-resolution`` (default 14: K = 272, as measured at 10 and 14),
 assumed not to grow with resolution. The whole-list variant needs jax-md's update
@@ -56,6 +59,28 @@ def abstract(x):
     import jax
 
     return jax.ShapeDtypeStruct(x.shape, x.dtype)
+
+
+def occupied_columns(scene) -> str:
+    """How many of the sorted-cell grid's columns (the cells along its last axis at one
+    place of the others) the scene's particles occupy: a list with wall rows of its own
+    keeps its sorts' cells for those only (``cell_list.Widths.columns``)."""
+    import numpy as np
+
+    from sphjax import cell_list
+
+    nb = scene.spec.neighbors
+    pos = np.asarray(scene.particles.position)
+    found = cell_list.grid_for(scene.spec.domain, nb.cutoff + nb.skin, n=len(pos))
+    if found is None:
+        return "no sorted-cell grid"
+    grid = found[0]
+    size = np.asarray(scene.spec.domain.box, float) / grid
+    cells = np.clip(np.floor(pos[:, :-1] / size[:-1]).astype(np.int64), 0, grid[:-1] - 1)
+    held = len(np.unique(np.ravel_multi_index(tuple(cells.T), tuple(grid[:-1]))))
+    total = int(np.prod(grid[:-1]))
+    return (f"{held:,} of the grid's {total:,} columns occupied ({held / total:.0%}), "
+            f"{int(np.prod(grid)) / len(pos):.1f} cells a particle")
 
 
 def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1) -> dict:
@@ -178,6 +203,8 @@ def main(argv=None):
             if mem is None:
                 print(f"| {res} | {n:,} | {blocked} | (no memory analysis) |")
                 continue
+            if blocked and sc.spec.neighbors.wall_rows:  # the grid columns the sorts hold
+                print(f"(resolution {res}: {occupied_columns(sc)})", flush=True)
             per = {key: v / n for key, v in mem.items()}
             print(f"| {res} | {n:,} | {str(blocked).lower()} | {per['argument']:,.0f} | "
                   f"{per['output']:,.0f} | {per['temp']:,.0f} | {per['alias']:,.0f} | "
