@@ -75,9 +75,8 @@ def occupied_columns(scene) -> str:
     if found is None:
         return "no sorted-cell grid"
     grid = found[0]
-    size = np.asarray(scene.spec.domain.box, float) / grid
-    cells = np.clip(np.floor(pos[:, :-1] / size[:-1]).astype(np.int64), 0, grid[:-1] - 1)
-    held = len(np.unique(np.ravel_multi_index(tuple(cells.T), tuple(grid[:-1]))))
+    ids = np.asarray(cell_list.cell_index(scene.spec.domain.box, grid)(pos)[1])
+    held = len(np.unique(ids // int(grid[-1])))  # the build's own cell ids, by column
     total = int(np.prod(grid[:-1]))
     return (f"{held:,} of the grid's {total:,} columns occupied ({held / total:.0%}), "
             f"{int(np.prod(grid)) / len(pos):.1f} cells a particle")

@@ -366,10 +366,14 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         return fill(position, sort_by_cell(position, columns), sizes, mode, into,
                     layout=layout)
 
+    def occupancy(cid):
+        """(the grid column of each cell id ``cid``, (columns,) 1 where one is, else 0)."""
+        col = cid // last
+        return col, jnp.zeros(n_cols, jnp.int32).at[col].set(1)
+
     def occupied_columns(position):
         """The grid columns holding a particle (a scalar)."""
-        col = cells_of(position)[1] // last
-        return jnp.sum(jnp.zeros(n_cols, jnp.int32).at[col].set(1))
+        return jnp.sum(occupancy(cells_of(position)[1])[1])
 
     def sort_by_cell(position, columns=None):
         """(rank, runs of every particle[, runs of the mobile ones][, (cmap, used)]) of
@@ -386,11 +390,10 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         cmap = used = None
         key = cid
         if columns is not None:  # the occupied columns' cells only, in the grid's order
-            col = cid // last
-            occupied = jnp.zeros(n_cols, jnp.int32).at[col].set(1)
+            col, occupied = occupancy(cid)
             place = jnp.cumsum(occupied).astype(jnp.int32)
             used = place[-1]
-            cmap = jnp.where(occupied > 0, place - 1, -1).astype(jnp.int32)
+            cmap = jnp.where(occupied > 0, place - 1, -1)
             # past ``columns`` (an overflow, flagged) the last column's cells take them
             key = jnp.minimum(cmap[col], int(columns) - 1) * last + c[:, -1]
 

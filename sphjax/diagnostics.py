@@ -26,10 +26,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec
 
 from sphjax import bend as bend_mod
 from sphjax import eos, kernels
 from sphjax.safe import safe_divide, safe_sqrt
+from sphjax.sharding import AXIS, row_devices
 from sphjax.state import Kind, Params, SimState
 
 
@@ -157,10 +159,6 @@ def sample(st: StationSpec, params: Params, particles, block: int = STATION_BLOC
     plane: every node and tap lies in the plane, so no particle of that block reaches
     one. On several devices (``sphjax.sharding``; D dividing N) each device deposits
     the particles it holds and the sums are added over the devices."""
-    from jax.sharding import PartitionSpec
-
-    from sphjax.sharding import AXIS, row_devices
-
     dtype = particles.position.dtype
     n = particles.position.shape[0]
     columns = (particles.position, particles.velocity,
@@ -217,8 +215,6 @@ def _sums(st: StationSpec, columns, block: int, dtype, varying: bool = False):
     zero = [(jnp.zeros((M * M, 3), dtype), jnp.zeros(M * M, dtype), jnp.zeros(A, dtype),
              jnp.zeros(A, dtype)) for _ in frames]
     if varying:  # the loop's sums differ between devices
-        from sphjax.sharding import AXIS
-
         zero = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), zero)
     # a gradient recomputes each block's deposit rather than keeping it for every block
     return jax.lax.fori_loop(0, n_blocks, jax.checkpoint(body), zero)
