@@ -34,7 +34,7 @@ from sphjax import config as config_mod
 from sphjax import sharding
 from sphjax.neighbors import rows_by_slot
 from sphjax.scene import enable_float64_if
-from sphjax.state import Particles, SimState
+from sphjax.state import SUMS, Particles, SimState
 
 FORMAT = 1
 FILE_NAME = "checkpoint.npz"
@@ -156,6 +156,8 @@ def load(directory: str | Path) -> Checkpoint:
         enable_float64_if(meta["config"]["run"]["dtype"])
         particles = Particles(**{f: jnp.asarray(arrays[f"particles.{f}"])
                                  for f in Particles._fields})
+        if "sum_error" not in arrays:  # written before the running sums were compensated
+            arrays["sum_error"] = np.zeros(len(SUMS), arrays["time"].dtype)
         fields = {f: jnp.asarray(arrays[f]) for f in SimState._fields if f != "particles"}
         state = SimState(particles=particles, **fields)
         neighbors = {

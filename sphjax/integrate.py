@@ -9,7 +9,7 @@ from sphjax.neighbors import make_space
 from sphjax.physics.rates import Rates, fluid_mask
 from sphjax.safe import safe_divide, safe_norm, safe_sqrt
 from sphjax.spec import Spec
-from sphjax.state import Kind, Params, SimState
+from sphjax.state import Kind, Params, SimState, add_to_sums
 
 #: accelerations (m/s^2) below this set no force bound on dt (sqrt(h / a) would be over
 #: 3e4 s for h = 1 mm): it keeps h / a**2 and its gradient finite in float32
@@ -99,14 +99,14 @@ def floor_wall_density(params: Params, state: SimState) -> SimState:
 
 def _next_state(state: SimState, particles, dt) -> SimState:
     p = state.particles
-    return state._replace(
+    state = state._replace(
         particles=particles,
         velocity_prev=p.velocity,
         density_prev=p.density,
-        time=state.time + dt,
         step=state.step + 1,
         dt=dt,
     )
+    return add_to_sums(state, time=dt)
 
 
 def _move(spec: Spec, particles, velocity, density, displacement, fluid):

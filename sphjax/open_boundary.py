@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from sphjax.safe import safe_divide, safe_sqrt
 from sphjax.spec import OpenSpec, Spec
-from sphjax.state import Kind, Params, SimState, Status
+from sphjax.state import Kind, Params, SimState, Status, add_to_sums
 
 
 def inlet_distance(open_spec: OpenSpec, position):
@@ -206,10 +206,10 @@ def recycle(spec: Spec, params: Params, state: SimState,
         particles=particles,
         velocity_prev=jnp.where(changed | inflow[:, None], velocity, velocity_prev),
         density_prev=jnp.where(changed[:, 0] | inflow, density, state.density_prev),
-        mass_in=state.mass_in + jnp.sum(jnp.where(crossed, p.mass, 0.0)),
-        mass_out=state.mass_out + jnp.sum(jnp.where(to_outflow, p.mass, 0.0))
-        - jnp.sum(jnp.where(to_fluid, p.mass, 0.0)),
     )
+    state = add_to_sums(state, mass_in=jnp.sum(jnp.where(crossed, p.mass, 0.0)),
+                        mass_out=jnp.sum(jnp.where(to_outflow, p.mass, 0.0))
+                        - jnp.sum(jnp.where(to_fluid, p.mass, 0.0)))
     status = (jnp.where(short_feed, Status.RESERVOIR_EMPTY, 0)
               | jnp.where(short_park, Status.PARKING_FULL, 0)).astype(jnp.int32)
     return state, status

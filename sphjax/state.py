@@ -120,6 +120,10 @@ class SimState(NamedTuple):
     fail_step, fail_particle: where the first guard fired (-1 if none).
     mass_in, mass_out: fluid mass that has crossed the inlet and (net) the outlet plane
       since the start (kg; zero without open boundaries).
+    sum_error: (3,) what rounding has so far left out of time, mass_in and mass_out
+      (``SUMS``), carried into their next increment (``add_to_sums``): a float32 run of
+      5e4 steps at a fixed dt would otherwise round every step's addition to the time
+      the same way, and end up to 0.2 % off.
     """
 
     particles: Particles
@@ -133,6 +137,7 @@ class SimState(NamedTuple):
     fail_particle: jax.Array
     mass_in: jax.Array
     mass_out: jax.Array
+    sum_error: jax.Array
 
     @classmethod
     def create(cls, particles: Particles) -> SimState:
@@ -149,4 +154,33 @@ class SimState(NamedTuple):
             fail_particle=-jnp.ones((), jnp.int32),
             mass_in=jnp.zeros((), dtype),
             mass_out=jnp.zeros((), dtype),
+            sum_error=jnp.zeros(len(SUMS), dtype),
         )
+
+
+#: the running sums of a ``SimState`` added with compensation, in ``sum_error``'s order
+SUMS = ("time", "mass_in", "mass_out")
+
+
+def add_to_sums(state: SimState, **increments) -> SimState:
+    """``state`` with the running sums named (of ``SUMS``) increased by the increments
+    given, by Kahan's compensated summation: each increment first takes back what the
+    last addition to its sum rounded away (``sum_error``), and what this addition rounds
+    away is kept for the next. The sum stays within about one rounding of the exact sum
+    of the increments, however many steps, where a plain float32 sum drifts by up to
+    half a rounding of the total a step. (XLA keeps the order of floating-point
+    operations, so ``(new - old) - y`` is not simplified to zero.)"""
+    error = state.sum_error
+    out = {}
+    for i, name in enumerate(SUMS):
+        if name not in increments:
+            continue
+        old = getattr(state, name)
+        y = jnp.asarray(increments.pop(name), old.dtype) - error[i]
+        new = old + y
+        error = error.at[i].set((new - old) - y)
+        out[name] = new
+    if increments:
+        raise TypeError(f"add_to_sums: {sorted(increments)} are not running sums; "
+                        f"those are {SUMS}")
+    return state._replace(sum_error=error, **out)

@@ -134,7 +134,9 @@ def test_keys_lists_the_checkpoint_key(capsys):
 def test_a_checkpoint_from_before_a_new_key_loads_with_its_default(tmp_path):
     """A checkpoint's stored config lacks keys added to sphjax after it was written (here
     the artificial_stress section, dropped from the meta by hand): ``checkpoint.load``
-    fills in their defaults, so ``scene.build(ck.config, ck.source)`` still works."""
+    fills in their defaults, so ``scene.build(ck.config, ck.source)`` still works. One
+    from before the running sums were compensated (no ``sum_error``, dropped by hand)
+    loads with nothing left out of them."""
     run = tmp_path / "run"
     assert cli.main(["run", SCENE, "--out", str(run), "--max-steps", "50", *SETS]) == 0
     path = checkpoint.path_in(run)
@@ -143,9 +145,12 @@ def test_a_checkpoint_from_before_a_new_key_loads_with_its_default(tmp_path):
     meta = json.loads(str(content["meta"]))
     del meta["config"]["artificial_stress"]
     content["meta"] = np.asarray(json.dumps(meta))
+    assert content.pop("sum_error").shape == (3,)
     np.savez(path, **content)
     ck = checkpoint.load(run)
     assert ck.config["artificial_stress"] == {"epsilon": 0.2}
+    assert ck.state.sum_error.dtype == ck.state.time.dtype
+    assert np.array_equal(np.asarray(ck.state.sum_error), np.zeros(3))
     sc = scene.build(ck.config, ck.source)
     assert float(sc.params.artificial_stress) == pytest.approx(0.2)
 

@@ -94,3 +94,49 @@ def test_run_ends_exactly_at_end_time():
     end = sphjax.Runner(scene.spec, chunk_steps=7).run(scene.params, scene.initial_state(),
                                                         scene.end_time)
     assert float(end.time) == pytest.approx(0.0123, rel=1e-6)
+
+
+def test_running_sums_are_compensated_in_float32():
+    """54,000 float32 additions of dt = 3.7e-5 s (about the paper's Re 43,000 run at its
+    fixed step): a plain sum rounds each addition the same way and ends 7,774 units in
+    the last place (9.3e-4 s) short of 54,000 dt (measured with NumPy); the compensated
+    sum (``add_to_sums``) ends within one. mass_out's increments change sign, as the
+    outflow's bookings do (in and back out), and stay within one unit too."""
+    import jax
+
+    from sphjax.state import add_to_sums
+
+    n, dt = 54_000, np.float32(3.7e-5)
+    rng = np.random.default_rng(0)
+    dm = rng.uniform(-1.0, 3.0, n).astype(np.float32) * np.float32(1e-3)
+    z = jnp.zeros((1, 2), jnp.float32)
+    state = sphjax.SimState.create(sphjax.Particles(z, z, z[:, 0], z[:, 0],
+                                                    jnp.zeros(1, jnp.int32)))
+
+    def body(s, m):
+        return add_to_sums(s, time=dt, mass_out=m), None
+
+    end, _ = jax.jit(lambda s: jax.lax.scan(body, s, jnp.asarray(dm)))(state)
+    assert end.time.dtype == jnp.float32 and end.mass_out.dtype == jnp.float32
+    exact_t = n * float(dt)
+    exact_m = float(np.sum(dm.astype(np.float64)))
+    assert abs(float(end.time) - exact_t) <= np.spacing(np.float32(exact_t))
+    assert abs(float(end.mass_out) - exact_m) <= np.spacing(np.float32(exact_m))
+    plain = np.float32(0)  # what the sum was before: far outside that bound
+    for _ in range(n):
+        plain = np.float32(plain + dt)
+    assert abs(float(plain) - exact_t) > 1000 * np.spacing(np.float32(exact_t))
+    with pytest.raises(TypeError, match="step"):
+        add_to_sums(state, step=1)
+
+
+def test_float32_run_keeps_time_the_sum_of_its_steps():
+    """A float32 run of 400 fixed steps of 1e-3 s: the state's time is 400 dt to one unit
+    in the last place (a plain float32 sum of the steps ends 54 units short)."""
+    scene = load("taylor_green", "geometry.resolution=16", 'run.dtype="float32"',
+                 "time.dt=0.001", "time.end_time=10.0")
+    runner = sphjax.Runner(scene.spec, chunk_steps=400)
+    end = runner.advance(scene.params, runner.place(scene.initial_state()), 10.0)
+    assert int(end.step) == 400 and end.time.dtype == jnp.float32
+    exact = 400 * float(np.float32(1e-3))
+    assert abs(float(end.time) - exact) <= np.spacing(np.float32(exact))
