@@ -15,9 +15,7 @@ chunk on one device (arguments + outputs + temporaries - aliased, as
 time, s/step of ``--steps``-step chunks (median of ``--repeats``, after one warm-up
 chunk), and the share of the step's device time in collectives (all-gather, all-reduce,
 collective-permute, all-to-all; from one profiled chunk). ``--weak``: the same box with
-about ``devices`` times the particles on ``devices`` devices. ``--split-list``: the
-neighbour list split by rows even where blocked rates walk a list with each pair once
-(the runner holds it whole there; this shows why).
+about ``devices`` times the particles on ``devices`` devices.
 Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
 particles), ``bend`` (``configs/bend_re43000_cpu.toml``) and ``bend:blocked`` (the same
 with its rates in blocks of 4,096 rows, the layout ``neighbors.blocked = "auto"`` takes
@@ -80,8 +78,7 @@ def collective_share(runner, params, state, out: Path) -> float:
     return coll / max(sum(total.values()), 1)
 
 
-def measure(case: str, devices: int, steps: int, repeats: int,
-            split_list: bool = False) -> dict:
+def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -94,8 +91,6 @@ def measure(case: str, devices: int, steps: int, repeats: int,
     runner.allocate(state)
     n = state.particles.n
     state = runner.place(state)  # laid out as the chunk's outputs
-    if split_list:  # the list split by rows even where the rates are blocked
-        runner.neighbors = sharding.place(runner.neighbors, runner.mesh, n)
     t0 = time.perf_counter()
     with sharding.using(runner.mesh):
         exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
@@ -136,10 +131,6 @@ def main(argv=None):
     ap.add_argument("--weak", nargs="*", default=[])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--split-list", action="store_true",
-                    help="split the neighbour list by rows even where blocked rates "
-                         "walk a list with each pair once (the runner holds it whole "
-                         "there)")
     a = ap.parse_args(argv)
     print(f"{jax.device_count()} {jax.default_backend()} devices "
           f"({jax.devices()[0].device_kind}); float32, x64 "
@@ -150,7 +141,7 @@ def main(argv=None):
     rows = [(c, d) for c in a.cases for d in a.devices]
     rows += [(weak_case(c, d), d) for c in a.weak for d in a.devices]
     for c, d in rows:
-        r = measure(c, d, a.steps, a.repeats, a.split_list)
+        r = measure(c, d, a.steps, a.repeats)
         lo, hi = r["spread"]
         print(f"| {r['case']} | {r['n']:,} | {d} | {r['bytes_per_particle']:,.0f} | "
               f"{r['temp_per_particle']:,.0f} | {r['compile_s']:.1f} | "

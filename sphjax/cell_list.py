@@ -484,6 +484,11 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return out, most, most_candidates
 
         groups = groups_of(n)
+        d = row_devices()
+        if layout is None and mode == "full" and not n_wall and d > 1 and n % d == 0:
+            # rows in slot order, split evenly: each device builds the rows it holds too
+            # (writing blocks into a split list from outside would gather it whole)
+            layout = RowLayout(n, n, d)
         if layout is not None:  # each device builds the rows it holds
             if row_devices() != layout.d:
                 raise ValueError(f"a neighbour list laid out for {layout.d} devices "

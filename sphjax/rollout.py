@@ -338,13 +338,6 @@ class Runner:
             return self.neighbor_fn.allocate(self._placed(position, True),
                                              extra_capacity=extra_capacity)
 
-    def _list_split(self) -> bool:
-        """Whether the list's rows are split over the devices between chunks: blocked
-        rates with each pair once slice the list's rows block by block, which a list
-        split over the devices would have to gather whole, so it stays whole on each
-        (measured, docs/multi_device.md); with both ends each device walks its own."""
-        return not (self.spec.neighbors.blocked and self.spec.neighbors.once)
-
     def _placed(self, a, split: bool):
         """The array ``a`` (N, ...) on the runner's devices: split by rows
         (``split``) or whole on each (``sharding.place``); on the default device
@@ -384,7 +377,7 @@ class Runner:
         # device at a time (the fresh list gives the sizes, layout and functions only)
         fresh = fresh.set(idx=None)
         self.neighbors = fresh.set(
-            idx=self._placed(idx, self._list_split()),
+            idx=self._placed(idx, True),
             reference_position=ref,
             error=type(fresh.error)(jnp.asarray(saved["error"])),
             max_occupancy=int(saved["max_occupancy"]),
@@ -435,8 +428,7 @@ class Runner:
             return state
         n = state.particles.n
         self.check_split(state)
-        rows = n if self._list_split() else None
-        self.neighbors = sharding.place(self.neighbors, self.mesh, rows)
+        self.neighbors = sharding.place(self.neighbors, self.mesh, n)  # split by rows
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 
@@ -456,8 +448,7 @@ class Runner:
         if open_scene and not resumed and int(state.step) == 0:  # on every process: a
             reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))  # global state
         if sharding.is_lead():
-            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir,
-                                 self._list_split())
+            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
 
     def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report

@@ -4,11 +4,13 @@ A run with ``run.devices = D`` (``Runner(devices=D)``, or ``with on(D):`` around
 ``simulate`` and its gradients) traces the same step as a one-device run, under a mesh
 of D devices with one axis, ``AXIS``. The strategy (``sphjax.physics.strategy``) puts
 one constraint on the list it walks: its rows are split over that axis
-(``split_rows``), or, for blocked rates on a list with both ends, each device walks the
-rows it holds (``strategy.by_local_rows``). XLA's SPMD partitioner does the rest: each
-device evaluates the pairs of its N / D rows, the per-pair temporaries (most of a step's memory) are
-divided by D, and the per-particle columns a device's pairs read are gathered from the
-others by collectives XLA inserts. In cell order (``neighbors.reorder``) a device's
+(``split_rows``), or, for blocked rates, each device walks the rows it holds
+(``strategy.by_local_rows``; ``by_local_blocks_once`` for a list with each pair once,
+whose sums of every particle are added over the devices once a pass). XLA's SPMD
+partitioner does the rest: each device evaluates the pairs of its N / D rows, the
+per-pair temporaries (most of a step's memory) are divided by D, and the per-particle
+columns a device's pairs read are gathered from the others by collectives XLA
+inserts. In cell order (``neighbors.reorder``) a device's
 rows are a slab of space.
 
 Where the walls have rows of their own and blocked rates walk the list
@@ -180,10 +182,10 @@ def warn_unsplit(spec, devices: int) -> None:
                       "split over the devices; the rates are", stacklevel=3)
 
 
-def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None,
-                list_split: bool = True) -> None:
-    """Warn that ``devices`` do not divide the ``n`` particles, so the state (and the list,
-    where it would be split: ``list_split``) is held whole on every device (JAX places
+def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None
+                ) -> None:
+    """Warn that ``devices`` do not divide the ``n`` particles, so the state and the list
+    are held whole on every device (JAX places
     only even splits): its memory does not fall with the device count. An open scene's
     reservoir (``open.reservoir``; ``reservoir``: its size at the start of a new run,
     None where unknown or resumed) can take the slots that make the count divisible."""
@@ -199,9 +201,9 @@ def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = 
                "checkpoint resumes only into a scene of its own particle count")
     else:
         fix = f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}"
-    held = "the state and the list are" if list_split else "the state is"
     warnings.warn(f"run.devices: {devices} devices do not divide the {n:,} particles, so "
-                  f"{held} held whole on every device; {fix}", stacklevel=3)
+                  f"the state and the list are held whole on every device; {fix}",
+                  stacklevel=3)
 
 
 def mesh_for(devices) -> Mesh | None:

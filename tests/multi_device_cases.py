@@ -431,6 +431,58 @@ def local_rows():
     return {name: compare(*g) for name, g in groups.items()}
 
 
+def once_rates():
+    """The rates of a list holding each pair once, in blocks, on 4 devices (each walking
+    the rows it holds: ``strategy.by_local_blocks_once``) against 1 (float64): the 2D
+    Taylor-Green vortex at res 32 from a disordered start (N = 1,024, 256 rows a device
+    in blocks of 25), its density rate, acceleration and signal speed (a maximum over
+    each particle's pairs), and the gradient of a loss of all three with respect to the
+    velocities; and whether the 4-device list was split."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from sphjax.physics.rates import make_rates
+
+    scene = sphjax.load(CONFIGS / "taylor_green.toml",
+                        ["geometry.resolution=32", 'run.dtype="float64"',
+                         "neighbors.block_rows=100"])
+    spec = scene.spec
+    assert spec.neighbors.once and spec.neighbors.blocked
+    p = scene.particles
+    rng = np.random.default_rng(1)
+    p = p._replace(velocity=p.velocity + 0.05 * rng.standard_normal(p.velocity.shape),
+                   density=p.density * (1 + 0.01 * rng.standard_normal(p.n)))
+    nbrs = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
+    rates = make_rates(spec)
+
+    def outputs(v, idx):
+        r = rates(scene.params, p._replace(velocity=v), idx, None)
+        return r.density_rate, r.acceleration, r.signal_speed
+
+    def loss(v, idx):
+        drho, acc, c = outputs(v, idx)
+        return jnp.sum(drho**2) + jnp.sum(acc**2) + jnp.sum(c**2)
+
+    want = outputs(p.velocity, nbrs.idx)
+    g_want = jax.grad(loss)(p.velocity, nbrs.idx)
+    mesh = sharding.mesh_for(4)
+    with sharding.using(mesh):
+        split = jax.device_put(nbrs.idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
+        got = jax.jit(outputs)(p.velocity, split)
+        g_got = jax.jit(jax.grad(loss))(p.velocity, split)
+        hlo = jax.jit(outputs).lower(p.velocity, split).compile().as_text()
+    whole_list = f"s32[{p.n},{nbrs.idx.shape[1]}]"  # the list's shape in XLA's text
+    out = {"split": not split.sharding.is_fully_replicated,
+           "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
+           "grad_scale": float(np.max(np.abs(g_want))),
+           "all_gathers_of_the_list": sum("all-gather" in line and whole_list in line
+                                          for line in hlo.splitlines())}
+    for name, a, b in zip(("density_rate", "acceleration", "signal_speed"), got, want,
+                          strict=True):
+        out[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+        out[f"{name}_scale"] = float(np.max(np.abs(np.asarray(b))))
+    return out
+
+
 def stations():
     """The bend's station sampling (``diagnostics.sample``, float32, random velocities) on
     4 devices, the particles split as a run's state is, against 1 device: the outputs
@@ -473,7 +525,7 @@ def stations():
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
                                   carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
-                                  resume_walls, uneven_build, stations)}
+                                  resume_walls, uneven_build, stations, once_rates)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

@@ -48,9 +48,10 @@ def test_taylor_green_on_4_devices_equals_1_device():
                                                                "whole", "blocked_both")
                    for d in (1, 4))
     assert not got["warned_uneven_uneven_1"]
-    # the list too, except where blocked rates walk a list holding each pair once
+    # the list too, also where blocked rates walk a list holding each pair once (each
+    # device walks the rows it holds: ``strategy.by_local_blocks_once``)
     assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
-    assert not got["list_split_float64_4"]
+    assert got["list_split_float64_4"] and got["list_split_float32_4"]
     # and a device's temporaries fell (measured: 0.26 of 1 device's with blocked rates,
     # 0.20 whole-list): nothing split would keep them
     for name in ("float64", "whole", "blocked_both"):
@@ -76,8 +77,6 @@ def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
                       r"particles, so the state and the list are held whole on every "
                       r"device; set open.reservoir = 1004 \(it is 1000\)"):
         sharding.warn_uneven(16_303_772, 8, True, 1000)
-    with pytest.warns(UserWarning, match=r"so the state is held whole"):  # a list held
-        sharding.warn_uneven(16_303_772, 8, True, 1000, list_split=False)  # whole anyway
     # resumed (its reservoir's size unknown): for a new run, as a checkpoint keeps its count
     with pytest.warns(UserWarning, match=r"for a new run, raise open.reservoir by 4 .*"
                       r"resumes only into a scene of its own particle count"):
@@ -126,6 +125,19 @@ def test_each_device_walking_its_own_rows_equals_one_device():
         assert g["rows_equal"], name
         assert g["scale"] > 0 and g["sum"] <= 1e-13 * g["scale"], name
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-12 * g["grad_scale"], name
+
+
+def test_a_once_list_walked_by_each_device_equals_one_device():
+    """Blocked rates on a list holding each pair once, split over 4 devices (each walks
+    the rows it holds and the sums of every particle are added over the devices once a
+    pass): the density rate, acceleration and signal speed (a maximum) as on one device,
+    and the gradient through all three (float64: the same pairs added in another order,
+    measured within a few ulps); the list is split and never gathered whole."""
+    got = case("once_rates")
+    assert got["split"] and got["all_gathers_of_the_list"] == 0
+    for name in ("density_rate", "acceleration", "signal_speed"):
+        assert got[f"{name}_scale"] > 0 and got[name] <= 1e-12 * got[f"{name}_scale"], name
+    assert got["grad_scale"] > 0 and got["grad"] <= 1e-11 * got["grad_scale"]
 
 
 def test_station_sampling_on_4_devices_equals_1_device():

@@ -188,6 +188,7 @@ class Tape:
         self.n = n
         self.replaying = replaying
         self.taken = []
+        self.ops = []  # recording: each accumulator's ops ("sum" or "max"), in call order
 
     def next(self):
         value = self.given[len(self.taken)]
@@ -212,6 +213,7 @@ class Tape:
             kw = dict(mode="drop", wrap_negative_indices=False)
             return at_b.add(flat, **kw) if o == "sum" else at_b.max(flat, **kw)
 
+        self.ops.append(ops)
         if self.given is None:
             acc = jax.tree.map(lambda o, row, pair: add(o, None, row, pair), ops, rows, other)
         else:

@@ -21,8 +21,9 @@ neighbours; a ``Strategy`` says *how* the list is walked:
 
 * several devices (``run.devices``, ``sphjax.sharding``): the rows a pass walks are
   split over the device mesh the step is traced under and XLA's partitioner does the
-  rest, except for blocked rates on a list with both ends, where each device walks the
-  rows of the list it holds (``by_local_rows``, a ``shard_map``).
+  rest, except for blocked rates, where each device walks the rows of the list it holds
+  (``by_local_rows`` with both ends, ``by_local_blocks_once`` with each pair once, its
+  sums added over the devices once a pass; each a ``shard_map``).
 
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
@@ -280,6 +281,85 @@ def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
     return out
 
 
+def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
+                         shared: tuple):
+    """``by_blocks_once`` where the list's rows are split over the devices of the mesh
+    (``sharding.row_devices``; D divides N): each device records the blocks of the rows
+    it holds (``jax.shard_map``) into accumulators of every particle (a pair's other
+    end may be anywhere), which are added over the devices once before the one replay
+    (``psum``; a maximum as a sum of each entry from the first device that holds it, as
+    ``pmax`` has no derivative).
+    So the list is never gathered (each device holds N / D of its rows), a device's pair
+    temporaries are those of ``block`` / D rows, and the collectives are one reduction
+    of each sum a pass, not one a block. ``fn(ctx, *shared)`` (a term fold);
+    ``block_context(idx_block, rows, tape, *shared)``: the ``PairContext`` of a block of
+    the list's rows (their slots ``rows``, N for a row an earlier block did);
+    ``replay_context(tape)``: as ``by_blocks_once``'s. Off a mesh, or where D does not
+    divide N, it is ``by_blocks_once``."""
+    from jax.sharding import PartitionSpec
+
+    from sphjax.sharding import AXIS
+
+    d, n = row_devices(), idx.shape[0]
+    if d == 1 or n % d:
+        def context(first, rows, tape):
+            ib = jax.lax.dynamic_slice_in_dim(idx, first, rows.shape[0], axis=0)
+            # on a mesh D does not divide N: the partitioner splits a block's rows
+            return block_context(split_rows(ib), split_rows(rows), tape, *shared)
+
+        return by_blocks_once(lambda ctx: fn(ctx, *shared), context, n, block,
+                              replay_context)
+    local_n = n // d
+    rows_a_block, n_blocks = even_blocks(local_n, -(-block // d))
+    ops = []  # each accumulator's ops, found when the loop's body is traced
+
+    def local(idx_l, *shared):
+        # made per device outside the loop, so that a gradient's sum over the devices
+        # (this cast's transpose) runs once, on every device
+        shared = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shared)
+        slot0 = jax.lax.axis_index(AXIS).astype(jnp.int32) * local_n
+
+        def record(i, given):
+            done = (i * rows_a_block).astype(jnp.int32)  # own rows of the blocks before
+            first = jnp.minimum(done, local_n - rows_a_block).astype(jnp.int32)
+            at = first + jnp.arange(rows_a_block, dtype=jnp.int32)
+            rows = jnp.where(at < done, n, slot0 + at)  # an earlier block's: padding
+            ib = jax.lax.dynamic_slice_in_dim(idx_l, first, rows_a_block, axis=0)
+            tape = Tape(given, rows, n)
+            fn(block_context(ib, rows, tape, *shared), *shared)
+            if not ops:
+                ops.extend(tape.ops)
+            return tape.taken
+
+        shapes = jax.eval_shape(lambda: record(jnp.int32(0), None))
+        init = jax.tree.map(lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype), (AXIS,),
+                                                    to="varying"), shapes)
+        totals = jax.lax.fori_loop(0, n_blocks, record, init)
+
+        k = jax.lax.axis_index(AXIS)
+
+        def over_devices(o, a):
+            if o == "sum":
+                return jax.lax.psum(a, AXIS)
+            # the maximum as a sum: each entry from the first device that holds it (a
+            # gradient flows to that one; pmax itself has no derivative)
+            top = jax.lax.pmax(jax.lax.stop_gradient(a), AXIS)
+            holder = jax.lax.pmin(jnp.where(jax.lax.stop_gradient(a) == top, k, d), AXIS)
+            return jax.lax.psum(jnp.where(holder == k, a, jnp.zeros_like(a)), AXIS)
+
+        return [jax.tree.map(over_devices, o, a) for o, a in zip(ops, totals, strict=True)]
+
+    split, whole = PartitionSpec(AXIS), PartitionSpec()
+    totals = jax.shard_map(local, in_specs=(split,) + jax.tree.map(lambda _: whole, shared),
+                           out_specs=whole)(idx, *shared)
+    tape = Tape(totals, replaying=True)
+    out = fn(replay_context(tape), *shared)
+    if len(tape.taken) != len(totals):  # a term summed outside sum_of / max_of
+        raise ValueError(f"a once term's sums were recorded {len(totals)} times and "
+                         f"replayed {len(tape.taken)} times")
+    return out
+
+
 def why_not_once(spec) -> str | None:
     """Why this scene's list cannot hold each pair once (``neighbors.pairs``), or None."""
     from sphjax import cell_list
@@ -395,7 +475,7 @@ class Evaluation:
             return on(self._pairs(self.idx[at], rows, key=group))
         lo, count = (self.m, s.n_wall) if group == Group.WALL else (0, self.m)
         if s.blocked and s.once:  # no row groups: the group is every row
-            return self._blocks_once(lambda ctx: fn(ctx, params), fields, final)
+            return self._blocks_once(fn, fields, final, params)
         columns = self.wall_k if group == Group.WALL else None
         if s.blocked:  # on several devices each walks the rows it holds
 
@@ -409,15 +489,12 @@ class Evaluation:
         return on(self._pairs(self.idx[lo:lo + count, :columns], jnp.arange(lo, lo + count),
                               key=key))
 
-    def _blocks_once(self, fn, fields: Fields, final: bool) -> Contribution:
+    def _blocks_once(self, fn, fields: Fields, final: bool, params) -> Contribution:
         s, n, p = self.s, self.n, self.particles
 
-        def block_context(first, rows, tape):
-            ib = jax.lax.dynamic_slice_in_dim(self.idx, first, rows.shape[0], axis=0)
-            # as self._pairs, a run over several devices splits the rows between them
-            ib, rows = split_rows(ib), split_rows(rows)
-            return block_pair_context(s.spec, ib, rows, p, fields, self.displacement,
-                                      s.with_kind, n, final, tape)
+        def block_context(ib, rows, tape, particles, fields, params):
+            return block_pair_context(s.spec, ib, rows, particles, fields,
+                                      self.displacement, s.with_kind, n, final, tape)
 
         def replay_context(tape):
             none = jnp.zeros((n, 0), p.position.dtype)  # no pairs: the sums are taped
@@ -429,7 +506,10 @@ class Evaluation:
                 eps_factor=s.spec.eps_factor, n=n, particles=p, fields=fields,
                 once=True, tape=tape)
 
-        return by_blocks_once(fn, block_context, n, s.block_rows, replay_context)
+        # on several devices each walks the rows of the list it holds
+        return by_local_blocks_once(lambda ctx, _p, _f, prm: fn(ctx, prm), block_context,
+                                    self.idx, s.block_rows, replay_context,
+                                    (p, fields, params))
 
     def _put(self, group: Group, base, values):
         """``base`` with the rows of ``group`` set to ``values`` (R, ...)."""
