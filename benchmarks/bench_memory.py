@@ -109,9 +109,7 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1)
     cap = nbrs.cell_list_capacity
     if mesh is not None and hasattr(cap, "layout"):  # as an allocation on the mesh lays it
         cap = dataclasses.replace(cap, layout=sharding.row_layout(spec.neighbors, n, devices))
-    once_blocked = spec.neighbors.blocked and spec.neighbors.once  # held whole (Runner)
-    nbrs = nbrs.set(idx=(jax.ShapeDtypeStruct((n, k), jnp.int32) if once_blocked and mesh
-                         else like((n, k), jnp.int32)),
+    nbrs = nbrs.set(idx=like((n, k), jnp.int32),
                     reference_position=like((n, spec.dim), scene.particles.position.dtype),
                     cell_list_capacity=cap)
     state = jax.tree.map(lambda x: like(x.shape, x.dtype), scene.initial_state())

@@ -362,7 +362,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         most candidates), each per group; "full": (idx (N, K), the same), written block
         by block into ``into`` (the previous list, whose buffer the new one reuses: no
         second N x K array) or a fresh array, its rows in ``layout``
-        (``sharding.RowLayout``; None: by slot); ``columns``: as ``sort_by_cell``."""
+        (``sharding.RowLayout``; None: by slot, each device building its own rows where
+        the mesh's devices divide N and there are no wall rows); ``columns``: as
+        ``sort_by_cell``."""
         return fill(position, sort_by_cell(position, columns), sizes, mode, into,
                     layout=layout)
 

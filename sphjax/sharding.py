@@ -248,8 +248,11 @@ class RowLayout:
     """The list's rows over ``d`` devices when a scene has wall rows of their own: each
     device's N / d rows are its share of the mobile rows and then its share of the wall
     rows, every share within one row of the others, so that each device walks as many
-    mobile rows and as many wall rows as any other. The state keeps its slots (mobile
-    ``0 .. m - 1``, walls ``m .. n - 1``); only the list's rows are in this order.
+    mobile rows and as many wall rows as any other. With ``m = n`` (no wall rows) it is
+    the slot order itself, device k holding rows k N / d .. (k + 1) N / d - 1: how
+    ``cell_list`` has each device build its own rows of such a list. The state keeps its
+    slots (mobile ``0 .. m - 1``, walls ``m .. n - 1``); only the list's rows are in this
+    order.
 
     Share k of the mobile slots is ``mobile_start[k] .. + mobile_rows[k] - 1``, held at
     the device's first ``mobile_rows[k]`` rows; its wall share follows. Every map is

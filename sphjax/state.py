@@ -121,9 +121,10 @@ class SimState(NamedTuple):
     mass_in, mass_out: fluid mass that has crossed the inlet and (net) the outlet plane
       since the start (kg; zero without open boundaries).
     sum_error: (3,) what rounding has so far left out of time, mass_in and mass_out
-      (``SUMS``), carried into their next increment (``add_to_sums``): a float32 run of
-      5e4 steps at a fixed dt would otherwise round every step's addition to the time
-      the same way, and end up to 0.2 % off.
+      (``SUMS``; the exact sum less the stored one), carried into their next increment
+      (``add_to_sums``): a float32 run at a fixed dt would otherwise round every step's
+      addition to the time the same way (the paper's 54,000 steps of 3.7e-5 s would end
+      9.3e-4 s short).
     """
 
     particles: Particles
@@ -164,21 +165,24 @@ SUMS = ("time", "mass_in", "mass_out")
 
 def add_to_sums(state: SimState, **increments) -> SimState:
     """``state`` with the running sums named (of ``SUMS``) increased by the increments
-    given, by Kahan's compensated summation: each increment first takes back what the
-    last addition to its sum rounded away (``sum_error``), and what this addition rounds
-    away is kept for the next. The sum stays within about one rounding of the exact sum
-    of the increments, however many steps, where a plain float32 sum drifts by up to
-    half a rounding of the total a step. (XLA keeps the order of floating-point
-    operations, so ``(new - old) - y`` is not simplified to zero.)"""
+    given, compensated: each increment first takes in what rounding left out of its
+    sum so far (``sum_error``), and what this addition leaves out is found exactly
+    (Knuth's two-sum, right whatever the sizes and signs of the sum and the increment:
+    ``mass_out`` goes up and down) and kept for the next. The sum stays within about
+    one rounding of the exact sum of the increments however many steps, where a plain
+    float32 sum drifts by up to half a rounding of the total a step. (XLA keeps the
+    order of floating-point operations, so the two-sum is not simplified away.)"""
     error = state.sum_error
     out = {}
     for i, name in enumerate(SUMS):
         if name not in increments:
             continue
         old = getattr(state, name)
-        y = jnp.asarray(increments.pop(name), old.dtype) - error[i]
+        y = jnp.asarray(increments.pop(name), old.dtype) + error[i]
         new = old + y
-        error = error.at[i].set((new - old) - y)
+        back = new - old  # the part of y the sum took
+        lost = (old - (new - back)) + (y - back)  # exactly (old + y) - new
+        error = error.at[i].set(lost)
         out[name] = new
     if increments:
         raise TypeError(f"add_to_sums: {sorted(increments)} are not running sums; "

@@ -435,9 +435,11 @@ def once_rates():
     """The rates of a list holding each pair once, in blocks, on 4 devices (each walking
     the rows it holds: ``strategy.by_local_blocks_once``) against 1 (float64): the 2D
     Taylor-Green vortex at res 32 from a disordered start (N = 1,024, 256 rows a device
-    in blocks of 25), its density rate, acceleration and signal speed (a maximum over
-    each particle's pairs), and the gradient of a loss of all three with respect to the
-    velocities; and whether the 4-device list was split."""
+    in 11 blocks of 24, the last shifted back over 8 rows of the one before), its
+    density rate, acceleration and signal speed (a maximum over each particle's pairs),
+    and the gradient of a loss of all three with respect to the velocities; and the
+    collectives that move the whole list in the compiled rates, their gradient and a
+    rebuild of the list on the mesh (each device builds its own rows)."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     from sphjax.physics.rates import make_rates
@@ -465,17 +467,27 @@ def once_rates():
     want = outputs(p.velocity, nbrs.idx)
     g_want = jax.grad(loss)(p.velocity, nbrs.idx)
     mesh = sharding.mesh_for(4)
+    whole_list = f"s32[{p.n},{nbrs.idx.shape[1]}]"  # the list's shape in XLA's text
+
+    def moves_of_the_list(fn, *args):  # collectives whose result is the whole list
+        text = jax.jit(fn).lower(*args).compile().as_text()
+        return sum(any(c in line for c in ("all-gather", "all-reduce", "collective-permute",
+                                           "all-to-all", "reduce-scatter"))
+                   and whole_list in line for line in text.splitlines())
+
+    fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     with sharding.using(mesh):
         split = jax.device_put(nbrs.idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
         got = jax.jit(outputs)(p.velocity, split)
         g_got = jax.jit(jax.grad(loss))(p.velocity, split)
-        hlo = jax.jit(outputs).lower(p.velocity, split).compile().as_text()
-    whole_list = f"s32[{p.n},{nbrs.idx.shape[1]}]"  # the list's shape in XLA's text
-    out = {"split": not split.sharding.is_fully_replicated,
-           "grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
+        moves = moves_of_the_list(outputs, p.velocity, split) \
+            + moves_of_the_list(jax.grad(loss), p.velocity, split)
+        listed = nbrs.set(idx=split)
+        moved = p.position + 0.5 * spec.neighbors.skin  # every particle past half the skin
+        build_moves = moves_of_the_list(lambda x: fns.update(x, listed).idx, moved)
+    out = {"grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
            "grad_scale": float(np.max(np.abs(g_want))),
-           "all_gathers_of_the_list": sum("all-gather" in line and whole_list in line
-                                          for line in hlo.splitlines())}
+           "moves_of_the_list": moves, "build_moves_of_the_list": build_moves}
     for name, a, b in zip(("density_rate", "acceleration", "signal_speed"), got, want,
                           strict=True):
         out[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))

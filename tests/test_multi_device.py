@@ -52,8 +52,8 @@ def test_taylor_green_on_4_devices_equals_1_device():
     # device walks the rows it holds: ``strategy.by_local_blocks_once``)
     assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
     assert got["list_split_float64_4"] and got["list_split_float32_4"]
-    # and a device's temporaries fell (measured: 0.26 of 1 device's with blocked rates,
-    # 0.20 whole-list): nothing split would keep them
+    # and a device's temporaries fell (measured: 0.27 of 1 device's with blocked rates,
+    # 0.20 whole-list, 0.34 blocked with both ends): nothing split would keep them
     for name in ("float64", "whole", "blocked_both"):
         assert got[f"temp_{name}_4"] < 0.6 * got[f"temp_{name}_1"], name
     # float64: round-off of a different order of adds (measured 2e-13 dx); the issue's
@@ -132,9 +132,11 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
     the rows it holds and the sums of every particle are added over the devices once a
     pass): the density rate, acceleration and signal speed (a maximum) as on one device,
     and the gradient through all three (float64: the same pairs added in another order,
-    measured within a few ulps); the list is split and never gathered whole."""
+    measured within a few ulps); no collective moves the whole list, in the rates, their
+    gradient or a rebuild (in the code before, 6 collectives moved it in the rates and
+    their gradient, and 1 in the rebuild)."""
     got = case("once_rates")
-    assert got["split"] and got["all_gathers_of_the_list"] == 0
+    assert got["moves_of_the_list"] == 0 and got["build_moves_of_the_list"] == 0
     for name in ("density_rate", "acceleration", "signal_speed"):
         assert got[f"{name}_scale"] > 0 and got[name] <= 1e-12 * got[f"{name}_scale"], name
     assert got["grad_scale"] > 0 and got["grad"] <= 1e-11 * got["grad_scale"]

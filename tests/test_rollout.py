@@ -101,14 +101,16 @@ def test_running_sums_are_compensated_in_float32():
     fixed step): a plain sum rounds each addition the same way and ends 7,774 units in
     the last place (9.3e-4 s) short of 54,000 dt (measured with NumPy); the compensated
     sum (``add_to_sums``) ends within one. mass_out's increments change sign, as the
-    outflow's bookings do (in and back out), and stay within one unit too."""
+    outflow's bookings do (in and back out), and about as often up as down, so the sum
+    wanders near zero, below many of its increments: within one unit too (a plain
+    float32 sum of them ends 6.9 units off)."""
     import jax
 
     from sphjax.state import add_to_sums
 
     n, dt = 54_000, np.float32(3.7e-5)
     rng = np.random.default_rng(0)
-    dm = rng.uniform(-1.0, 3.0, n).astype(np.float32) * np.float32(1e-3)
+    dm = rng.uniform(-1.0, 1.0, n).astype(np.float32) * np.float32(1e-3)
     z = jnp.zeros((1, 2), jnp.float32)
     state = sphjax.SimState.create(sphjax.Particles(z, z, z[:, 0], z[:, 0],
                                                     jnp.zeros(1, jnp.int32)))
@@ -122,10 +124,11 @@ def test_running_sums_are_compensated_in_float32():
     exact_m = float(np.sum(dm.astype(np.float64)))
     assert abs(float(end.time) - exact_t) <= np.spacing(np.float32(exact_t))
     assert abs(float(end.mass_out) - exact_m) <= np.spacing(np.float32(exact_m))
-    plain = np.float32(0)  # what the sum was before: far outside that bound
-    for _ in range(n):
-        plain = np.float32(plain + dt)
+    plain, plain_m = np.float32(0), np.float32(0)  # the sums before: outside the bounds
+    for m in dm:
+        plain, plain_m = np.float32(plain + dt), np.float32(plain_m + m)
     assert abs(float(plain) - exact_t) > 1000 * np.spacing(np.float32(exact_t))
+    assert abs(float(plain_m) - exact_m) > 3 * np.spacing(np.float32(exact_m))
     with pytest.raises(TypeError, match="step"):
         add_to_sums(state, step=1)
 

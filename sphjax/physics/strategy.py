@@ -342,9 +342,13 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
             if o == "sum":
                 return jax.lax.psum(a, AXIS)
             # the maximum as a sum: each entry from the first device that holds it (a
-            # gradient flows to that one; pmax itself has no derivative)
-            top = jax.lax.pmax(jax.lax.stop_gradient(a), AXIS)
-            holder = jax.lax.pmin(jnp.where(jax.lax.stop_gradient(a) == top, k, d), AXIS)
+            # gradient flows to that one, not shared among tied devices as one device's
+            # maximum shares it; pmax itself has no derivative); a NaN is held as the
+            # maximum, so it reaches the guards as on one device
+            seen = jax.lax.stop_gradient(a)
+            top = jax.lax.pmax(seen, AXIS)
+            holds = (seen == top) | jnp.isnan(seen)
+            holder = jax.lax.pmin(jnp.where(holds, k, d), AXIS)
             return jax.lax.psum(jnp.where(holder == k, a, jnp.zeros_like(a)), AXIS)
 
         return [jax.tree.map(over_devices, o, a) for o, a in zip(ops, totals, strict=True)]
