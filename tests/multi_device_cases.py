@@ -434,18 +434,24 @@ def local_rows():
 def once_rates():
     """The rates of a list holding each pair once, in blocks, on 4 devices (each walking
     the rows it holds: ``strategy.by_local_blocks_once``) against 1 (float64): the 2D
-    Taylor-Green vortex at res 32 from a disordered start (N = 1,024, 256 rows a device
-    in 11 blocks of 24, the last shifted back over 8 rows of the one before), its
-    density rate, acceleration and signal speed (a maximum over each particle's pairs),
-    and the gradient of a loss of all three with respect to the velocities; and the
-    collectives that move the whole list in the compiled rates, their gradient and a
-    rebuild of the list on the mesh (each device builds its own rows)."""
+    Taylor-Green vortex from a disordered start at res 32 (N = 1,024, the list split:
+    256 rows a device in 11 blocks of 24, the last shifted back over 8 rows of the one
+    before) and at res 31 (N = 961, which 4 does not divide: the list whole on every
+    device, each walking 241 of its rows, the last 238), its density rate, acceleration
+    and signal speed (a maximum over each particle's pairs), and the gradient of a loss
+    of all three with respect to the velocities; and, split, the collectives that move
+    the whole list in the compiled rates, their gradient and a rebuild of the list on
+    the mesh (each device builds its own rows)."""
+    return {str(res): _once_rates(res) for res in (32, 31)}
+
+
+def _once_rates(res: int) -> dict:
     from jax.sharding import NamedSharding, PartitionSpec
 
     from sphjax.physics.rates import make_rates
 
     scene = sphjax.load(CONFIGS / "taylor_green.toml",
-                        ["geometry.resolution=32", 'run.dtype="float64"',
+                        [f"geometry.resolution={res}", 'run.dtype="float64"',
                          "neighbors.block_rows=100"])
     spec = scene.spec
     assert spec.neighbors.once and spec.neighbors.blocked
@@ -467,6 +473,7 @@ def once_rates():
     want = outputs(p.velocity, nbrs.idx)
     g_want = jax.grad(loss)(p.velocity, nbrs.idx)
     mesh = sharding.mesh_for(4)
+    even = p.n % 4 == 0
     whole_list = f"s32[{p.n},{nbrs.idx.shape[1]}]"  # the list's shape in XLA's text
 
     def moves_of_the_list(fn, *args):  # collectives whose result is the whole list
@@ -477,17 +484,20 @@ def once_rates():
 
     fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     with sharding.using(mesh):
-        split = jax.device_put(nbrs.idx, NamedSharding(mesh, PartitionSpec(sharding.AXIS)))
-        got = jax.jit(outputs)(p.velocity, split)
-        g_got = jax.jit(jax.grad(loss))(p.velocity, split)
-        moves = moves_of_the_list(outputs, p.velocity, split) \
-            + moves_of_the_list(jax.grad(loss), p.velocity, split)
-        listed = nbrs.set(idx=split)
-        moved = p.position + 0.5 * spec.neighbors.skin  # every particle past half the skin
-        build_moves = moves_of_the_list(lambda x: fns.update(x, listed).idx, moved)
-    out = {"grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
-           "grad_scale": float(np.max(np.abs(g_want))),
-           "moves_of_the_list": moves, "build_moves_of_the_list": build_moves}
+        # as the runner places it: split by rows where 4 divides N, else whole on each
+        placed = jax.device_put(nbrs.idx, NamedSharding(
+            mesh, PartitionSpec(sharding.AXIS) if even else PartitionSpec()))
+        got = jax.jit(outputs)(p.velocity, placed)
+        g_got = jax.jit(jax.grad(loss))(p.velocity, placed)
+        out = {"grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
+               "grad_scale": float(np.max(np.abs(g_want)))}
+        if even:
+            out["moves_of_the_list"] = moves_of_the_list(outputs, p.velocity, placed) \
+                + moves_of_the_list(jax.grad(loss), p.velocity, placed)
+            listed = nbrs.set(idx=placed)
+            moved = p.position + 0.5 * spec.neighbors.skin  # all past half the skin
+            out["build_moves_of_the_list"] = moves_of_the_list(
+                lambda x: fns.update(x, listed).idx, moved)
     for name, a, b in zip(("density_rate", "acceleration", "signal_speed"), got, want,
                           strict=True):
         out[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))

@@ -132,14 +132,17 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
     the rows it holds and the sums of every particle are added over the devices once a
     pass): the density rate, acceleration and signal speed (a maximum) as on one device,
     and the gradient through all three (float64: the same pairs added in another order,
-    measured within a few ulps); no collective moves the whole list, in the rates, their
-    gradient or a rebuild (in the code before, 6 collectives moved it in the rates and
-    their gradient, and 1 in the rebuild)."""
+    measured within a few ulps), also where 4 does not divide N (the list whole on every
+    device, each walking its share of the rows); no collective moves the whole list, in
+    the rates, their gradient or a rebuild (in the code before, 6 collectives moved it
+    in the rates and their gradient, and 1 in the rebuild)."""
     got = case("once_rates")
-    assert got["moves_of_the_list"] == 0 and got["build_moves_of_the_list"] == 0
-    for name in ("density_rate", "acceleration", "signal_speed"):
-        assert got[f"{name}_scale"] > 0 and got[name] <= 1e-12 * got[f"{name}_scale"], name
-    assert got["grad_scale"] > 0 and got["grad"] <= 1e-11 * got["grad_scale"]
+    assert got["32"]["moves_of_the_list"] == 0 and got["32"]["build_moves_of_the_list"] == 0
+    for res, g in got.items():  # split (32), and whole on every device (31: N = 961)
+        for name in ("density_rate", "acceleration", "signal_speed"):
+            assert g[f"{name}_scale"] > 0 and g[name] <= 1e-12 * g[f"{name}_scale"], \
+                (res, name)
+        assert g["grad_scale"] > 0 and g["grad"] <= 1e-11 * g["grad_scale"], res
 
 
 def test_station_sampling_on_4_devices_equals_1_device():

@@ -283,9 +283,9 @@ def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
 
 def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                          shared: tuple):
-    """``by_blocks_once`` where the list's rows are split over the devices of the mesh
-    (``sharding.row_devices``; D divides N): each device records the blocks of the rows
-    it holds (``jax.shard_map``) into accumulators of every particle (a pair's other
+    """``by_blocks_once`` over the devices of the mesh (``sharding.row_devices``), the
+    list's rows split over them: each device records the blocks of the rows it holds
+    (``jax.shard_map``) into accumulators of every particle (a pair's other
     end may be anywhere), which are added over the devices once before the one replay
     (``psum``; a maximum as a sum of each entry from the first device that holds it, as
     ``pmax`` has no derivative).
@@ -294,22 +294,26 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
     of each sum a pass, not one a block. ``fn(ctx, *shared)`` (a term fold);
     ``block_context(idx_block, rows, tape, *shared)``: the ``PairContext`` of a block of
     the list's rows (their slots ``rows``, N for a row an earlier block did);
-    ``replay_context(tape)``: as ``by_blocks_once``'s. Off a mesh, or where D does not
-    divide N, it is ``by_blocks_once``."""
+    ``replay_context(tape)``: as ``by_blocks_once``'s. Where D does not divide N the
+    list is whole on every device and each walks ceil(N / D) of its rows (the last
+    fewer); off a mesh it is ``by_blocks_once``."""
     from jax.sharding import PartitionSpec
 
     from sphjax.sharding import AXIS
 
     d, n = row_devices(), idx.shape[0]
-    if d == 1 or n % d:
+    if d == 1:
         def context(first, rows, tape):
             ib = jax.lax.dynamic_slice_in_dim(idx, first, rows.shape[0], axis=0)
-            # on a mesh D does not divide N: the partitioner splits a block's rows
-            return block_context(split_rows(ib), split_rows(rows), tape, *shared)
+            return block_context(ib, rows, tape, *shared)
 
         return by_blocks_once(lambda ctx: fn(ctx, *shared), context, n, block,
                               replay_context)
-    local_n = n // d
+    # where D does not divide N the list is whole on every device (JAX places even
+    # splits only) and device k walks its rows k c .. (k + 1) c - 1, c = ceil(N / D),
+    # the last device fewer
+    even = n % d == 0
+    local_n = -(-n // d)
     rows_a_block, n_blocks = even_blocks(local_n, -(-block // d))
     ops = []  # each accumulator's ops, found when the loop's body is traced
 
@@ -323,8 +327,12 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
             done = (i * rows_a_block).astype(jnp.int32)  # own rows of the blocks before
             first = jnp.minimum(done, local_n - rows_a_block).astype(jnp.int32)
             at = first + jnp.arange(rows_a_block, dtype=jnp.int32)
-            rows = jnp.where(at < done, n, slot0 + at)  # an earlier block's: padding
-            ib = jax.lax.dynamic_slice_in_dim(idx_l, first, rows_a_block, axis=0)
+            # an earlier block's rows, and rows past the last (uneven shares): padding
+            rows = jnp.where((at < done) | (slot0 + at >= n), n, slot0 + at)
+            if even:
+                ib = jax.lax.dynamic_slice_in_dim(idx_l, first, rows_a_block, axis=0)
+            else:  # the device's rows of the whole list (a padding row reads the last)
+                ib = idx_l[jnp.minimum(slot0 + at, n - 1)]
             tape = Tape(given, rows, n)
             fn(block_context(ib, rows, tape, *shared), *shared)
             if not ops:
@@ -354,7 +362,8 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         return [jax.tree.map(over_devices, o, a) for o, a in zip(ops, totals, strict=True)]
 
     split, whole = PartitionSpec(AXIS), PartitionSpec()
-    totals = jax.shard_map(local, in_specs=(split,) + jax.tree.map(lambda _: whole, shared),
+    totals = jax.shard_map(local, in_specs=(split if even else whole,)
+                           + jax.tree.map(lambda _: whole, shared),
                            out_specs=whole)(idx, *shared)
     tape = Tape(totals, replaying=True)
     out = fn(replay_context(tape), *shared)
