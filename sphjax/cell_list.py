@@ -58,7 +58,7 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import AXIS, RowLayout, map_rows, row_devices, row_layout, split_rows
+from sphjax.sharding import AXIS, RowLayout, SlotRows, map_rows, row_devices, row_layout, split_rows
 
 PEC = partition.PartitionErrorCode
 
@@ -363,7 +363,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         by block into ``into`` (the previous list, whose buffer the new one reuses: no
         second N x K array) or a fresh array, its rows in ``layout``
         (``sharding.RowLayout``; None: by slot, each device building its own rows where
-        the mesh's devices divide N and there are no wall rows); ``columns``: as
+        the mesh's devices divide N, ``sharding.SlotRows``); ``columns``: as
         ``sort_by_cell``."""
         return fill(position, sort_by_cell(position, columns), sizes, mode, into,
                     layout=layout)
@@ -487,10 +487,10 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
 
         groups = groups_of(n)
         d = row_devices()
-        if layout is None and mode == "full" and not n_wall and d > 1 and n % d == 0:
+        if layout is None and mode == "full" and d > 1 and n % d == 0:
             # rows in slot order, split evenly: each device builds the rows it holds too
             # (writing blocks into a split list from outside would gather it whole)
-            layout = RowLayout(n, n, d)
+            layout = SlotRows(n, d)
         if layout is not None:  # each device builds the rows it holds
             if row_devices() != layout.d:
                 raise ValueError(f"a neighbour list laid out for {layout.d} devices "
@@ -544,39 +544,60 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
 
     def fill_by_device(one_block, groups, layout, idx, position, sorted_cells, sizes,
                        n_iter):
-        """A full build of a list whose rows are in ``layout`` (``sharding.RowLayout``):
-        each device builds its own rows, its share of the mobile rows and then of the
-        wall rows, in blocks of ``block_rows`` / D rows, and writes them into the rows of
-        the list it holds (``jax.shard_map``), so no block moves between devices."""
+        """A full build of a list whose rows are in ``layout`` (``sharding.RowLayout``, or
+        ``sharding.SlotRows``: the slot order): each device builds its own rows of each
+        group, in blocks of ``block_rows`` / D rows, and writes them into the rows of the
+        list it holds (``jax.shard_map``), so no block moves between devices. A device
+        holding fewer of a group's rows than the most skips its blocks beyond them, and
+        a block's rows outside the group (a share smaller than a block) are padding, not
+        written."""
         from jax.sharding import PartitionSpec
 
         per_device = max(-(-block // layout.d), 1)
         run = jnp.asarray(True) if n_iter is None else jnp.asarray(n_iter)
+        local_n = idx.shape[0] // layout.d
 
         def local(idx_l, position, sorted_cells, run):
             k = jax.lax.axis_index(AXIS)
             mosts, longests = [], []
-            for (lo, _, walls), (kk, width) in zip(groups, sizes, strict=True):
-                begin, end, base = layout.rows_of(lo)  # this group's rows on each device
+            for (lo, count, walls), (kk, width) in zip(groups, sizes, strict=True):
+                begin, end, base = layout.rows_of(lo, count)  # the group's rows, a device
                 rows_t = end - begin
-                # blocks of equal size within the smallest share (shares differ by one
-                # row at most), the last shifted back to end at the share's last row
-                b = min(even_blocks(int(rows_t.max()), per_device)[0], int(rows_t.min()))
+                # blocks of equal size, within the smallest share where every device
+                # holds some (RowLayout's shares differ by one row at most), the last
+                # shifted back to end at the share's last row
+                b = even_blocks(int(rows_t.max()), per_device)[0]
+                if rows_t.min() > 0:
+                    b = min(b, int(rows_t.min()))
                 n_blocks = -(-int(rows_t.max()) // b)
                 held = jnp.asarray(rows_t, jnp.int32)[k]
                 at = jnp.asarray(begin, jnp.int32)[k]  # its first local row
-                slot = jnp.asarray(base, jnp.int32)[k] + at  # and that row's slot
-                real = jnp.ones(b, bool)
+                slot0 = jnp.asarray(base, jnp.int32)[k]  # local row o is slot slot0 + o
 
                 def body(i, carry, walls=walls, kk=kk, width=width, b=b, held=held, at=at,
-                         slot=slot, real=real):
+                         slot0=slot0):
                     idx_l, most, longest = carry
-                    first = jnp.minimum(i * b, held - b).astype(jnp.int32)
-                    rows = slot + first + jnp.arange(b, dtype=jnp.int32)
-                    out, m, lng = one_block(rows, real, position, sorted_cells, kk, width,
-                                            walls)
-                    idx_l = jax.lax.dynamic_update_slice(idx_l, out, (at + first,
-                                                                      jnp.int32(0)))
+                    start = jnp.clip(at + jnp.minimum(i * b, held - b), 0,
+                                     local_n - b).astype(jnp.int32)
+                    o = start + jnp.arange(b, dtype=jnp.int32)
+                    fresh = i * b < held  # a block with rows of the group not yet built
+                    own = (o >= at) & (o < at + held)
+                    rows = jnp.clip(slot0 + o, 0, position.shape[0] - 1)
+
+                    def build(_):
+                        return one_block(rows, own, position, sorted_cells, kk, width,
+                                         walls)
+
+                    def skip(_):
+                        return jax.tree.map(
+                            lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype), (AXIS,),
+                                                    to="varying"),
+                            jax.eval_shape(build, None))
+
+                    out, m, lng = jax.lax.cond(fresh, build, skip, None)
+                    old = jax.lax.dynamic_slice(idx_l, (start, jnp.int32(0)), (b, kk))
+                    put = jnp.where((own & fresh)[:, None], out, old)
+                    idx_l = jax.lax.dynamic_update_slice(idx_l, put, (start, jnp.int32(0)))
                     return idx_l, jnp.maximum(most, m), jnp.maximum(longest,
                                                                     lng.astype(jnp.int32))
 

@@ -248,11 +248,8 @@ class RowLayout:
     """The list's rows over ``d`` devices when a scene has wall rows of their own: each
     device's N / d rows are its share of the mobile rows and then its share of the wall
     rows, every share within one row of the others, so that each device walks as many
-    mobile rows and as many wall rows as any other. With ``m = n`` (no wall rows) it is
-    the slot order itself, device k holding rows k N / d .. (k + 1) N / d - 1: how
-    ``cell_list`` has each device build its own rows of such a list. The state keeps its
-    slots (mobile ``0 .. m - 1``, walls ``m .. n - 1``); only the list's rows are in this
-    order.
+    mobile rows and as many wall rows as any other. The state keeps its slots (mobile
+    ``0 .. m - 1``, walls ``m .. n - 1``); only the list's rows are in this order.
 
     Share k of the mobile slots is ``mobile_start[k] .. + mobile_rows[k] - 1``, held at
     the device's first ``mobile_rows[k]`` rows; its wall share follows. Every map is
@@ -283,10 +280,11 @@ class RowLayout:
     def wall_start(self) -> np.ndarray:
         return np.concatenate([[0], np.cumsum(self.wall_rows)[:-1]]).astype(np.int64)
 
-    def rows_of(self, lo: int):
+    def rows_of(self, lo: int, count: int | None = None):
         """(begin, end, base), each (d,): the group starting at slot ``lo`` (0, the
-        mobile rows, or ``m``, the wall rows) holds device k's local rows
-        ``begin[k] .. end[k] - 1``, local row ``o`` being slot ``base[k] + o``."""
+        mobile rows, or ``m``, the wall rows; ``count`` its rows, which ``lo`` implies)
+        holds device k's local rows ``begin[k] .. end[k] - 1``, local row ``o`` being
+        slot ``base[k] + o``."""
         if lo == 0:
             return np.zeros(self.d, np.int64), self.mobile_rows, self.mobile_start
         if lo == self.m:
@@ -324,6 +322,27 @@ class RowLayout:
     def from_slots(self, idx):
         """A (N, K) host list in slot order, its rows in this layout."""
         return np.asarray(idx)[self.slot_of_row(np.arange(self.n))]
+
+
+@dataclasses.dataclass(frozen=True)
+class SlotRows:
+    """A list's rows in slot order over ``d`` devices that divide its ``n`` rows: device
+    k holds rows k n / d .. (k + 1) n / d - 1, so a group of rows may lie on some
+    devices only (``rows_of`` as ``RowLayout.rows_of``). How ``cell_list`` has each
+    device build its own rows of a list not laid out by device."""
+
+    n: int
+    d: int
+
+    def rows_of(self, lo: int, count: int):
+        """(begin, end, base), each (d,): slots ``lo .. lo + count - 1`` are device k's
+        local rows ``begin[k] .. end[k] - 1`` (none where equal), local row ``o``
+        being slot ``base[k] + o``."""
+        local = self.n // self.d
+        base = np.arange(self.d, dtype=np.int64) * local
+        begin = np.clip(lo - base, 0, local)
+        end = np.clip(lo + count - base, 0, local)
+        return begin, end, base
 
 
 def row_layout(nspec, n: int, devices: int | None = None) -> RowLayout | None:

@@ -56,6 +56,19 @@ def chunk_temp_bytes(scene, runner, state) -> int:
     return int(exe.memory_analysis().temp_size_in_bytes)
 
 
+def list_moves(scene, runner, state) -> int:
+    """Collectives whose result is the runner's whole neighbour list, in its compiled
+    chunk (rebuilds and rates)."""
+    state = runner.place(state)
+    with sharding.using(runner.mesh):
+        text = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
+                                   jnp.asarray(1.0, state.time.dtype)).compile().as_text()
+    n, k = runner.neighbors.idx.shape
+    return sum(any(c in line for c in ("all-gather", "all-reduce", "collective-permute",
+                                       "all-to-all", "reduce-scatter"))
+               and f"s32[{n},{k}]" in line for line in text.splitlines())
+
+
 def taylor_green():
     """The 2D Taylor-Green vortex (t = 0.1) on 1 and 4 devices: float64 and float32 at
     res 32 (N = 1,024, split evenly; the default blocked rates with each pair once),
@@ -114,7 +127,9 @@ def open_ends(config, overrides):
 
 def bend():
     """The Re 500 bend (``bend_re500_cpu`` at resolution 6) to t = 0.28 s; and its first
-    list, allocated on 1 and on 4 devices."""
+    list, allocated on 1 and on 4 devices, and the collectives moving the whole list in
+    the 4-device chunk (whole-list rates, the list's rows in slot order: each device
+    builds its own rows of both groups)."""
     from sphjax.neighbors import rows_by_slot
 
     over = ["time.end_time=0.28", "geometry.resolution=6"]
@@ -124,6 +139,7 @@ def bend():
     for devices in (1, 4):
         runner = sphjax.Runner(scene.spec, chunk_steps=1, devices=devices)
         lists[devices] = runner.allocate(scene.initial_state())
+    out["list_moves"] = list_moves(scene, runner, scene.initial_state())
     one, four = lists[1], lists[4]
     by_slot = dataclasses.replace(four.cell_list_capacity, layout=None)  # as on one device
     out["list_equal"] = bool(np.array_equal(rows_by_slot(one), rows_by_slot(four))

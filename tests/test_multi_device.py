@@ -166,6 +166,10 @@ def test_bend_on_4_devices_keeps_kinds_and_positions():
     # allocated on 4 devices, the list is split by rows as it is built (no device holds
     # it whole), and it is the 1-device list
     assert got["list_equal"] and got["list_shard_rows"] == [got["n"] // 4]
+    # and no collective moves the whole list in a chunk: each device rebuilds its own
+    # rows of the mobile and the wall group (the code before had 2 all-gathers there,
+    # one a group, writing the blocks into the split list)
+    assert got["list_moves"] == 0
     assert got["steps"][0] == got["steps"][1] > 10
     assert got["same_kinds"]
     assert got["mass_in"][0] == got["mass_in"][1]
