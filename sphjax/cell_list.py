@@ -558,17 +558,19 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         local_n = idx.shape[0] // layout.d
 
         def local(idx_l, position, sorted_cells, run):
+            # the shared arrays made per device here, outside the blocks' conds (as in
+            # ``strategy.by_local_rows``)
+            position, sorted_cells = jax.tree.map(
+                lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), (position, sorted_cells))
             k = jax.lax.axis_index(AXIS)
             mosts, longests = [], []
             for (lo, count, walls), (kk, width) in zip(groups, sizes, strict=True):
                 begin, end, base = layout.rows_of(lo, count)  # the group's rows, a device
                 rows_t = end - begin
-                # blocks of equal size, within the smallest share where every device
-                # holds some (RowLayout's shares differ by one row at most), the last
-                # shifted back to end at the share's last row
+                # blocks of equal size, the last shifted back to end at the share's last
+                # row; a share smaller than a block is one block, padded with rows of
+                # the other group or of before, which are not written
                 b = even_blocks(int(rows_t.max()), per_device)[0]
-                if rows_t.min() > 0:
-                    b = min(b, int(rows_t.min()))
                 n_blocks = -(-int(rows_t.max()) // b)
                 held = jnp.asarray(rows_t, jnp.int32)[k]
                 at = jnp.asarray(begin, jnp.int32)[k]  # its first local row

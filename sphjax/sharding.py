@@ -335,7 +335,8 @@ class SlotRows:
     d: int
 
     def rows_of(self, lo: int, count: int):
-        """(begin, end, base), each (d,): slots ``lo .. lo + count - 1`` are device k's
+        """(begin, end, base), each (d,): slots ``lo .. lo + count - 1`` (``count`` needed:
+        unlike ``RowLayout``'s, a group's rows are not implied by its first) are device k's
         local rows ``begin[k] .. end[k] - 1`` (none where equal), local row ``o``
         being slot ``base[k] + o``."""
         local = self.n // self.d

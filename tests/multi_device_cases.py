@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sys
 import tempfile
 import warnings
@@ -57,16 +58,19 @@ def chunk_temp_bytes(scene, runner, state) -> int:
 
 
 def list_moves(scene, runner, state) -> int:
-    """Collectives whose result is the runner's whole neighbour list, in its compiled
-    chunk (rebuilds and rates)."""
+    """Collectives whose result is more of the runner's neighbour list than a device's
+    rows (the whole list, or a row group), in its compiled chunk (rebuilds and rates)."""
     state = runner.place(state)
     with sharding.using(runner.mesh):
         text = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
                                    jnp.asarray(1.0, state.time.dtype)).compile().as_text()
     n, k = runner.neighbors.idx.shape
-    return sum(any(c in line for c in ("all-gather", "all-reduce", "collective-permute",
-                                       "all-to-all", "reduce-scatter"))
-               and f"s32[{n},{k}]" in line for line in text.splitlines())
+    wall_k = getattr(runner.neighbors.cell_list_capacity, "wall_k", k)
+    d = runner.mesh.size
+    # a collective whose result is a part of the list larger than a device's rows
+    found = re.findall(r"= s32\[(\d+),(\d+)\]\S* (?:all-gather|all-reduce|collective-permute|"
+                       r"all-to-all|reduce-scatter)(?:-start)?\(", text)
+    return sum(int(r) > n // d and int(c) in (k, wall_k) for r, c in found)
 
 
 def taylor_green():
@@ -361,18 +365,26 @@ def resume_walls():
 
 
 def uneven_build():
-    """The sorted-cell build of a list whose 400 rows are 131 mobile and 269 wall rows
-    (``NeighborSpec.wall_rows``), on 4 devices (``sharding.RowLayout``: mobile shares of
-    33, 33, 33 and 32 rows in blocks of 11 rows a device, so the last share's last block
-    is shifted back)
-    against 1 device, at allocation and after a rebuild on moved positions (float64)."""
+    """The sorted-cell build of a list of 400 rows with wall rows of their own
+    (``NeighborSpec.wall_rows``), on 4 devices against 1, at allocation and after a
+    rebuild on moved positions (float64): 131 mobile and 269 wall rows with blocked
+    rates (``sharding.RowLayout``: mobile shares of 33, 33, 33 and 32 rows in blocks of
+    11 rows a device, so the last share's last block is shifted back), and the rows in
+    slot order (whole-list rates, ``sharding.SlotRows``, 100 rows a device) with 103
+    mobile rows (device 1 holds 3 of them and 97 wall rows, fewer mobile rows than a
+    block of 16) and with 305 (device 3 holds 5 mobile and 95 wall rows)."""
+    return {"row_layout": _build_on_4(269, True), "slots_103": _build_on_4(297, False),
+            "slots_305": _build_on_4(95, False)}
+
+
+def _build_on_4(walls: int, blocked: bool) -> dict:
     from sphjax import cell_list
     from sphjax.neighbors import Domain, NeighborSpec, row_order, rows_by_slot
 
     rng = np.random.default_rng(1)
     box = (6.0, 5.0, 4.0)
     domain = Domain(box, (True, True, False), (0.0, 0.0, 0.0), box)
-    spec = NeighborSpec(1.0, 0.3, blocked=True, block_rows=64, wall_rows=269)
+    spec = NeighborSpec(1.0, 0.3, blocked=blocked, block_rows=64, wall_rows=walls)
     x = jnp.asarray(rng.uniform(0, 1, (400, 3)) * np.asarray(box) * [1, 1, 0.999])
     moved = jnp.clip(x + rng.normal(0, 0.06, x.shape), 0, np.asarray(box) * 0.999)
     out = {}

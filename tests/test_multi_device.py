@@ -240,9 +240,13 @@ def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_2_devices():
 
 def test_the_build_on_uneven_shares_equals_one_device():
     got = case("uneven_build")
-    assert got["layout"] == [400, 131, 4] and got["one_layout"] is None
-    assert got["overflow"] == [False, False] and got["rebuilt"]
-    assert got["first_equal"] and got["again_equal"]  # the same lists, by slot
+    assert got["row_layout"]["layout"] == [400, 131, 4]
+    for name in ("slots_103", "slots_305"):  # rows in slot order, groups on some devices
+        assert got[name]["layout"] is None, name
+    for name, g in got.items():
+        assert g["one_layout"] is None, name
+        assert g["overflow"] == [False, False] and g["rebuilt"], name
+        assert g["first_equal"] and g["again_equal"], name  # the same lists, by slot
 
 
 def test_the_row_layout_puts_a_share_of_each_group_on_every_device():
