@@ -492,7 +492,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             # (writing blocks into a split list from outside would gather it whole)
             layout = SlotRows(n, d)
         if layout is not None:  # each device builds the rows it holds
-            if row_devices() != layout.d:
+            if d != layout.d:
                 raise ValueError(f"a neighbour list laid out for {layout.d} devices "
                                  "(sharding.RowLayout) is rebuilt off a mesh of as many; "
                                  "allocate it afresh")

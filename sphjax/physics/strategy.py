@@ -35,14 +35,13 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, even_blocks, gather_pairs, make_space, take_a, take_b
 from sphjax.physics.context import PairContext, Tape
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.safe import safe_norm
-from sphjax.sharding import row_devices, split_rows
+from sphjax.sharding import SlotRows, row_devices, split_rows
 from sphjax.state import Kind, Particles
 
 
@@ -99,9 +98,7 @@ def by_local_rows(fn, idx, lo: int, count: int, block: int, columns: int | None,
         return by_rows(lambda ib, rb: fn(ib, rb, *shared), idx, lo, count, block, columns)
     local_n = n // d
     if layout is None:  # contiguous slots: device k holds rows k N / D .. (k + 1) N / D - 1
-        begin = np.clip(lo - np.arange(d) * local_n, 0, local_n)
-        end = np.clip(lo + count - np.arange(d) * local_n, 0, local_n)
-        base = np.arange(d) * local_n  # the slot of a device's first row
+        begin, end, base = SlotRows(n, d).rows_of(lo, count)
     elif (lo, count) not in ((0, layout.m), (layout.m, n - layout.m)):
         raise ValueError(f"rows {lo} .. {lo + count - 1} are neither the mobile nor the "
                          f"wall rows of the list's layout ({layout})")
@@ -273,6 +270,12 @@ def by_blocks_once(fn, block_context, n: int, block: int, replay_context):
     shapes = jax.eval_shape(lambda: record(jnp.int32(0), None))
     init = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     totals = jax.lax.fori_loop(0, n_blocks, record, init)
+    return _replay(fn, replay_context, totals)
+
+
+def _replay(fn, replay_context, totals):
+    """``fn`` (a term fold) on the once sums' ``totals``, every row at once: the
+    replay that ends ``by_blocks_once`` and ``by_local_blocks_once``."""
     tape = Tape(totals, replaying=True)
     out = fn(replay_context(tape))
     if len(tape.taken) != len(totals):  # a term summed outside sum_of / max_of
@@ -321,7 +324,8 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         # made per device outside the loop, so that a gradient's sum over the devices
         # (this cast's transpose) runs once, on every device
         shared = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shared)
-        slot0 = jax.lax.axis_index(AXIS).astype(jnp.int32) * local_n
+        k = jax.lax.axis_index(AXIS)
+        slot0 = k.astype(jnp.int32) * local_n
 
         def record(i, given):
             done = (i * rows_a_block).astype(jnp.int32)  # own rows of the blocks before
@@ -344,8 +348,6 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                                                     to="varying"), shapes)
         totals = jax.lax.fori_loop(0, n_blocks, record, init)
 
-        k = jax.lax.axis_index(AXIS)
-
         def over_devices(o, a):
             if o == "sum":
                 return jax.lax.psum(a, AXIS)
@@ -365,12 +367,7 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
     totals = jax.shard_map(local, in_specs=(split if even else whole,)
                            + jax.tree.map(lambda _: whole, shared),
                            out_specs=whole)(idx, *shared)
-    tape = Tape(totals, replaying=True)
-    out = fn(replay_context(tape), *shared)
-    if len(tape.taken) != len(totals):  # a term summed outside sum_of / max_of
-        raise ValueError(f"a once term's sums were recorded {len(totals)} times and "
-                         f"replayed {len(tape.taken)} times")
-    return out
+    return _replay(lambda ctx: fn(ctx, *shared), replay_context, totals)
 
 
 def why_not_once(spec) -> str | None:
