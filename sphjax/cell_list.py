@@ -58,7 +58,8 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import AXIS, RowLayout, SlotRows, map_rows, row_devices, row_layout, split_rows
+from sphjax.sharding import (AXIS, RowLayout, SlotRows, halo_fits, map_rows, row_devices,
+                             row_layout, slot_reach, split_rows)
 
 PEC = partition.PartitionErrorCode
 
@@ -155,6 +156,56 @@ class Widths:
         return self.candidates
 
 
+#: headroom of a list's halo (``OnceWidths.halo``) over the farthest slot any row read
+#: at allocation; doubled at each re-allocation for a halo that overflowed (``halo_for``)
+HALO_MARGIN = 1.25
+#: the error bit of a halo's overflow, set with CELL_LIST_OVERFLOW (so that
+#: ``did_buffer_overflow`` sees it): the host widens the halo, not the rows
+HALO_OVERFLOW = 1 << 4
+
+
+@dataclasses.dataclass(frozen=True)
+class OnceWidths:
+    """A list with each pair once, allocated on several devices that divide its rows
+    (in slot order): its candidate slots and its ``halo``, the slots a device reads from
+    each neighbouring device's end of the slots (``sharding.halo_fits``,
+    ``strategy.by_local_blocks_once``). No row lists a neighbour farther from its own
+    slot than the halo, around the ring of slots (``sharding.slot_reach``): a rebuild,
+    or the reordering at a chunk's start (``sphjax.reorder``), that would list one
+    farther overflows (CELL_LIST_OVERFLOW with ``HALO_OVERFLOW``), and the host
+    re-allocates with the halo doubled. ``int()`` of it is the candidate slots, what
+    the capacity is for a list without."""
+
+    candidates: int
+    halo: int
+
+    def __int__(self) -> int:
+        return self.candidates
+
+
+def halo_for(reach: int, doublings: int = 0) -> int:
+    """The halo of a list whose rows reached ``reach`` slots at allocation, after
+    ``doublings`` overflows of its halo: ``HALO_MARGIN`` more, doubled for each."""
+    return int(np.ceil(reach * HALO_MARGIN * 2**doublings))
+
+
+def halo_overflowed(error) -> bool:
+    """Whether a list's overflow (its ``error``) was its halo's alone, not its rows'."""
+    code = int(np.asarray(error.code))
+    return bool(code & HALO_OVERFLOW) and not code & PEC.NEIGHBOR_LIST_OVERFLOW
+
+
+def check_halo(nbrs, when=True):
+    """``nbrs`` with its halo's overflow set where ``when`` and a row lists a neighbour
+    beyond its halo (``OnceWidths``); unchanged for a list without one."""
+    halo = getattr(nbrs.cell_list_capacity, "halo", None)
+    if halo is None:
+        return nbrs
+    far = jax.lax.cond(when, slot_reach, lambda idx: jnp.zeros((), jnp.int32), nbrs.idx) > halo
+    return nbrs.set(error=partition.PartitionError(nbrs.error.code).update(
+        PEC.CELL_LIST_OVERFLOW | HALO_OVERFLOW, far))
+
+
 def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION,
              n: int | None = None):
     """(cells per axis, subdivision s) for a box, or None when a periodic axis is shorter
@@ -206,8 +257,9 @@ def sorted_neighbor_fn(domain: Domain, spec: NeighborSpec) -> partition.Neighbor
     def for_count(n: int) -> partition.NeighborListFns:
         return _sorted_fns(domain, spec, grid_for(domain, reach, n=n), update)
 
-    def allocate(position, extra_capacity: int = 0, **_):
-        return for_count(int(np.shape(position)[0])).allocate(position, extra_capacity)
+    def allocate(position, extra_capacity: int = 0, halo_doublings: int = 0, **_):
+        return for_count(int(np.shape(position)[0])).allocate(position, extra_capacity,
+                                                              halo_doublings)
 
     def update(position, nbrs, **_):
         return for_count(int(np.shape(position)[0])).update(position, nbrs)
@@ -619,6 +671,17 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
     build_jit = jax.jit(build, static_argnames=("sizes", "mode", "layout", "columns"))
     occupied_jit = jax.jit(occupied_columns)
 
+    @jax.jit
+    def reach_jit(position, idx):
+        """``slot_reach`` of a freshly built list in the order the chunks will hold it:
+        the cell order of ``position`` where the state is reordered in a chunk."""
+        if not spec.reorder:
+            return slot_reach(idx)
+        from sphjax import reorder
+
+        order = jnp.argsort(reorder.key_for(domain, spec)(position), stable=True)
+        return slot_reach(idx, reorder.inverse(order.astype(jnp.int32)))
+
     def sizes_of(nbrs):
         """(K, candidate slots) of each group of a list's rows."""
         cap = nbrs.cell_list_capacity
@@ -635,7 +698,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             err = err.update(PEC.CELL_LIST_OVERFLOW, used > columns)
         return err
 
-    def allocate(position, extra_capacity: int = 0, **_):
+    def allocate(position, extra_capacity: int = 0, halo_doublings: int = 0, **_):
         position = jnp.asarray(position)
         groups = groups_of(position.shape[0])
         ones = tuple((1, 1) for _ in groups)
@@ -658,6 +721,11 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         idx, most, longest = build_jit(position, sizes, layout=layout, columns=columns)
         cap = widths[0] if not n_wall else Widths(widths[0], widths[1], ks[1], layout,
                                                   columns)
+        d = row_devices()
+        if once and d > 1 and position.shape[0] % d == 0:  # each device a window of slots
+            halo = halo_for(int(reach_jit(position, idx)), halo_doublings)
+            if halo_fits(position.shape[0], d, halo):
+                cap = OnceWidths(widths[0], halo)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
@@ -685,7 +753,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes, used,
                                        columns).code, nbrs.error.code)
         reference = jnp.where(stale, position, nbrs.reference_position)
-        return nbrs.set(idx=idx, reference_position=reference,
-                        error=partition.PartitionError(error))
+        return check_halo(nbrs.set(idx=idx, reference_position=reference,
+                                   error=partition.PartitionError(error)), stale)
 
     return partition.NeighborListFns(allocate, update)

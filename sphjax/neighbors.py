@@ -83,6 +83,13 @@ def wall_columns(neighbors) -> int | None:
     return getattr(neighbors.cell_list_capacity, "wall_k", None)
 
 
+def slot_halo(neighbors) -> int | None:
+    """The slots a device reads from each neighbouring device's end of a list with each
+    pair once on several devices (``cell_list.OnceWidths``), or None where each reads
+    every particle's."""
+    return getattr(neighbors.cell_list_capacity, "halo", None)
+
+
 def row_order(neighbors):
     """The order of a dense list's rows over the devices it was allocated on
     (``sharding.RowLayout``, recorded in its ``cell_list_capacity``), or None where its

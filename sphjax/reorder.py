@@ -43,9 +43,14 @@ def cell_key_fn(spec: Spec):
     grid of the sorted-cell build before its last axis's refinement (``cell_list.grid_for``
     without a particle count; cells of cut-off + skin where that build does not apply),
     coarsened until the ids fit int32: the order only has to keep neighbours near."""
-    box = np.asarray(spec.domain.box, float)
-    reach = spec.neighbors.cutoff + spec.neighbors.skin
-    found = cell_list.grid_for(spec.domain, reach)
+    return key_for(spec.domain, spec.neighbors)
+
+
+def key_for(domain, nspec):
+    """``cell_key_fn`` of a domain and its ``NeighborSpec``."""
+    box = np.asarray(domain.box, float)
+    reach = nspec.cutoff + nspec.skin
+    found = cell_list.grid_for(domain, reach)
     grid = found[0] if found is not None else np.maximum(np.floor(box / reach), 1)
     grid = np.asarray(grid, np.int64)
     while np.prod(grid) >= 2**31:
@@ -125,10 +130,13 @@ def permute_neighbors(neighbors, perm, inv):
 
 def enter(spec: Spec, state: SimState, neighbors):
     """The carry ``(state, neighbors, order)`` of a reordered scan: the state and its list
-    in the cell order of the start positions, ``order`` that permutation."""
+    in the cell order of the start positions, ``order`` that permutation. A list with a
+    halo (``cell_list.OnceWidths``, several devices) overflows where the new order puts
+    a neighbour beyond it."""
     position = state.particles.position
     order = cell_permutation(cell_key_fn(spec), position, position.shape[0] - spec.wall_rows)
-    return permute(state, order), permute_neighbors(neighbors, order, inverse(order)), order
+    neighbors = cell_list.check_halo(permute_neighbors(neighbors, order, inverse(order)))
+    return permute(state, order), neighbors, order
 
 
 def leave(state: SimState, neighbors, order):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import reorder, sharding
+from sphjax.cell_list import halo_overflowed
 from sphjax.neighbors import capacity, row_order, rows_by_slot, sorted_cell_build
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
@@ -270,6 +271,9 @@ class Runner:
         Neighbour slots added by re-allocations so far.
     reallocations : int
         Re-allocations so far.
+    halo_doublings : int
+        Re-allocations so far for a halo that overflowed (several devices, a list with
+        each pair once: ``cell_list.OnceWidths``), each doubling it.
     observe : callable or None
         Running diagnostics run inside the scan, see ``make_chunk``.
     sample_every : int
@@ -299,6 +303,7 @@ class Runner:
     neighbors: object = None
     extra_capacity: int = 0
     reallocations: int = 0
+    halo_doublings: int = 0
     observe: Callable | None = None  # running diagnostics, see make_chunk
     sample_every: int = 1
     acc: object = ()  # the diagnostics' running sums (carried between chunks)
@@ -336,7 +341,8 @@ class Runner:
                                              extra_capacity=extra_capacity)
         with sharding.using(self.mesh):
             return self.neighbor_fn.allocate(self._placed(position, True),
-                                             extra_capacity=extra_capacity)
+                                             extra_capacity=extra_capacity,
+                                             halo_doublings=self.halo_doublings)
 
     def _placed(self, a, split: bool):
         """The array ``a`` (N, ...) on the runner's devices: split by rows
@@ -370,6 +376,9 @@ class Runner:
             if len(cap) > 3:  # the grid columns its sorts held (older checkpoints: fresh)
                 sizes["columns"] = None if int(cap[3]) < 0 else int(cap[3])
             cap = dataclasses.replace(fresh.cell_list_capacity, **sizes)
+        elif hasattr(fresh.cell_list_capacity, "halo"):  # the saved candidate slots, the
+            # fresh halo over this run's devices (checkpoints hold none)
+            cap = dataclasses.replace(fresh.cell_list_capacity, candidates=int(cap))
         idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
         layout = row_order(fresh)
         idx = idx if layout is None else layout.from_slots(idx)
@@ -403,13 +412,17 @@ class Runner:
                 raise self._overflow_error(state, new_neighbors, tries)
             tries += 1
             old = capacity(new_neighbors)
+            halo_only = halo_overflowed(new_neighbors.error)
             # the overflowed chunk's outputs go before the larger list is allocated: two
             # (N, K) lists at once would be a device's peak (18 GB each at 16 M particles)
             new_state = new_neighbors = new_acc = None
             self.neighbors = None  # the chunk's input list (donated, unless not honoured)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
-            self.extra_capacity += max(4, per_particle // 2)
+            if halo_only:  # a wider halo, the rows as they are
+                self.halo_doublings += 1
+            else:
+                self.extra_capacity += max(4, per_particle // 2)
             self.reallocations += 1
             self.allocate(state)
             state = self.place(state)

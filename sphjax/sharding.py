@@ -346,6 +346,67 @@ class SlotRows:
         return begin, end, base
 
 
+#: rows a device reads at a time in ``slot_reach`` (its temporaries are one block's)
+REACH_BLOCK = 4096
+
+
+def slot_reach(idx, rank=None):
+    """The farthest any listed neighbour's slot lies from its row's, around the ring of
+    slots (N, a padding slot, counts as none): a () int32 of a (N, K) list in slot order;
+    with ``rank`` (N,) int32, of the list with slot ``i`` moved to ``rank[i]``. Device
+    k's rows k L .. (k + 1) L - 1 (L = N / D) then read only slots within that reach of
+    their own (``halo_fits``); in cell order (``neighbors.reorder``) it is about the
+    particles of the cell planes one support deep. Each device reads its own rows, in
+    blocks of ``REACH_BLOCK``."""
+    import jax.numpy as jnp
+
+    from sphjax.neighbors import even_blocks
+
+    n = idx.shape[0]
+    d = row_devices()
+    d = d if d > 1 and n % d == 0 else 1
+    local = n // d
+    rows_a_block, n_blocks = even_blocks(local, REACH_BLOCK)
+
+    def reach(idx_l, rank):
+        first = jax.lax.axis_index(AXIS).astype(jnp.int32) * local if d > 1 else 0
+
+        def body(i, far):
+            at = jnp.minimum(i * rows_a_block, local - rows_a_block).astype(jnp.int32)
+            ib = jax.lax.dynamic_slice_in_dim(idx_l, at, rows_a_block, axis=0)
+            rows = first + at + jnp.arange(rows_a_block, dtype=jnp.int32)
+            if rank is not None:
+                ib, rows = jnp.where(ib < n, rank[jnp.minimum(ib, n - 1)], n), rank[rows]
+            apart = jnp.abs(ib - rows[:, None])
+            apart = jnp.minimum(apart, n - apart)  # around the ring (the periodic seam)
+            return jnp.maximum(far, jnp.max(jnp.where(ib < n, apart, 0)))
+
+        zero = jnp.zeros((), jnp.int32)
+        if d > 1:
+            zero = jax.lax.pcast(zero, (AXIS,), to="varying")
+        far = jax.lax.fori_loop(0, n_blocks, body, zero)
+        return jax.lax.pmax(far, AXIS) if d > 1 else far
+
+    if d == 1:
+        return reach(idx, rank)
+    ranks = () if rank is None else (rank,)
+    return jax.shard_map(lambda i, *r: reach(i, r[0] if r else None),
+                         in_specs=(PartitionSpec(AXIS),) + (PartitionSpec(),) * len(ranks),
+                         out_specs=PartitionSpec())(idx, *ranks)
+
+
+def halo_fits(n: int, d: int, halo: int | None) -> bool:
+    """Whether each of ``d`` devices holding ``n`` / d slots of a list in slot order can
+    read its rows' neighbours from its own slots and ``halo`` slots of each neighbouring
+    device (``strategy.by_local_blocks_once``): the devices divide ``n``, the halo lies
+    within one neighbour's slots, and the window of own and halo slots is smaller than
+    the whole (with 2 devices the two halos are the other device's two ends)."""
+    if halo is None or d < 2 or n % d:
+        return False
+    local = n // d
+    return 0 < halo <= local and local + 2 * halo < n
+
+
 def row_layout(nspec, n: int, devices: int | None = None) -> RowLayout | None:
     """The ``RowLayout`` of a list of ``n`` rows over ``devices`` (default: the devices
     the current mesh splits rows over, ``row_devices``), or None where its rows are in

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from sphjax import integrate, open_boundary, reorder
-from sphjax.neighbors import row_order, wall_columns
+from sphjax.neighbors import row_order, slot_halo, wall_columns
 from sphjax.physics.rates import fluid_mask, make_rates
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status, flowing
@@ -78,7 +78,8 @@ def make_step(spec: Spec, neighbor_fn):
                 particles=open_boundary.impose_inflow(spec, params, state.particles))
         wall_k = wall_columns(neighbors)  # static: the list's wall rows' width
         layout = row_order(neighbors)  # static: its rows' order over the devices
-        rates = rates_fn(params, state.particles, neighbors.idx, wall_k, layout)
+        halo = slot_halo(neighbors)  # static: the slots a device reads of its neighbours'
+        rates = rates_fn(params, state.particles, neighbors.idx, wall_k, layout, halo)
         replaced = []  # kinds whose density rates set outright instead of eq. 9
         if spec.has("summation_density"):  # the kernel sum for fluid
             replaced.append(Kind.FLUID)
@@ -95,7 +96,8 @@ def make_step(spec: Spec, neighbor_fn):
         if spec.time.scheme == "symplectic":
             new = integrate.advance_symplectic(
                 spec, params, state, rates, dt,
-                lambda particles: rates_fn(params, particles, neighbors.idx, wall_k, layout))
+                lambda particles: rates_fn(params, particles, neighbors.idx, wall_k, layout,
+                                           halo))
         else:
             new = integrate.advance(spec, params, state, rates, dt)
         if spec.has("wall_density_floor"):

@@ -45,10 +45,12 @@ def fluid_mask(spec: Spec, particles: Particles):
 
 
 def make_rates(spec: Spec):
-    """Return ``rates(params, particles, idx, wall_k=None, layout=None) -> Rates`` for
-    this scene (``wall_k``: the columns the list's wall rows fill,
+    """Return ``rates(params, particles, idx, wall_k=None, layout=None, halo=None) ->
+    Rates`` for this scene (``wall_k``: the columns the list's wall rows fill,
     ``neighbors.wall_columns``, None walks all; ``layout``: the order of its rows over
-    the devices, ``neighbors.row_order``, None by slot): one fold over
+    the devices, ``neighbors.row_order``, None by slot; ``halo``: the slots of a list
+    with each pair once that a device reads from each neighbouring device,
+    ``neighbors.slot_halo``, None every particle's): one fold over
     the scene's terms (``Spec.terms``), stage by stage, each stage one pass over the rows
     of each group its terms run on, laid out by the scene's ``Strategy``. A stage's
     fields (summed density, the walls' pressure and velocity, the LES stress) are
@@ -64,8 +66,8 @@ def make_rates(spec: Spec):
                                                if t.stage == stage and t.group == group)))
 
     def rates(params: Params, particles: Particles, idx, wall_k: int | None = None,
-              layout=None) -> Rates:
-        ev = strategy.bind(particles, idx, wall_k, layout)
+              layout=None, halo: int | None = None) -> Rates:
+        ev = strategy.bind(particles, idx, wall_k, layout, halo)
         fields = Fields(particles.density, eos.pressure(particles.density, params))
         for term in terms:
             fields = fields._replace(**term.fields(particles))

@@ -285,60 +285,107 @@ def _replay(fn, replay_context, totals):
 
 
 def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
-                         shared: tuple):
+                         columns: tuple, shared: tuple = (), halo: int | None = None):
     """``by_blocks_once`` over the devices of the mesh (``sharding.row_devices``), the
     list's rows split over them: each device records the blocks of the rows it holds
-    (``jax.shard_map``) into accumulators of every particle (a pair's other
-    end may be anywhere), which are added over the devices once before the one replay
-    (``psum``; a maximum as a sum of each entry from the first device that holds it, as
-    ``pmax`` has no derivative).
-    So the list is never gathered (each device holds N / D of its rows), a device's pair
-    temporaries are those of ``block`` / D rows, and the collectives are one reduction
-    of each sum a pass, not one a block. ``fn(ctx, *shared)`` (a term fold);
-    ``block_context(idx_block, rows, tape, *shared)``: the ``PairContext`` of a block of
-    the list's rows (their slots ``rows``, N for a row an earlier block did);
-    ``replay_context(tape)``: as ``by_blocks_once``'s. Where D does not divide N the
-    list is whole on every device and each walks ceil(N / D) of its rows (the last
-    fewer); off a mesh it is ``by_blocks_once``."""
+    (``jax.shard_map``) into accumulators of the particles its pairs reach, which are
+    added over the devices once before the one replay. So the list is never gathered
+    (each device holds N / D of its rows), a device's pair temporaries are those of
+    ``block`` / D rows, and the collectives are one exchange of each sum a pass, not
+    one a block.
+
+    ``columns``: the per-particle arrays the pairs read (pytrees of (N, ...) arrays);
+    ``shared``: what every device reads whole (the parameters). ``fn(ctx, *columns,
+    *shared)`` (a term fold); ``block_context(idx_block, rows, tape, n, *columns,
+    *shared)``: the ``PairContext`` of a block of the list's rows (their slots ``rows``
+    among the ``n`` particles of ``columns``, ``n`` for a row an earlier block did);
+    ``replay_context(tape)``: as ``by_blocks_once``'s.
+
+    With a ``halo`` that fits (``sharding.halo_fits``: no row lists a neighbour farther
+    than ``halo`` slots from its own, ``cell_list.OnceWidths``), device k reads only a
+    window of the particles: its own N / D and the ``halo`` slots at the near end of
+    each neighbouring device's (a collective permute each way, around the ring of
+    devices), and sums into the window; the sums at the halo slots go back to their
+    devices (the reverse permutes) and are added to theirs there. A device then holds
+    (N / D + 2 halo) of each column and sum, not N, and its totals are its own slots'.
+    Otherwise every device reads every particle's columns (gathered by XLA) and sums
+    into accumulators of every particle, added over the devices (``psum``; a maximum as
+    a sum of each entry from the first device that holds it, as ``pmax`` has no
+    derivative). Where D does not divide N the list is whole on every device and each
+    walks ceil(N / D) of its rows (the last fewer); off a mesh it is
+    ``by_blocks_once``."""
     from jax.sharding import PartitionSpec
 
-    from sphjax.sharding import AXIS
+    from sphjax.sharding import AXIS, halo_fits
 
     d, n = row_devices(), idx.shape[0]
     if d == 1:
         def context(first, rows, tape):
             ib = jax.lax.dynamic_slice_in_dim(idx, first, rows.shape[0], axis=0)
-            return block_context(ib, rows, tape, *shared)
+            return block_context(ib, rows, tape, n, *columns, *shared)
 
-        return by_blocks_once(lambda ctx: fn(ctx, *shared), context, n, block,
+        return by_blocks_once(lambda ctx: fn(ctx, *columns, *shared), context, n, block,
                               replay_context)
     # where D does not divide N the list is whole on every device (JAX places even
     # splits only) and device k walks its rows k c .. (k + 1) c - 1, c = ceil(N / D),
     # the last device fewer
     even = n % d == 0
     local_n = -(-n // d)
+    window = halo_fits(n, d, halo)
+    w = int(halo) if window else 0
+    held = local_n + 2 * w if window else n  # the particles a device's pairs read
     rows_a_block, n_blocks = even_blocks(local_n, -(-block // d))
     ops = []  # each accumulator's ops, found when the loop's body is traced
+    ahead = [(i, (i + 1) % d) for i in range(d)]  # to the next device around the ring
+    behind = [(i, (i - 1) % d) for i in range(d)]
 
-    def local(idx_l, *shared):
-        # made per device outside the loop, so that a gradient's sum over the devices
-        # (this cast's transpose) runs once, on every device
-        shared = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shared)
+    def with_halos(a):
+        """(N / D, ...) own slots -> the window (N / D + 2 w, ...): the previous device's
+        last w slots, these, the next device's first w."""
+        return jnp.concatenate([jax.lax.ppermute(a[local_n - w:], AXIS, ahead), a,
+                                jax.lax.ppermute(a[:w], AXIS, behind)])
+
+    def to_owners(o, t):
+        """The window's sums (N / D + 2 w, ...) -> this device's slots', its halo sums
+        added on the devices they belong to."""
+        join = jnp.add if o == "sum" else jnp.maximum
+        own = t[w:w + local_n]
+        own = own.at[:w].set(join(own[:w], jax.lax.ppermute(t[w + local_n:], AXIS, ahead)))
+        return own.at[local_n - w:].set(join(own[local_n - w:],
+                                              jax.lax.ppermute(t[:w], AXIS, behind)))
+
+    def local(idx_l, *args):
         k = jax.lax.axis_index(AXIS)
         slot0 = k.astype(jnp.int32) * local_n
+        cols, shr = args[:len(columns)], args[len(columns):]
+        # made per device outside the loop, so that a gradient's sum over the devices
+        # (this cast's transpose) runs once, on every device
+        shr = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shr)
+        if window:
+            cols = jax.tree.map(with_halos, cols)
+            origin = slot0 - w  # the window's first slot (mod N)
+        else:
+            cols = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), cols)
+            origin = jnp.int32(0)
 
         def record(i, given):
             done = (i * rows_a_block).astype(jnp.int32)  # own rows of the blocks before
             first = jnp.minimum(done, local_n - rows_a_block).astype(jnp.int32)
             at = first + jnp.arange(rows_a_block, dtype=jnp.int32)
             # an earlier block's rows, and rows past the last (uneven shares): padding
-            rows = jnp.where((at < done) | (slot0 + at >= n), n, slot0 + at)
+            pad = (at < done) | (slot0 + at >= n)
             if even:
                 ib = jax.lax.dynamic_slice_in_dim(idx_l, first, rows_a_block, axis=0)
             else:  # the device's rows of the whole list (a padding row reads the last)
                 ib = idx_l[jnp.minimum(slot0 + at, n - 1)]
-            tape = Tape(given, rows, n)
-            fn(block_context(ib, rows, tape, *shared), *shared)
+            if window:  # slots as places in the window; none lies beyond (the halo)
+                rel = jnp.mod(ib - origin, n)
+                ib = jnp.where((ib < n) & (rel < held), rel, held)
+                rows = jnp.where(pad, held, w + at)
+            else:
+                rows = jnp.where(pad, n, slot0 + at)
+            tape = Tape(given, rows, held)
+            fn(block_context(ib, rows, tape, held, *cols, *shr), *cols, *shr)
             if not ops:
                 ops.extend(tape.ops)
             return tape.taken
@@ -347,6 +394,8 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         init = jax.tree.map(lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype), (AXIS,),
                                                     to="varying"), shapes)
         totals = jax.lax.fori_loop(0, n_blocks, record, init)
+        if window:
+            return [jax.tree.map(to_owners, o, a) for o, a in zip(ops, totals, strict=True)]
 
         def over_devices(o, a):
             if o == "sum":
@@ -364,10 +413,12 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         return [jax.tree.map(over_devices, o, a) for o, a in zip(ops, totals, strict=True)]
 
     split, whole = PartitionSpec(AXIS), PartitionSpec()
+    by_device = split if window else whole
     totals = jax.shard_map(local, in_specs=(split if even else whole,)
+                           + jax.tree.map(lambda _: by_device, columns)
                            + jax.tree.map(lambda _: whole, shared),
-                           out_specs=whole)(idx, *shared)
-    return _replay(lambda ctx: fn(ctx, *shared), replay_context, totals)
+                           out_specs=by_device)(idx, *columns, *shared)
+    return _replay(lambda ctx: fn(ctx, *columns, *shared), replay_context, totals)
 
 
 def why_not_once(spec) -> str | None:
@@ -418,8 +469,8 @@ class Strategy:
                    with_kind=open_ or any(t.reads_kind for t in terms), once=once)
 
     def bind(self, particles: Particles, idx, wall_k: int | None = None,
-             layout=None) -> Evaluation:
-        return Evaluation(self, particles, idx, wall_k, layout)
+             layout=None, halo: int | None = None) -> Evaluation:
+        return Evaluation(self, particles, idx, wall_k, layout, halo)
 
 
 class Evaluation:
@@ -427,14 +478,17 @@ class Evaluation:
     rows of a group (``run``) and writes per-row results back to particles. ``wall_k``: the
     columns the wall rows fill (``neighbors.wall_columns``; None: all). ``layout``: the
     order of the list's rows over the devices (``neighbors.row_order``; None: by slot),
-    which blocked rates walk on as many devices as it was laid out for."""
+    which blocked rates walk on as many devices as it was laid out for. ``halo``: the
+    slots of a list with each pair once that a device reads from each neighbouring
+    device (``neighbors.slot_halo``; None: every particle's)."""
 
     def __init__(self, strategy: Strategy, particles: Particles, idx,
-                 wall_k: int | None = None, layout=None):
+                 wall_k: int | None = None, layout=None, halo: int | None = None):
         self.s = strategy
         self.particles = particles
         self.idx = idx
         self.wall_k = wall_k
+        self.halo = halo
         self.n = particles.n
         self.m = self.n - strategy.n_wall  # mobile rows: 0 .. m - 1
         self.displacement, _ = make_space(strategy.spec.domain)
@@ -502,9 +556,9 @@ class Evaluation:
     def _blocks_once(self, fn, fields: Fields, final: bool, params) -> Contribution:
         s, n, p = self.s, self.n, self.particles
 
-        def block_context(ib, rows, tape, particles, fields, params):
+        def block_context(ib, rows, tape, held, particles, fields, params):
             return block_pair_context(s.spec, ib, rows, particles, fields,
-                                      self.displacement, s.with_kind, n, final, tape)
+                                      self.displacement, s.with_kind, held, final, tape)
 
         def replay_context(tape):
             none = jnp.zeros((n, 0), p.position.dtype)  # no pairs: the sums are taped
@@ -518,8 +572,8 @@ class Evaluation:
 
         # on several devices each walks the rows of the list it holds
         return by_local_blocks_once(lambda ctx, _p, _f, prm: fn(ctx, prm), block_context,
-                                    self.idx, s.block_rows, replay_context,
-                                    (p, fields, params))
+                                    self.idx, s.block_rows, replay_context, (p, fields),
+                                    (params,), self.halo)
 
     def _put(self, group: Group, base, values):
         """``base`` with the rows of ``group`` set to ``values`` (R, ...)."""
