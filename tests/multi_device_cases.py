@@ -469,8 +469,44 @@ def once_rates():
     and signal speed (a maximum over each particle's pairs), and the gradient of a loss
     of all three with respect to the velocities; and, split, the collectives that move
     the whole list in the compiled rates, their gradient and a rebuild of the list on
-    the mesh (each device builds its own rows)."""
+    the mesh (each device builds its own rows). At res 32 also the list allocated on 4
+    and on 2 devices, with a halo (``cell_list.OnceWidths``: each device reads its own
+    slots and a window of its neighbours'): its rates and gradient against 1 device, and
+    the collectives that move a column of every particle in them, against the list
+    placed without a halo."""
     return {str(res): _once_rates(res) for res in (32, 31)}
+
+
+def halo():
+    """The 2D Taylor-Green vortex (res 48, N = 2,304, to t = 0.15, float64) on 4
+    devices, its list with each pair once read through a halo (``cell_list.OnceWidths``),
+    against 1 device: in generation order, where the vortex carries particles past
+    the halo allocated at the start (a rebuild overflows it; the chunk is re-run with it
+    doubled), against a run allocated with it doubled from the start; and in cell order
+    (``neighbors.reorder``), where the halo holds. Each run's re-allocations, halo
+    doublings, rows' extra capacity and halos at the start and the end."""
+    out = {}
+    for name, extra in {"slots": [], "cells": ["neighbors.reorder=true"]}.items():
+        over = ["geometry.resolution=48", "time.end_time=0.15", "run.chunk_steps=20",
+                'run.dtype="float64"', *extra]
+        scene, one, a = run("taylor_green.toml", over, 1)
+        runs = {"small": run("taylor_green.toml", over, 4),
+                "large": run("taylor_green.toml", over, 4, halo_doublings=1)}
+        found = {"steps": [int(a.step)]}
+        for size, (_, r, end) in runs.items():
+            first = sphjax.Runner(scene.spec, devices=4, halo_doublings=int(size == "large")
+                                  ).allocate(scene.initial_state())
+            found[size] = {"reallocations": r.reallocations, "doublings": r.halo_doublings,
+                           "extra": r.extra_capacity,
+                           "halo": [sphjax.neighbors.slot_halo(first),
+                                    sphjax.neighbors.slot_halo(r.neighbors)],
+                           "vs_1": spread(end.particles.position, a.particles.position,
+                                          scene.spec.dx)}
+            found["steps"].append(int(end.step))
+        found["small_vs_large"] = spread(runs["small"][2].particles.position,
+                                         runs["large"][2].particles.position, scene.spec.dx)
+        out[name] = found
+    return out
 
 
 def _once_rates(res: int) -> dict:
@@ -490,16 +526,17 @@ def _once_rates(res: int) -> dict:
     nbrs = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors).allocate(p.position)
     rates = make_rates(spec)
 
-    def outputs(v, idx):
-        r = rates(scene.params, p._replace(velocity=v), idx, None)
+    def outputs(v, idx, halo=None):
+        r = rates(scene.params, p._replace(velocity=v), idx, None, None, halo)
         return r.density_rate, r.acceleration, r.signal_speed
 
-    def loss(v, idx):
-        drho, acc, c = outputs(v, idx)
+    def loss(v, idx, halo=None):
+        drho, acc, c = outputs(v, idx, halo)
         return jnp.sum(drho**2) + jnp.sum(acc**2) + jnp.sum(c**2)
 
     want = outputs(p.velocity, nbrs.idx)
     g_want = jax.grad(loss)(p.velocity, nbrs.idx)
+    out_halo = {}
     mesh = sharding.mesh_for(4)
     even = p.n % 4 == 0
     whole_list = f"s32[{p.n},{nbrs.idx.shape[1]}]"  # the list's shape in XLA's text
@@ -510,7 +547,33 @@ def _once_rates(res: int) -> dict:
                                            "all-to-all", "reduce-scatter"))
                    and whole_list in line for line in text.splitlines())
 
+    def moves_of_a_column(fn, *args):  # collectives whose result has a row a particle
+        text = jax.jit(fn).lower(*args).compile().as_text()
+        return len(re.findall(rf"= \w+\[{p.n}[,\]]\S* (?:all-gather|all-reduce|"
+                              r"collective-permute|all-to-all|reduce-scatter)(?:-start)?\(",
+                              text))
+
     fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
+    if even:  # the list allocated on the mesh: each device reads a window of the slots
+        for d in (4, 2):  # on 2 the window's two halos are the other device's two ends
+            with sharding.using(sharding.mesh_for(d)):
+                split = NamedSharding(sharding.mesh_for(d), PartitionSpec(sharding.AXIS))
+                listed = fns.allocate(jax.device_put(p.position, split))
+                halo = sphjax.neighbors.slot_halo(listed)
+                got_h = jax.jit(lambda v, i, h=halo: outputs(v, i, h))(p.velocity, listed.idx)
+                g_h = jax.jit(jax.grad(lambda v, i, h=halo: loss(v, i, h)))(p.velocity,
+                                                                           listed.idx)
+                found = {"halo": halo, "fits": sharding.halo_fits(p.n, d, halo),
+                         "reach": int(sharding.slot_reach(listed.idx)),
+                         "grad": float(np.max(np.abs(np.asarray(g_h) - g_want))),
+                         "column_moves": moves_of_a_column(
+                             lambda v, i, h=halo: outputs(v, i, h), p.velocity, listed.idx)
+                         + moves_of_a_column(jax.grad(lambda v, i, h=halo: loss(v, i, h)),
+                                             p.velocity, listed.idx)}
+                for name, a, b in zip(("density_rate", "acceleration", "signal_speed"),
+                                      got_h, want, strict=True):
+                    found[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+            out_halo[str(d)] = found
     with sharding.using(mesh):
         # as the runner places it: split by rows where 4 divides N, else whole on each
         placed = jax.device_put(nbrs.idx, NamedSharding(
@@ -518,10 +581,12 @@ def _once_rates(res: int) -> dict:
         got = jax.jit(outputs)(p.velocity, placed)
         g_got = jax.jit(jax.grad(loss))(p.velocity, placed)
         out = {"grad": float(np.max(np.abs(np.asarray(g_got) - g_want))),
-               "grad_scale": float(np.max(np.abs(g_want)))}
+               "grad_scale": float(np.max(np.abs(g_want))), "halo": out_halo}
         if even:
             out["moves_of_the_list"] = moves_of_the_list(outputs, p.velocity, placed) \
                 + moves_of_the_list(jax.grad(loss), p.velocity, placed)
+            out["column_moves_without_halo"] = moves_of_a_column(outputs, p.velocity, placed) \
+                + moves_of_a_column(jax.grad(loss), p.velocity, placed)
             listed = nbrs.set(idx=placed)
             moved = p.position + 0.5 * spec.neighbors.skin  # all past half the skin
             out["build_moves_of_the_list"] = moves_of_the_list(
@@ -572,7 +637,7 @@ def stations():
             "gathers": hlo.count(" all-gather("), "n": keep}
 
 
-CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows,
+CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows, halo,
                                   carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
                                   resume_walls, uneven_build, stations, once_rates)}

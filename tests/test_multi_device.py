@@ -135,7 +135,13 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
     measured within a few ulps), also where 4 does not divide N (the list whole on every
     device, each walking its share of the rows); no collective moves the whole list, in
     the rates, their gradient or a rebuild (in the code before, 6 collectives moved it
-    in the rates and their gradient, and 1 in the rebuild)."""
+    in the rates and their gradient, and 1 in the rebuild).
+
+    The list allocated on the mesh has a halo (``cell_list.OnceWidths``): each device
+    reads its own slots and a window of its neighbours', on 4 devices and on 2 (where
+    the window's two halos are the other device's two ends). The same rates and
+    gradient, and no collective moving a column of every particle in them; without the
+    halo the same rates move 5 (so the count sees them)."""
     got = case("once_rates")
     assert got["32"]["moves_of_the_list"] == 0 and got["32"]["build_moves_of_the_list"] == 0
     for res, g in got.items():  # split (32), and whole on every device (31: N = 961)
@@ -143,6 +149,39 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
             assert g[f"{name}_scale"] > 0 and g[name] <= 1e-12 * g[f"{name}_scale"], \
                 (res, name)
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-11 * g["grad_scale"], res
+    split = got["32"]
+    assert sorted(split["halo"]) == ["2", "4"] and not got["31"]["halo"]  # 4 does not divide 961
+    for d, h in split["halo"].items():
+        # the halo holds the farthest slot a row lists (127 in this lattice order), with
+        # its margin, and the window is smaller than every particle (it is used)
+        assert h["fits"] and h["reach"] > 0 and h["halo"] >= h["reach"], d
+        for name in ("density_rate", "acceleration", "signal_speed"):
+            assert h[name] <= 1e-12 * split[f"{name}_scale"], (d, name)
+        assert h["grad"] <= 1e-11 * split["grad_scale"], d
+        assert h["column_moves"] == 0, d
+    assert split["column_moves_without_halo"] > 0
+
+
+def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
+    """The halo of a list with each pair once on 4 devices (``cell_list.OnceWidths``):
+    in generation order the Taylor-Green vortex carries particles past the halo
+    allocated at the start; the rebuild that lists a neighbour beyond it overflows, and
+    the chunk is re-run with the halo doubled and the rows as they were (no extra
+    capacity), equal to a run allocated with it doubled from the start and to 1 device
+    (float64: round-off, measured 5e-12 dx); in cell order (``neighbors.reorder``) the
+    halo allocated at the start holds to the end."""
+    got = case("halo")
+    for order in ("slots", "cells"):
+        assert len(set(got[order]["steps"])) == 1 and got[order]["steps"][0] > 100, order
+    slots, cells = got["slots"], got["cells"]
+    small, large = slots["small"], slots["large"]
+    assert small["reallocations"] == small["doublings"] >= 1 and small["extra"] == 0
+    assert small["halo"][0] is not None and small["halo"][1] > small["halo"][0]
+    assert large["reallocations"] == 0 and large["halo"][0] == large["halo"][1] is not None
+    assert small["vs_1"] < 1e-9 and large["vs_1"] < 1e-9 and slots["small_vs_large"] < 1e-9
+    held = cells["small"]
+    assert held["reallocations"] == 0 and held["halo"][0] == held["halo"][1] is not None
+    assert held["vs_1"] < 1e-9 and cells["large"]["vs_1"] < 1e-9
 
 
 def test_station_sampling_on_4_devices_equals_1_device():
@@ -274,6 +313,48 @@ def test_the_row_layout_puts_a_share_of_each_group_on_every_device():
 
     for other in (dict(blocked=False), dict(wall_rows=0), dict(build="jax_md")):
         assert sharding.row_layout(dataclasses.replace(walled, **other), 1000, 4) is None
+
+
+def test_the_halo_helpers_against_brute_force():
+    """``sharding.slot_reach`` (blocks of rows, a rank, padding, the ring's seam) against
+    a NumPy loop over every pair; ``halo_fits``' bounds; ``halo_for`` doubling; an
+    overflow is the halo's alone only without the rows' own."""
+    import jax.numpy as jnp
+
+    from sphjax import cell_list, sharding
+    from sphjax._jax_md import partition
+
+    rng = np.random.default_rng(3)
+    n = 2 * sharding.REACH_BLOCK + 37  # blocks of rows, the last shifted back
+    idx = rng.integers(0, n + 1, size=(n, 5)).astype(np.int32)  # n: padding
+    idx[5, 0], idx[n - 3, 1] = n - 2, 1  # across the seam: 7 and 4 slots around the ring
+    rank = rng.permutation(n).astype(np.int32)
+
+    def brute(idx, rank):
+        far = 0
+        for i in range(n):
+            for j in idx[i]:
+                if j < n:
+                    a = abs(int(rank[j]) - int(rank[i]))
+                    far = max(far, min(a, n - a))
+        return far
+
+    assert int(sharding.slot_reach(jnp.asarray(idx))) == brute(idx, np.arange(n))
+    assert int(sharding.slot_reach(jnp.asarray(idx), jnp.asarray(rank))) == brute(idx, rank)
+    near = np.full((n, 2), n, np.int32)
+    near[5, 0], near[n - 3, 1] = n - 2, 1
+    assert int(sharding.slot_reach(jnp.asarray(near))) == 7  # the seam, not n - 7
+    assert sharding.halo_fits(1024, 4, 256) and not sharding.halo_fits(1024, 4, 257)
+    assert sharding.halo_fits(1024, 2, 255) and not sharding.halo_fits(1024, 2, 256)
+    assert not sharding.halo_fits(1024, 1, 10) and not sharding.halo_fits(1023, 4, 10)
+    assert not sharding.halo_fits(1024, 4, None) and not sharding.halo_fits(1024, 4, 0)
+    assert cell_list.halo_for(100) == 125 and cell_list.halo_for(100, 2) == 500
+    pec = partition.PartitionErrorCode
+    err = partition.PartitionError(jnp.zeros((), jnp.uint8))
+    halo = err.update(pec.CELL_LIST_OVERFLOW | cell_list.HALO_OVERFLOW, True)
+    assert cell_list.halo_overflowed(halo)
+    assert not cell_list.halo_overflowed(halo.update(pec.NEIGHBOR_LIST_OVERFLOW, True))
+    assert not cell_list.halo_overflowed(err.update(pec.CELL_LIST_OVERFLOW, True))
 
 
 @pytest.mark.parametrize("value, message", [
