@@ -6,7 +6,7 @@ of D devices with one axis, ``AXIS``. The strategy (``sphjax.physics.strategy``)
 one constraint on the list it walks: its rows are split over that axis
 (``split_rows``), or, for blocked rates, each device walks the rows it holds
 (``strategy.by_local_rows``; ``by_local_blocks_once`` for a list with each pair once,
-whose sums of every particle are added over the devices once a pass). XLA's SPMD
+whose sums are added over the devices once a pass). XLA's SPMD
 partitioner does the rest: each device evaluates the pairs of its N / D rows, the
 per-pair temporaries (most of a step's memory) are divided by D, and the per-particle
 columns a device's pairs read are gathered from the others by collectives XLA
@@ -19,12 +19,21 @@ holds its share of the mobile rows and then of the wall rows, so each walks as m
 each as any other; the list records the layout (``neighbors.row_order``), and
 checkpoints hold its rows by slot.
 
+A list with each pair once (the periodic boxes') allocated on the mesh has a halo
+(``cell_list.OnceWidths``): no row lists a neighbour farther than that many slots from
+its own (``slot_reach``), so each device reads only its own slots' columns and a window
+of its neighbouring devices' (``halo_fits``; collective permutes in
+``strategy.by_local_blocks_once``), and sends the sums at the window's halo slots back.
+A rebuild or a reordering that lists a neighbour beyond the halo overflows, and the
+host re-allocates with it doubled. Elsewhere (lists with both ends: the bends) the
+per-particle columns (positions, velocities, densities, a few floats a particle) are
+all-gathered where the pairs read them, so that part of the memory and the traffic
+grows with N, not N / D; and so, everywhere, does the rebuild's sorted order
+(docs/multi_device.md).
+
 Every effect, guard, diagnostic and gradient of a one-device run is there unchanged,
 since the program is the same; the states, snapshots and checkpoints are global arrays
-in the original slot order, so a run may resume on another device count. What this is
-not: a halo exchange. The per-particle columns (positions, velocities, densities, a
-few floats a particle) are all-gathered where the pairs read them, so that part of the
-memory and the traffic grows with N, not N / D (docs/multi_device.md).
+in the original slot order, so a run may resume on another device count.
 
 Over several processes (hosts; ``initialize``, ``sphjax run --distributed``) the mesh
 holds every process's devices and the step is the same; what differs is the host side:

@@ -23,7 +23,8 @@ neighbours; a ``Strategy`` says *how* the list is walked:
   split over the device mesh the step is traced under and XLA's partitioner does the
   rest, except for blocked rates, where each device walks the rows of the list it holds
   (``by_local_rows`` with both ends, ``by_local_blocks_once`` with each pair once, its
-  sums added over the devices once a pass; each a ``shard_map``).
+  sums added over the devices once a pass, through a halo of neighbouring devices'
+  slots where the list has one; each a ``shard_map``).
 
 Whatever the strategy, the rates are the same to round-off
 (tests/test_strategy.py).
@@ -32,6 +33,7 @@ Whatever the strategy, the rates are the same to round-off
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -339,20 +341,28 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
     ahead = [(i, (i + 1) % d) for i in range(d)]  # to the next device around the ring
     behind = [(i, (i - 1) % d) for i in range(d)]
 
-    def with_halos(a):
-        """(N / D, ...) own slots -> the window (N / D + 2 w, ...): the previous device's
-        last w slots, these, the next device's first w."""
-        return jnp.concatenate([jax.lax.ppermute(a[local_n - w:], AXIS, ahead), a,
-                                jax.lax.ppermute(a[:w], AXIS, behind)])
+    def with_halos(tree):
+        """Own slots (N / D, ...) -> the window (N / D + 2 w, ...) of each array of
+        ``tree``: the previous device's last w slots, these, the next device's first w."""
+        leaves, treedef = jax.tree.flatten(tree)
+        before = _permute_packed([a[local_n - w:] for a in leaves], ahead)
+        after = _permute_packed([a[:w] for a in leaves], behind)
+        return treedef.unflatten([jnp.concatenate(parts) for parts in
+                                  zip(before, leaves, after, strict=True)])
 
-    def to_owners(o, t):
+    def to_owners(ops, totals):
         """The window's sums (N / D + 2 w, ...) -> this device's slots', its halo sums
-        added on the devices they belong to."""
-        join = jnp.add if o == "sum" else jnp.maximum
-        own = t[w:w + local_n]
-        own = own.at[:w].set(join(own[:w], jax.lax.ppermute(t[w + local_n:], AXIS, ahead)))
-        return own.at[local_n - w:].set(join(own[local_n - w:],
-                                              jax.lax.ppermute(t[:w], AXIS, behind)))
+        added (or the maxima taken) on the devices they belong to."""
+        ops, totals = jax.tree.leaves(ops), jax.tree.leaves(totals)
+        from_before = _permute_packed([t[w + local_n:] for t in totals], ahead)
+        from_after = _permute_packed([t[:w] for t in totals], behind)
+        out = []
+        for o, t, head, tail in zip(ops, totals, from_before, from_after, strict=True):
+            join = jnp.add if o == "sum" else jnp.maximum
+            own = t[w:w + local_n]
+            own = own.at[:w].set(join(own[:w], head))
+            out.append(own.at[local_n - w:].set(join(own[local_n - w:], tail)))
+        return out
 
     def local(idx_l, *args):
         k = jax.lax.axis_index(AXIS)
@@ -362,7 +372,7 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         # (this cast's transpose) runs once, on every device
         shr = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), shr)
         if window:
-            cols = jax.tree.map(with_halos, cols)
+            cols = with_halos(cols)
             origin = slot0 - w  # the window's first slot (mod N)
         else:
             cols = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), cols)
@@ -379,8 +389,11 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
             else:  # the device's rows of the whole list (a padding row reads the last)
                 ib = idx_l[jnp.minimum(slot0 + at, n - 1)]
             if window:  # slots as places in the window; none lies beyond (the halo)
-                rel = jnp.mod(ib - origin, n)
-                ib = jnp.where((ib < n) & (rel < held), rel, held)
+                rel = ib - origin  # around the ring: in -N .. 2N - 1, once wrapped
+                rel = jnp.where(rel < 0, rel + n, jnp.where(rel >= n, rel - n, rel))
+                # computed once a block, not inside every gather and scatter reading it
+                ib = jax.lax.optimization_barrier(
+                    jnp.where((ib < n) & (rel < held), rel, held))
                 rows = jnp.where(pad, held, w + at)
             else:
                 rows = jnp.where(pad, n, slot0 + at)
@@ -395,7 +408,10 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                                                     to="varying"), shapes)
         totals = jax.lax.fori_loop(0, n_blocks, record, init)
         if window:
-            return [jax.tree.map(to_owners, o, a) for o, a in zip(ops, totals, strict=True)]
+            flat_ops = [jax.tree.map(lambda _, o=o: o, a) if isinstance(o, str) else o
+                        for o, a in zip(ops, totals, strict=True)]
+            owned = iter(to_owners(flat_ops, totals))
+            return [jax.tree.map(lambda _: next(owned), a) for a in totals]
 
         def over_devices(o, a):
             if o == "sum":
@@ -419,6 +435,28 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                            + jax.tree.map(lambda _: whole, shared),
                            out_specs=by_device)(idx, *columns, *shared)
     return _replay(lambda ctx: fn(ctx, *columns, *shared), replay_context, totals)
+
+
+def _permute_packed(arrays: list, perm) -> list:
+    """``jax.lax.ppermute`` of each of ``arrays`` (each (R, ...), R alike) over the mesh's
+    ``AXIS`` by ``perm``, one collective for each dtype: the arrays of a dtype are laid
+    side by side as (R, columns) and split again after."""
+    from sphjax.sharding import AXIS
+
+    out = [None] * len(arrays)
+    by_dtype = {}
+    for i, a in enumerate(arrays):
+        by_dtype.setdefault(jnp.dtype(a.dtype), []).append(i)
+    for ids in by_dtype.values():
+        rows = arrays[ids[0]].shape[0]
+        moved = jax.lax.ppermute(jnp.concatenate(
+            [arrays[i].reshape(rows, -1) for i in ids], axis=1), AXIS, perm)
+        at = 0
+        for i in ids:
+            width = math.prod(arrays[i].shape[1:])
+            out[i] = moved[:, at:at + width].reshape(arrays[i].shape)
+            at += width
+    return out
 
 
 def why_not_once(spec) -> str | None:

@@ -1,0 +1,109 @@
+"""A list with each pair once on several devices: through its halo against every particle.
+
+    python benchmarks/bench_halo.py [--side 32] [--devices 4] [--steps 10] [--rounds 6]
+
+The 3D periodic Taylor-Green box of ``bench_paired`` (SIDE^3 particles, the default
+blocked rates on a list holding each pair once), its list allocated on ``--devices``
+forced CPU devices as a run allocates it, so with a halo (``cell_list.OnceWidths``:
+each device reads its own slots and a window of its neighbours'), and the same list
+with the halo taken off (every device reads every particle's columns and sums into
+accumulators of every particle, added over the devices): the same chunk of ``--steps``
+steps compiled for each, in one process. Prints the halo, the window a device reads,
+XLA's compile-time memory of each chunk on one device, compiled as a run compiles it
+(the list donated; as ``bench_devices``: arguments + outputs + temporaries - aliased, in
+bytes a particle of the whole scene), the compile times apart, and the chunks' s/step alternated ``--rounds`` times (two chunks each),
+with the median ratio halo / every particle and its range.
+
+Runs as users run (float32, x64 off). The forced devices share this machine's cores,
+so the times show the overheads of each way, not a speed-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--side", type=int, default=32)
+    ap.add_argument("--devices", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=6)
+    a = ap.parse_args(argv)
+    if a.devices < 2 or a.steps < 1 or a.rounds < 1:
+        ap.error("--devices must be at least 2, --steps and --rounds positive")
+    os.environ.setdefault("JAX_ENABLE_X64", "0")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={a.devices}")
+    import jax
+    import jax.numpy as jnp
+    from bench_paired import _box
+
+    import sphjax
+    from sphjax import rollout, sharding
+    from sphjax.profiling import memory_of
+
+    scene, state = _box(sphjax, a.side)
+    runner = sphjax.Runner(scene.spec, chunk_steps=a.steps, devices=a.devices)
+    runner.allocate(state)
+    state = runner.place(state)
+    nbrs = runner.neighbors
+    n = state.particles.n
+    halo = sphjax.neighbors.slot_halo(nbrs)
+    if halo is None:
+        raise SystemExit(f"bench_halo: the {n:,}-particle box's list on {a.devices} devices "
+                         "has no halo (sharding.halo_fits): try more devices or a larger "
+                         "--side")
+    lists = {"halo": nbrs,
+             "every particle": nbrs.set(cell_list_capacity=int(nbrs.cell_list_capacity))}
+    chunk = rollout.make_chunk(scene.spec, runner.neighbor_fn, a.steps)
+    # the memory as a run compiles it: the list donated (outputs aliased to it)
+    donated = rollout.make_chunk(scene.spec, runner.neighbor_fn, a.steps,
+                                 donate_neighbors=True)
+    t_end = jnp.asarray(1e9, state.time.dtype)
+    print(f"{jax.device_count()} {jax.default_backend()} devices; float32, x64 "
+          f"{'on' if jax.config.jax_enable_x64 else 'off'}; {n:,} particles, K = "
+          f"{nbrs.idx.shape[1]}, halo {halo:,} slots: a device reads {n // a.devices + 2 * halo:,}"
+          f" of {n:,}")
+    timed = {}
+    with sharding.using(runner.mesh):
+        for name, listed in lists.items():
+            t0 = time.perf_counter()
+            exe = chunk.lower(scene.params, state, listed, runner.acc, t_end).compile()
+            compile_s = time.perf_counter() - t0
+            mem = memory_of(donated.lower(scene.params, state, listed, runner.acc,
+                                          t_end).compile())
+            out = exe(scene.params, state, listed, runner.acc, t_end)
+            jax.block_until_ready(out)
+            if bool(out[1].did_buffer_overflow):
+                raise SystemExit(f"bench_halo: the {name} chunk overflowed its list")
+            timed[name] = exe
+            print(f"{name}: compile {compile_s:.1f} s, XLA {mem['total'] / n:,.0f} B a "
+                  f"particle a device (temporaries {mem['temp'] / n:,.0f})", flush=True)
+        ratios = []
+        for r in range(a.rounds):
+            t = {}
+            for name, exe in timed.items():
+                t0 = time.perf_counter()
+                for _ in range(2):
+                    jax.block_until_ready(exe(scene.params, state, lists[name], runner.acc,
+                                              t_end))
+                t[name] = (time.perf_counter() - t0) / (2 * a.steps)
+            ratios.append(t["halo"] / t["every particle"])
+            print(f"round {r + 1}: s/step halo {t['halo']:.4f}, every particle "
+                  f"{t['every particle']:.4f}, ratio {ratios[-1]:.3f}", flush=True)
+    print(f"halo / every particle: median {statistics.median(ratios):.3f} "
+          f"({min(ratios):.3f}-{max(ratios):.3f}, {a.rounds} rounds)")
+
+
+if __name__ == "__main__":
+    main()
