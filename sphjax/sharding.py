@@ -404,16 +404,23 @@ def slot_reach(idx, rank=None):
                          out_specs=PartitionSpec())(idx, *ranks)
 
 
+#: the largest share of the particles a device's window (its slots and two halos) may
+#: be for the halo to be used: at 0.81 (the 32^3 box on 2 devices) it saved 1 % of a
+#: device's memory for 1.15x the step on the CPU (``benchmarks/bench_halo.py``)
+WINDOW_SHARE = 0.75
+
+
 def halo_fits(n: int, d: int, halo: int | None) -> bool:
-    """Whether each of ``d`` devices holding ``n`` / d slots of a list in slot order can
-    read its rows' neighbours from its own slots and ``halo`` slots of each neighbouring
-    device (``strategy.by_local_blocks_once``): the devices divide ``n``, the halo lies
-    within one neighbour's slots, and the window of own and halo slots is smaller than
-    the whole (with 2 devices the two halos are the other device's two ends)."""
+    """Whether each of ``d`` devices holding ``n`` / d slots of a list in slot order
+    reads its rows' neighbours from its own slots and ``halo`` slots of each
+    neighbouring device (``strategy.by_local_blocks_once``): the devices divide ``n``,
+    the halo lies within one neighbour's slots, and the window of own and halo slots is
+    at most ``WINDOW_SHARE`` of the particles (with 2 devices the two halos are the
+    other device's two ends)."""
     if halo is None or d < 2 or n % d:
         return False
     local = n // d
-    return 0 < halo <= local and local + 2 * halo < n
+    return 0 < halo <= local and local + 2 * halo <= WINDOW_SHARE * n
 
 
 def row_layout(nspec, n: int, devices: int | None = None) -> RowLayout | None:

@@ -469,12 +469,14 @@ def once_rates():
     and signal speed (a maximum over each particle's pairs), and the gradient of a loss
     of all three with respect to the velocities; and, split, the collectives that move
     the whole list in the compiled rates, their gradient and a rebuild of the list on
-    the mesh (each device builds its own rows). At res 32 also the list allocated on 4
-    and on 2 devices, with a halo (``cell_list.OnceWidths``: each device reads its own
-    slots and a window of its neighbours'): its rates and gradient against 1 device, and
-    the collectives that move a column of every particle in them, against the list
-    placed without a halo."""
-    return {str(res): _once_rates(res) for res in (32, 31)}
+    the mesh (each device builds its own rows). Also the list allocated on the mesh, with
+    a halo (``cell_list.OnceWidths``: each device reads its own slots and a window of
+    its neighbours'), on 4 devices at res 32 and on 2 at res 64 (N = 4,096: at res 32
+    the window would be most of the slots, ``sharding.WINDOW_SHARE``): its rates and
+    gradient against 1 device, and the collectives that move a column of every particle
+    in them, against the list placed without a halo."""
+    return {"32": _once_rates(32), "31": _once_rates(31),
+            "64": _once_rates(64, halo_devices=(2,), whole=False)}
 
 
 def halo():
@@ -509,7 +511,9 @@ def halo():
     return out
 
 
-def _once_rates(res: int) -> dict:
+def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
+    """``once_rates`` at ``res``: the list allocated on each of ``halo_devices`` (with a
+    halo), and, ``whole``, placed on 4 devices without one."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     from sphjax.physics.rates import make_rates
@@ -555,7 +559,7 @@ def _once_rates(res: int) -> dict:
 
     fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     if even:  # the list allocated on the mesh: each device reads a window of the slots
-        for d in (4, 2):  # on 2 the window's two halos are the other device's two ends
+        for d in halo_devices:  # on 2 the window's two halos are the other device's ends
             with sharding.using(sharding.mesh_for(d)):
                 split = NamedSharding(sharding.mesh_for(d), PartitionSpec(sharding.AXIS))
                 listed = fns.allocate(jax.device_put(p.position, split))
@@ -574,6 +578,11 @@ def _once_rates(res: int) -> dict:
                                       got_h, want, strict=True):
                     found[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
             out_halo[str(d)] = found
+    if not whole:
+        return {"halo": out_halo, "grad_scale": float(np.max(np.abs(g_want))),
+                **{f"{name}_scale": float(np.max(np.abs(np.asarray(b))))
+                   for name, b in zip(("density_rate", "acceleration", "signal_speed"),
+                                      want, strict=True)}}
     with sharding.using(mesh):
         # as the runner places it: split by rows where 4 divides N, else whole on each
         placed = jax.device_put(nbrs.idx, NamedSharding(

@@ -138,28 +138,31 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
     in the rates and their gradient, and 1 in the rebuild).
 
     The list allocated on the mesh has a halo (``cell_list.OnceWidths``): each device
-    reads its own slots and a window of its neighbours', on 4 devices and on 2 (where
-    the window's two halos are the other device's two ends). The same rates and
-    gradient, and no collective moving a column of every particle in them; without the
-    halo the same rates move 5 (so the count sees them)."""
+    reads its own slots and a window of its neighbours', on 4 devices (N = 1,024) and on
+    2 (N = 4,096; the window's two halos are the other device's two ends). The same
+    rates and gradient, and no collective moving a column of every particle in them;
+    without the halo the same rates move 5 (so the count sees them)."""
     got = case("once_rates")
     assert got["32"]["moves_of_the_list"] == 0 and got["32"]["build_moves_of_the_list"] == 0
-    for res, g in got.items():  # split (32), and whole on every device (31: N = 961)
+    for res in ("32", "31"):  # split, and whole on every device (31: N = 961)
+        g = got[res]
         for name in ("density_rate", "acceleration", "signal_speed"):
             assert g[f"{name}_scale"] > 0 and g[name] <= 1e-12 * g[f"{name}_scale"], \
                 (res, name)
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-11 * g["grad_scale"], res
-    split = got["32"]
-    assert sorted(split["halo"]) == ["2", "4"] and not got["31"]["halo"]  # 4 does not divide 961
-    for d, h in split["halo"].items():
-        # the halo holds the farthest slot a row lists (127 in this lattice order), with
-        # its margin, and the window is smaller than every particle (it is used)
-        assert h["fits"] and h["reach"] > 0 and h["halo"] >= h["reach"], d
-        for name in ("density_rate", "acceleration", "signal_speed"):
-            assert h[name] <= 1e-12 * split[f"{name}_scale"], (d, name)
-        assert h["grad"] <= 1e-11 * split["grad_scale"], d
-        assert h["column_moves"] == 0, d
-    assert split["column_moves_without_halo"] > 0
+    assert not got["31"]["halo"]  # 4 does not divide 961
+    assert list(got["32"]["halo"]) == ["4"] and list(got["64"]["halo"]) == ["2"]
+    for res in ("32", "64"):
+        g = got[res]
+        for d, h in g["halo"].items():
+            # the halo holds the farthest slot a row lists (127 at res 32 in this lattice
+            # order), with its margin, and the window is small enough to be used
+            assert h["fits"] and h["reach"] > 0 and h["halo"] >= h["reach"], (res, d)
+            for name in ("density_rate", "acceleration", "signal_speed"):
+                assert h[name] <= 1e-12 * g[f"{name}_scale"], (res, d, name)
+            assert h["grad"] <= 1e-11 * g["grad_scale"], (res, d)
+            assert h["column_moves"] == 0, (res, d)
+    assert got["32"]["column_moves_without_halo"] > 0
 
 
 def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
@@ -345,7 +348,8 @@ def test_the_halo_helpers_against_brute_force():
     near[5, 0], near[n - 3, 1] = n - 2, 1
     assert int(sharding.slot_reach(jnp.asarray(near))) == 7  # the seam, not n - 7
     assert sharding.halo_fits(1024, 4, 256) and not sharding.halo_fits(1024, 4, 257)
-    assert sharding.halo_fits(1024, 2, 255) and not sharding.halo_fits(1024, 2, 256)
+    assert sharding.halo_fits(1024, 8, 128) and not sharding.halo_fits(1024, 8, 129)
+    assert sharding.halo_fits(1024, 2, 128) and not sharding.halo_fits(1024, 2, 129)
     assert not sharding.halo_fits(1024, 1, 10) and not sharding.halo_fits(1023, 4, 10)
     assert not sharding.halo_fits(1024, 4, None) and not sharding.halo_fits(1024, 4, 0)
     assert cell_list.halo_for(100) == 125 and cell_list.halo_for(100, 2) == 500
