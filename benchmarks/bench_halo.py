@@ -1,6 +1,7 @@
 """A list with each pair once on several devices: through its halo against every particle.
 
     python benchmarks/bench_halo.py [--side 32] [--devices 4] [--steps 10] [--rounds 6]
+        [--window-share S]
 
 The 3D periodic Taylor-Green box of ``bench_paired`` (SIDE^3 particles, the default
 blocked rates on a list holding each pair once), its list allocated on ``--devices``
@@ -12,7 +13,9 @@ steps compiled for each, in one process. Prints the halo, the window a device re
 XLA's compile-time memory of each chunk on one device, compiled as a run compiles it
 (the list donated; as ``bench_devices``: arguments + outputs + temporaries - aliased, in
 bytes a particle of the whole scene), the compile times apart, and the chunks' s/step alternated ``--rounds`` times (two chunks each),
-with the median ratio halo / every particle and its range.
+with the median ratio halo / every particle and its range. ``--window-share`` sets
+``sharding.WINDOW_SHARE`` (the largest share of the particles a device's window may be
+for the halo to be used) for this run, to measure where the rule draws its line.
 
 Runs as users run (float32, x64 off). The forced devices share this machine's cores,
 so the times show the overheads of each way, not a speed-up.
@@ -38,6 +41,7 @@ def main(argv=None):
     ap.add_argument("--devices", type=int, default=4)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--window-share", type=float, default=None)
     a = ap.parse_args(argv)
     if a.devices < 2 or a.steps < 1 or a.rounds < 1:
         ap.error("--devices must be at least 2, --steps and --rounds positive")
@@ -52,6 +56,8 @@ def main(argv=None):
     from sphjax import rollout, sharding
     from sphjax.profiling import memory_of
 
+    if a.window_share is not None:
+        sharding.WINDOW_SHARE = a.window_share
     scene, state = _box(sphjax, a.side)
     runner = sphjax.Runner(scene.spec, chunk_steps=a.steps, devices=a.devices)
     runner.allocate(state)
@@ -61,8 +67,8 @@ def main(argv=None):
     halo = sphjax.neighbors.slot_halo(nbrs)
     if halo is None:
         raise SystemExit(f"bench_halo: the {n:,}-particle box's list on {a.devices} devices "
-                         "has no halo (sharding.halo_fits): try more devices or a larger "
-                         "--side")
+                         "has no halo (sharding.halo_fits): try more devices, a larger "
+                         "--side or a larger --window-share")
     lists = {"halo": nbrs,
              "every particle": nbrs.set(cell_list_capacity=int(nbrs.cell_list_capacity))}
     chunk = rollout.make_chunk(scene.spec, runner.neighbor_fn, a.steps)
