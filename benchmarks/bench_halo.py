@@ -1,7 +1,7 @@
 """A list with each pair once on several devices: through its halo against every particle.
 
     python benchmarks/bench_halo.py [--side 32] [--devices 4] [--steps 10] [--rounds 6]
-        [--window-share S]
+        [--window-share S] [--reorder]
 
 The 3D periodic Taylor-Green box of ``bench_paired`` (SIDE^3 particles, the default
 blocked rates on a list holding each pair once), its list allocated on ``--devices``
@@ -12,10 +12,12 @@ accumulators of every particle, added over the devices): the same chunk of ``--s
 steps compiled for each, in one process. Prints the halo, the window a device reads,
 XLA's compile-time memory of each chunk on one device, compiled as a run compiles it
 (the list donated; as ``bench_devices``: arguments + outputs + temporaries - aliased, in
-bytes a particle of the whole scene), the compile times apart, and the chunks' s/step alternated ``--rounds`` times (two chunks each),
-with the median ratio halo / every particle and its range. ``--window-share`` sets
+bytes a particle of the whole scene), the compile times apart, and the chunks' s/step
+alternated ``--rounds`` times (two chunks each), with the median ratio halo / every
+particle and its range. ``--window-share`` sets
 ``sharding.WINDOW_SHARE`` (the largest share of the particles a device's window may be
 for the halo to be used) for this run, to measure where the rule draws its line.
+``--reorder``: the particles in cell order inside each chunk (``neighbors.reorder``).
 
 Runs as users run (float32, x64 off). The forced devices share this machine's cores,
 so the times show the overheads of each way, not a speed-up.
@@ -42,6 +44,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--window-share", type=float, default=None)
+    ap.add_argument("--reorder", action="store_true")
     a = ap.parse_args(argv)
     if a.devices < 2 or a.steps < 1 or a.rounds < 1:
         ap.error("--devices must be at least 2, --steps and --rounds positive")
@@ -59,7 +62,13 @@ def main(argv=None):
     if a.window_share is not None:
         sharding.WINDOW_SHARE = a.window_share
     scene, state = _box(sphjax, a.side)
-    runner = sphjax.Runner(scene.spec, chunk_steps=a.steps, devices=a.devices)
+    spec = scene.spec
+    if a.reorder:
+        import dataclasses
+
+        spec = dataclasses.replace(spec, neighbors=dataclasses.replace(spec.neighbors,
+                                                                       reorder=True))
+    runner = sphjax.Runner(spec, chunk_steps=a.steps, devices=a.devices)
     runner.allocate(state)
     state = runner.place(state)
     nbrs = runner.neighbors
@@ -71,9 +80,9 @@ def main(argv=None):
                          "--side or a larger --window-share")
     lists = {"halo": nbrs,
              "every particle": nbrs.set(cell_list_capacity=int(nbrs.cell_list_capacity))}
-    chunk = rollout.make_chunk(scene.spec, runner.neighbor_fn, a.steps)
+    chunk = rollout.make_chunk(spec, runner.neighbor_fn, a.steps)
     # the memory as a run compiles it: the list donated (outputs aliased to it)
-    donated = rollout.make_chunk(scene.spec, runner.neighbor_fn, a.steps,
+    donated = rollout.make_chunk(spec, runner.neighbor_fn, a.steps,
                                  donate_neighbors=True)
     t_end = jnp.asarray(1e9, state.time.dtype)
     print(f"{jax.device_count()} {jax.default_backend()} devices; float32, x64 "

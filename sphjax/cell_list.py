@@ -58,8 +58,17 @@ import numpy as np
 from sphjax._jax_md import partition
 from sphjax.neighbors import Domain, NeighborSpec, even_blocks, make_space
 from sphjax.safe import small_sum
-from sphjax.sharding import (AXIS, RowLayout, SlotRows, halo_fits, map_rows, row_devices,
-                             row_layout, slot_reach, split_rows)
+from sphjax.sharding import (
+    AXIS,
+    RowLayout,
+    SlotRows,
+    halo_fits,
+    map_rows,
+    row_devices,
+    row_layout,
+    slot_reach,
+    split_rows,
+)
 
 PEC = partition.PartitionErrorCode
 
@@ -160,8 +169,12 @@ class Widths:
 #: at allocation; doubled at each re-allocation for a halo that overflowed (``halo_for``)
 HALO_MARGIN = 1.25
 #: the error bit of a halo's overflow, set with CELL_LIST_OVERFLOW (so that
-#: ``did_buffer_overflow`` sees it): the host widens the halo, not the rows
+#: ``did_buffer_overflow`` sees it): the host widens the halo
 HALO_OVERFLOW = 1 << 4
+#: the error bit this build sets with CELL_LIST_OVERFLOW for its own sizes (candidate
+#: slots, grid columns), so that a halo's overflow is told apart from theirs: the host
+#: widens the rows (``rows_overflowed``)
+ROWS_OVERFLOW = 1 << 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,9 +203,19 @@ def halo_for(reach: int, doublings: int = 0) -> int:
 
 
 def halo_overflowed(error) -> bool:
-    """Whether a list's overflow (its ``error``) was its halo's alone, not its rows'."""
+    """Whether a list's ``error`` says its halo overflowed (``HALO_OVERFLOW``)."""
+    return bool(int(np.asarray(error.code)) & HALO_OVERFLOW)
+
+
+def rows_overflowed(error) -> bool:
+    """Whether a list's ``error`` says its rows, candidate slots or grid columns
+    overflowed: ``NEIGHBOR_LIST_OVERFLOW``, ``ROWS_OVERFLOW``, or a
+    ``CELL_LIST_OVERFLOW`` that is not the halo's alone (jax-md's build sets it
+    without either bit)."""
     code = int(np.asarray(error.code))
-    return bool(code & HALO_OVERFLOW) and not code & PEC.NEIGHBOR_LIST_OVERFLOW
+    if code & (PEC.NEIGHBOR_LIST_OVERFLOW | ROWS_OVERFLOW):
+        return True
+    return bool(code & PEC.CELL_LIST_OVERFLOW) and not code & HALO_OVERFLOW
 
 
 def check_halo(nbrs, when=True):
@@ -693,9 +716,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         err = partition.PartitionError(error_code)
         for m, lng, (k, width) in zip(most, longest, sizes, strict=True):
             err = err.update(PEC.NEIGHBOR_LIST_OVERFLOW, m > k)
-            err = err.update(PEC.CELL_LIST_OVERFLOW, lng > width)
+            err = err.update(PEC.CELL_LIST_OVERFLOW | ROWS_OVERFLOW, lng > width)
         if columns is not None:  # more occupied grid columns than the sorts hold
-            err = err.update(PEC.CELL_LIST_OVERFLOW, used > columns)
+            err = err.update(PEC.CELL_LIST_OVERFLOW | ROWS_OVERFLOW, used > columns)
         return err
 
     def allocate(position, extra_capacity: int = 0, halo_doublings: int = 0, **_):

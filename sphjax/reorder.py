@@ -34,6 +34,7 @@ import numpy as np
 
 from sphjax import cell_list
 from sphjax.neighbors import make_space, row_order
+from sphjax.sharding import row_devices
 from sphjax.spec import Spec
 from sphjax.state import SimState
 
@@ -128,21 +129,47 @@ def permute_neighbors(neighbors, perm, inv):
                          reference_position=neighbors.reference_position[perm])
 
 
-def enter(spec: Spec, state: SimState, neighbors):
+def rebuilt(spec: Spec, neighbor_fn, position, neighbors):
+    """``neighbors`` rebuilt on ``position`` by its own ``update`` (the reference set
+    stale), in place, whatever the particles' order: how a reordered scan on several
+    devices (``sharding.row_devices``) puts its list in a new order. Permuting it
+    (``permute_neighbors``) moves rows between the devices holding them, and XLA
+    gathers the whole list on every device for that (1,464 against 148 B a particle a
+    device on the 64^3 box's 8-device chunk, ``benchmarks/bench_halo.py --reorder``,
+    before this); a rebuild has each device build its own rows."""
+    return neighbor_fn.update(position, neighbors.set(
+        reference_position=stale_reference(spec, position)))
+
+
+def enter(spec: Spec, state: SimState, neighbors, neighbor_fn=None):
     """The carry ``(state, neighbors, order)`` of a reordered scan: the state and its list
-    in the cell order of the start positions, ``order`` that permutation. A list with a
-    halo (``cell_list.OnceWidths``, several devices) overflows where the new order puts
-    a neighbour beyond it."""
+    in the cell order of the start positions, ``order`` that permutation. The list is
+    permuted, or, on several devices with ``neighbor_fn`` given, rebuilt (``rebuilt``).
+    A list with a halo (``cell_list.OnceWidths``, several devices) overflows where the
+    new order puts a neighbour beyond it."""
     position = state.particles.position
     order = cell_permutation(cell_key_fn(spec), position, position.shape[0] - spec.wall_rows)
+    state = permute(state, order)
+    if neighbor_fn is not None and row_devices() > 1:
+        return state, rebuilt(spec, neighbor_fn, state.particles.position, neighbors), order
     neighbors = cell_list.check_halo(permute_neighbors(neighbors, order, inverse(order)))
-    return permute(state, order), neighbors, order
+    return state, neighbors, order
 
 
-def leave(state: SimState, neighbors, order):
-    """(state, list) of a reordered carry back in the original slot order."""
+def leave(state: SimState, neighbors, order, spec: Spec | None = None, neighbor_fn=None):
+    """(state, list) of a reordered carry back in the original slot order: the list
+    permuted, or, on several devices with ``spec`` and ``neighbor_fn`` given, rebuilt
+    (``rebuilt``)."""
     inv = inverse(order)
-    return permute(state, inv), permute_neighbors(neighbors, inv, order)
+    state = permute(state, inv)
+    if neighbor_fn is not None and row_devices() > 1:
+        # not held to its halo in the original order: the next scan rebuilds it in cell
+        # order before a pass reads it, and checks the halo there
+        cap = neighbors.cell_list_capacity
+        plain = neighbors.set(cell_list_capacity=int(cap)) if hasattr(cap, "halo") else neighbors
+        back = rebuilt(spec, neighbor_fn, state.particles.position, plain)
+        return state, back.set(cell_list_capacity=cap)
+    return state, permute_neighbors(neighbors, inv, order)
 
 
 def make_resort(spec: Spec):

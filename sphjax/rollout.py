@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax import reorder, sharding
-from sphjax.cell_list import halo_overflowed
+from sphjax.cell_list import halo_overflowed, rows_overflowed
 from sphjax.neighbors import capacity, row_order, rows_by_slot, sorted_cell_build
 from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
@@ -120,17 +120,17 @@ def _observed_body(step, params, t_end, observe, every):
     return body
 
 
-def _enter(spec: Spec, state, neighbors):
+def _enter(spec: Spec, state, neighbors, neighbor_fn):
     """The steps' carry at the start of a scan (``sphjax.reorder`` with
-    ``neighbors.reorder``)."""
+    ``neighbors.reorder``; on several devices the list is rebuilt in the new order)."""
     if spec.neighbors.reorder:
-        return reorder.enter(spec, state, neighbors)
+        return reorder.enter(spec, state, neighbors, neighbor_fn)
     return state, neighbors
 
 
-def _leave(sim):
+def _leave(spec: Spec, sim, neighbor_fn):
     """(state, neighbors) in the original slot order at the end of a scan."""
-    return reorder.leave(*sim) if len(sim) > 2 else sim
+    return reorder.leave(*sim, spec, neighbor_fn) if len(sim) > 2 else sim
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
@@ -153,9 +153,9 @@ def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every
 
     def chunk(params: Params, state: SimState, neighbors, acc, t_end):
         body = _observed_body(step, params, t_end, observe, every)
-        (sim, acc), _ = jax.lax.scan(body, (_enter(spec, state, neighbors), acc), None,
-                                     length=n_steps // every)
-        state, neighbors = _leave(sim)
+        start = _enter(spec, state, neighbors, neighbor_fn)
+        (sim, acc), _ = jax.lax.scan(body, (start, acc), None, length=n_steps // every)
+        state, neighbors = _leave(spec, sim, neighbor_fn)
         return state, neighbors, acc
 
     return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
@@ -232,7 +232,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     if n_steps % k or k % every:
         raise ValueError(f"n_steps={n_steps} must be a multiple of checkpoint_every={k}, "
                          f"and that of sample_every={every}")
-    carry = (_enter(spec, state, neighbors), acc)
+    carry = (_enter(spec, state, neighbors, neighbor_fn), acc)
     if checkpoint_every is None:
         carry, _ = jax.lax.scan(body, carry, None, length=n_steps // every)
     else:
@@ -242,7 +242,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
             return c, None
 
         carry, _ = jax.lax.scan(outer, carry, None, length=n_steps // k)
-    state, neighbors = _leave(carry[0])
+    state, neighbors = _leave(spec, carry[0], neighbor_fn)
     return (state, neighbors, carry[1]) if observe is not None else (state, neighbors)
 
 
@@ -412,16 +412,17 @@ class Runner:
                 raise self._overflow_error(state, new_neighbors, tries)
             tries += 1
             old = capacity(new_neighbors)
-            halo_only = halo_overflowed(new_neighbors.error)
+            halo, rows = halo_overflowed(new_neighbors.error), rows_overflowed(
+                new_neighbors.error)
             # the overflowed chunk's outputs go before the larger list is allocated: two
             # (N, K) lists at once would be a device's peak (18 GB each at 16 M particles)
             new_state = new_neighbors = new_acc = None
             self.neighbors = None  # the chunk's input list (donated, unless not honoured)
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
-            if halo_only:  # a wider halo, the rows as they are
+            if halo:  # a wider halo
                 self.halo_doublings += 1
-            else:
+            if rows or not halo:  # wider rows (and candidate slots, grid columns)
                 self.extra_capacity += max(4, per_particle // 2)
             self.reallocations += 1
             self.allocate(state)

@@ -252,8 +252,12 @@ def overflow():
         return sphjax.SimState.create(scene.particles._replace(velocity=jnp.asarray(v)))
 
     scene, small, a = run("taylor_green.toml", over, 4, state=converging)
-    _, large, b = run("taylor_green.toml", over, 4, state=converging, extra_capacity=40)
+    # large: wider rows, and a halo doubled past what fits (each device reads every
+    # particle), since the converging flow outgrows the halo as it outgrows the rows
+    _, large, b = run("taylor_green.toml", over, 4, state=converging, extra_capacity=40,
+                      halo_doublings=4)
     return {"reallocations": [small.reallocations, large.reallocations],
+            "halo_doublings": small.halo_doublings, "extra": small.extra_capacity,
             "small_vs_large": spread(a.particles.position, b.particles.position,
                                      scene.spec.dx),
             "density_max": float(a.particles.density.max())}
@@ -486,7 +490,8 @@ def halo():
     the halo allocated at the start (a rebuild overflows it; the chunk is re-run with it
     doubled), against a run allocated with it doubled from the start; and in cell order
     (``neighbors.reorder``), where the halo holds. Each run's re-allocations, halo
-    doublings, rows' extra capacity and halos at the start and the end."""
+    doublings, rows' extra capacity and halos at the start and the end, and the
+    collectives moving more of the list than a device's rows in the compiled chunk."""
     out = {}
     for name, extra in {"slots": [], "cells": ["neighbors.reorder=true"]}.items():
         over = ["geometry.resolution=48", "time.end_time=0.15", "run.chunk_steps=20",
@@ -507,6 +512,9 @@ def halo():
             found["steps"].append(int(end.step))
         found["small_vs_large"] = spread(runs["small"][2].particles.position,
                                          runs["large"][2].particles.position, scene.spec.dx)
+        # in cell order the list is rebuilt at the chunk's ends, not permuted (which
+        # would move rows between the devices)
+        found["list_moves"] = list_moves(scene, runs["small"][1], scene.initial_state())
         out[name] = found
     return out
 
@@ -567,8 +575,14 @@ def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
                 got_h = jax.jit(lambda v, i, h=halo: outputs(v, i, h))(p.velocity, listed.idx)
                 g_h = jax.jit(jax.grad(lambda v, i, h=halo: loss(v, i, h)))(p.velocity,
                                                                            listed.idx)
+                host = np.asarray(listed.idx)
+                rank = np.random.default_rng(d).permutation(p.n).astype(np.int32)
                 found = {"halo": halo, "fits": sharding.halo_fits(p.n, d, halo),
                          "reach": int(sharding.slot_reach(listed.idx)),
+                         "reach_by_numpy": _ring_reach(host, np.arange(p.n)),
+                         "ranked_reach": int(sharding.slot_reach(listed.idx,
+                                                                 jnp.asarray(rank))),
+                         "ranked_reach_by_numpy": _ring_reach(host, rank),
                          "grad": float(np.max(np.abs(np.asarray(g_h) - g_want))),
                          "column_moves": moves_of_a_column(
                              lambda v, i, h=halo: outputs(v, i, h), p.velocity, listed.idx)
@@ -577,6 +591,12 @@ def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
                 for name, a, b in zip(("density_rate", "acceleration", "signal_speed"),
                                       got_h, want, strict=True):
                     found[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                # a halo too small for the list (its overflow unread): every sum NaN
+                short = dataclasses.replace(listed.cell_list_capacity,
+                                            halo=found["reach"] // 2)
+                lost = jax.jit(lambda v, i, h=short.halo: outputs(v, i, h))(p.velocity,
+                                                                            listed.idx)
+                found["short_halo_nan"] = [bool(np.isnan(np.asarray(a)).all()) for a in lost]
             out_halo[str(d)] = found
     if not whole:
         return {"halo": out_halo, "grad_scale": float(np.max(np.abs(g_want))),
@@ -605,6 +625,15 @@ def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
         out[name] = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
         out[f"{name}_scale"] = float(np.max(np.abs(np.asarray(b))))
     return out
+
+
+def _ring_reach(idx, rank) -> int:
+    """``sharding.slot_reach`` by NumPy: the farthest listed neighbour from its row,
+    around the ring of slots, the slots moved to ``rank``."""
+    n = idx.shape[0]
+    real = idx < n
+    apart = np.abs(rank[np.minimum(idx, n - 1)] - rank[:, None])
+    return int(np.max(np.where(real, np.minimum(apart, n - apart), 0)))
 
 
 def stations():

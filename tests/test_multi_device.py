@@ -152,12 +152,19 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
         assert g["grad_scale"] > 0 and g["grad"] <= 1e-11 * g["grad_scale"], res
     assert not got["31"]["halo"]  # 4 does not divide 961
     assert list(got["32"]["halo"]) == ["4"] and list(got["64"]["halo"]) == ["2"]
+    assert got["32"]["halo"]["4"]["reach"] == 127
     for res in ("32", "64"):
         g = got[res]
         for d, h in g["halo"].items():
             # the halo holds the farthest slot a row lists (127 at res 32 in this lattice
             # order), with its margin, and the window is small enough to be used
             assert h["fits"] and h["reach"] > 0 and h["halo"] >= h["reach"], (res, d)
+            # the reach, each device reading its own rows, as NumPy finds it over every
+            # pair, in slot order (127 at res 32 in this lattice order) and ranked
+            assert h["reach"] == h["reach_by_numpy"], (res, d)
+            assert h["ranked_reach"] == h["ranked_reach_by_numpy"] != h["reach"], (res, d)
+            # a halo too small for the list it walks makes every sum NaN, not a lost pair
+            assert all(h["short_halo_nan"]), (res, d)
             for name in ("density_rate", "acceleration", "signal_speed"):
                 assert h[name] <= 1e-12 * g[f"{name}_scale"], (res, d, name)
             assert h["grad"] <= 1e-11 * g["grad_scale"], (res, d)
@@ -172,7 +179,8 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     the chunk is re-run with the halo doubled and the rows as they were (no extra
     capacity), equal to a run allocated with it doubled from the start and to 1 device
     (float64: round-off, measured 5e-12 dx); in cell order (``neighbors.reorder``) the
-    halo allocated at the start holds to the end."""
+    halo allocated at the start holds to the end, and the list is rebuilt at the chunk's
+    ends, not permuted (``reorder.rebuilt``)."""
     got = case("halo")
     for order in ("slots", "cells"):
         assert len(set(got[order]["steps"])) == 1 and got[order]["steps"][0] > 100, order
@@ -185,6 +193,9 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     held = cells["small"]
     assert held["reallocations"] == 0 and held["halo"][0] == held["halo"][1] is not None
     assert held["vs_1"] < 1e-9 and cells["large"]["vs_1"] < 1e-9
+    # a reordered chunk rebuilds its list at its ends: permuting it moved rows between
+    # the devices (all-gathers of the whole list: 2 in this chunk, in the code before)
+    assert cells["list_moves"] == 0 and slots["list_moves"] == 0
 
 
 def test_station_sampling_on_4_devices_equals_1_device():
@@ -233,6 +244,7 @@ def test_flow_across_every_row_block_conserves_mass_and_momentum():
 def test_overflow_on_4_devices_is_recovered_and_matches_large_allocation():
     got = case("overflow")
     assert got["reallocations"][0] >= 1 and got["reallocations"][1] == 0
+    assert got["extra"] > 0  # the rows overflowed (the halo too: its own doublings)
     assert got["density_max"] > 1.05  # the particles did pile up
     assert got["small_vs_large"] < 1e-9  # float64, only the padded slots differ
 
@@ -320,8 +332,8 @@ def test_the_row_layout_puts_a_share_of_each_group_on_every_device():
 
 def test_the_halo_helpers_against_brute_force():
     """``sharding.slot_reach`` (blocks of rows, a rank, padding, the ring's seam) against
-    a NumPy loop over every pair; ``halo_fits``' bounds; ``halo_for`` doubling; an
-    overflow is the halo's alone only without the rows' own."""
+    a NumPy loop over every pair; ``halo_fits``' bounds; ``halo_for`` doubling; which
+    overflow widens the halo and which the rows (both where both are set)."""
     import jax.numpy as jnp
 
     from sphjax import cell_list, sharding
@@ -329,9 +341,17 @@ def test_the_halo_helpers_against_brute_force():
 
     rng = np.random.default_rng(3)
     n = 2 * sharding.REACH_BLOCK + 37  # blocks of rows, the last shifted back
-    idx = rng.integers(0, n + 1, size=(n, 5)).astype(np.int32)  # n: padding
+    rows = np.arange(n)[:, None]
+    idx = ((rows + rng.integers(-30, 31, size=(n, 5))) % n).astype(np.int32)  # near
+    idx[rng.random((n, 5)) < 0.2] = n  # padding, whatever its distance
     idx[5, 0], idx[n - 3, 1] = n - 2, 1  # across the seam: 7 and 4 slots around the ring
-    rank = rng.permutation(n).astype(np.int32)
+    idx[sharding.REACH_BLOCK + 100, 2] = sharding.REACH_BLOCK + 100 + 57  # the farthest,
+    # in the middle block
+    # a rank that moves slots a little (a reordering), and one that moves one far
+    rank = np.arange(n, dtype=np.int32)
+    swaps = rng.integers(0, n - 9, size=200)
+    rank[swaps], rank[swaps + 9] = rank[swaps + 9], rank[swaps]
+    rank[[10, 510]] = rank[[510, 10]]  # slot 10 moved 500 away from its neighbours
 
     def brute(idx, rank):
         far = 0
@@ -342,8 +362,9 @@ def test_the_halo_helpers_against_brute_force():
                     far = max(far, min(a, n - a))
         return far
 
-    assert int(sharding.slot_reach(jnp.asarray(idx))) == brute(idx, np.arange(n))
-    assert int(sharding.slot_reach(jnp.asarray(idx), jnp.asarray(rank))) == brute(idx, rank)
+    assert int(sharding.slot_reach(jnp.asarray(idx))) == brute(idx, np.arange(n)) == 57
+    ranked = brute(idx, rank)
+    assert int(sharding.slot_reach(jnp.asarray(idx), jnp.asarray(rank))) == ranked != 57
     near = np.full((n, 2), n, np.int32)
     near[5, 0], near[n - 3, 1] = n - 2, 1
     assert int(sharding.slot_reach(jnp.asarray(near))) == 7  # the seam, not n - 7
@@ -356,9 +377,14 @@ def test_the_halo_helpers_against_brute_force():
     pec = partition.PartitionErrorCode
     err = partition.PartitionError(jnp.zeros((), jnp.uint8))
     halo = err.update(pec.CELL_LIST_OVERFLOW | cell_list.HALO_OVERFLOW, True)
-    assert cell_list.halo_overflowed(halo)
-    assert not cell_list.halo_overflowed(halo.update(pec.NEIGHBOR_LIST_OVERFLOW, True))
-    assert not cell_list.halo_overflowed(err.update(pec.CELL_LIST_OVERFLOW, True))
+    rows = err.update(pec.CELL_LIST_OVERFLOW | cell_list.ROWS_OVERFLOW, True)
+    assert cell_list.halo_overflowed(halo) and not cell_list.rows_overflowed(halo)
+    both = halo.update(cell_list.ROWS_OVERFLOW, True)  # both widen
+    assert cell_list.halo_overflowed(both) and cell_list.rows_overflowed(both)
+    assert cell_list.rows_overflowed(halo.update(pec.NEIGHBOR_LIST_OVERFLOW, True))
+    assert cell_list.rows_overflowed(rows) and not cell_list.halo_overflowed(rows)
+    jax_md = err.update(pec.CELL_LIST_OVERFLOW, True)  # jax-md's build sets no bit of ours
+    assert cell_list.rows_overflowed(jax_md) and not cell_list.halo_overflowed(jax_md)
 
 
 @pytest.mark.parametrize("value, message", [

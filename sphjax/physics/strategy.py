@@ -378,7 +378,8 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
             cols = jax.tree.map(lambda a: jax.lax.pcast(a, (AXIS,), to="varying"), cols)
             origin = jnp.int32(0)
 
-        def record(i, given):
+        def record(i, carry):
+            given, beyond = carry
             done = (i * rows_a_block).astype(jnp.int32)  # own rows of the blocks before
             first = jnp.minimum(done, local_n - rows_a_block).astype(jnp.int32)
             at = first + jnp.arange(rows_a_block, dtype=jnp.int32)
@@ -388,9 +389,11 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                 ib = jax.lax.dynamic_slice_in_dim(idx_l, first, rows_a_block, axis=0)
             else:  # the device's rows of the whole list (a padding row reads the last)
                 ib = idx_l[jnp.minimum(slot0 + at, n - 1)]
-            if window:  # slots as places in the window; none lies beyond (the halo)
+            if window:  # slots as places in the window
                 rel = ib - origin  # around the ring: in -N .. 2N - 1, once wrapped
                 rel = jnp.where(rel < 0, rel + n, jnp.where(rel >= n, rel - n, rel))
+                # a neighbour beyond the halo (a list whose overflow went unread)
+                beyond = beyond | jnp.any((ib < n) & (rel >= held) & ~pad[:, None])
                 # computed once a block, not inside every gather and scatter reading it
                 ib = jax.lax.optimization_barrier(
                     jnp.where((ib < n) & (rel < held), rel, held))
@@ -401,17 +404,22 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
             fn(block_context(ib, rows, tape, held, *cols, *shr), *cols, *shr)
             if not ops:
                 ops.extend(tape.ops)
-            return tape.taken
+            return tape.taken, beyond
 
-        shapes = jax.eval_shape(lambda: record(jnp.int32(0), None))
-        init = jax.tree.map(lambda a: jax.lax.pcast(jnp.zeros(a.shape, a.dtype), (AXIS,),
-                                                    to="varying"), shapes)
-        totals = jax.lax.fori_loop(0, n_blocks, record, init)
+        def varying_zeros(a):
+            return jax.lax.pcast(jnp.zeros(a.shape, a.dtype), (AXIS,), to="varying")
+
+        shapes = jax.eval_shape(lambda: record(jnp.int32(0), (None, jnp.bool_(False))))
+        totals, beyond = jax.lax.fori_loop(0, n_blocks, record,
+                                           jax.tree.map(varying_zeros, shapes))
         if window:
             flat_ops = [jax.tree.map(lambda _, o=o: o, a) if isinstance(o, str) else o
                         for o, a in zip(ops, totals, strict=True)]
             owned = iter(to_owners(flat_ops, totals))
-            return [jax.tree.map(lambda _: next(owned), a) for a in totals]
+            # a pair past the window would be lost: every sum is NaN instead, which the
+            # guards report (a run's list flags it first: the chunk is re-run)
+            lost = jax.lax.pmax(beyond.astype(jnp.int32), AXIS) > 0
+            return [jax.tree.map(lambda _: _poisoned(next(owned), lost), a) for a in totals]
 
         def over_devices(o, a):
             if o == "sum":
@@ -435,6 +443,13 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
                            + jax.tree.map(lambda _: whole, shared),
                            out_specs=by_device)(idx, *columns, *shared)
     return _replay(lambda ctx: fn(ctx, *columns, *shared), replay_context, totals)
+
+
+def _poisoned(a, lost):
+    """``a`` with NaN everywhere where ``lost`` (floating point; others as they are)."""
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        return a
+    return jnp.where(lost, jnp.asarray(jnp.nan, a.dtype), a)
 
 
 def _permute_packed(arrays: list, perm) -> list:
