@@ -23,7 +23,11 @@ row's neighbours are a few contiguous stretches of memory:
 
 The cost: one ``argsort`` of the mobile slots and a gather of the state per rebuild, and
 a gather of the list (rows and indices) at the start and the end of each chunk, which
-holds a second N x K index array for that moment.
+holds a second N x K index array for that moment. On several devices (a mesh) the list
+is rebuilt at the chunk's ends instead (``rebuilt``): a permutation moves rows between
+the devices, and XLA gathers the whole list on each for it; two rebuilds a chunk
+instead, and the list rebuilds at other steps than without the reordering (the sums
+are the same pairs', to round-off).
 """
 
 from __future__ import annotations

@@ -172,9 +172,10 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     ``(state, neighbors, acc)`` is returned.
 
     Nothing is checked on the host: the caller checks ``neighbors.did_buffer_overflow``
-    (a truncated list) and ``state.status`` (a guard) of the result. With
-    ``spec.neighbors.reorder`` the scan keeps the particles in cell order
-    (``sphjax.reorder``); the state and the list returned are in the original slot
+    (a truncated list, or, on several devices, a list whose halo a flow outgrew:
+    ``cell_list.OnceWidths``; re-allocate and re-run) and ``state.status`` (a guard) of
+    the result. With ``spec.neighbors.reorder`` the scan keeps the particles in cell
+    order (``sphjax.reorder``); the state and the list returned are in the original slot
     order, as those given. Traced under ``with sphjax.sharding.on(D):``, the scan (and its
     gradient) splits the list's rows over D devices.
 

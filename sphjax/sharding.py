@@ -25,15 +25,16 @@ its own (``slot_reach``), so each device reads only its own slots' columns and a
 of its neighbouring devices' (``halo_fits``; collective permutes in
 ``strategy.by_local_blocks_once``), and sends the sums at the window's halo slots back.
 A rebuild or a reordering that lists a neighbour beyond the halo overflows, and the
-host re-allocates with it doubled. Elsewhere (lists with both ends: the bends) the
-per-particle columns (positions, velocities, densities, a few floats a particle) are
-all-gathered where the pairs read them, so that part of the memory and the traffic
-grows with N, not N / D; and so, everywhere, does the rebuild's sorted order
-(docs/multi_device.md).
+host re-allocates with it doubled. Elsewhere (lists with both ends: the bends; once
+lists without a halo that fits, or where D does not divide N) the per-particle columns
+(positions, velocities, densities, a few floats a particle) are all-gathered where the
+pairs read them, so that part of the memory and the traffic grows with N, not N / D;
+and so, everywhere, does the rebuild's sorted order (docs/multi_device.md).
 
-Every effect, guard, diagnostic and gradient of a one-device run is there unchanged,
-since the program is the same; the states, snapshots and checkpoints are global arrays
-in the original slot order, so a run may resume on another device count.
+Every effect, guard, diagnostic and gradient of a one-device run is there, the same to
+round-off (the sums are added in another order; a maximum tied between two devices
+shares its gradient differently); the states, snapshots and checkpoints are global
+arrays in the original slot order, so a run may resume on another device count.
 
 Over several processes (hosts; ``initialize``, ``sphjax run --distributed``) the mesh
 holds every process's devices and the step is the same; what differs is the host side:

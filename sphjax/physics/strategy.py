@@ -188,7 +188,7 @@ def block_pair_context(spec, idx, rows, particles: Particles, fields: Fields,
                        tape: Tape) -> PairContext:
     """``pair_context`` of one block of a list that holds each pair once (no walls, no
     open boundaries: ``why_not_once``), ``idx`` its (B, K) slice and ``rows`` its
-    particles (N for a padding row), built for the blocks' loop, where XLA would
+    particles (``n`` for a padding row), built for the blocks' loop, where XLA would
     otherwise recompute the neighbour indices inside every gather and scatter that
     reads them: the pairs' other ends are ``idx`` itself, padding N included (a padded
     slot reads the last particle, is masked, and its shares are dropped by the tape's
@@ -303,13 +303,16 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
     among the ``n`` particles of ``columns``, ``n`` for a row an earlier block did);
     ``replay_context(tape)``: as ``by_blocks_once``'s.
 
-    With a ``halo`` that fits (``sharding.halo_fits``: no row lists a neighbour farther
-    than ``halo`` slots from its own, ``cell_list.OnceWidths``), device k reads only a
-    window of the particles: its own N / D and the ``halo`` slots at the near end of
-    each neighbouring device's (a collective permute each way, around the ring of
-    devices), and sums into the window; the sums at the halo slots go back to their
-    devices (the reverse permutes) and are added to theirs there. A device then holds
-    (N / D + 2 halo) of each column and sum, not N, and its totals are its own slots'.
+    With a ``halo`` that fits (``sharding.halo_fits``; ``cell_list.OnceWidths``: the
+    list's own check, at each rebuild, that no row lists a neighbour farther than
+    ``halo`` slots from its own), device k reads only a window of the particles: its
+    own N / D and the ``halo`` slots at the near end of each neighbouring device's (a
+    collective permute each way for each dtype, around the ring of devices), and sums
+    into the window; the sums at the halo slots go back to their devices (the reverse
+    permutes) and are added to theirs there. A device then holds (N / D + 2 halo) of
+    each column and sum, not N, and its totals are its own slots'. A pair beyond the
+    window (a list whose overflow was not read) makes every sum NaN, which the guards
+    report, rather than be lost.
     Otherwise every device reads every particle's columns (gathered by XLA) and sums
     into accumulators of every particle, added over the devices (``psum``; a maximum as
     a sum of each entry from the first device that holds it, as ``pmax`` has no
