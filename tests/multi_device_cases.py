@@ -559,11 +559,13 @@ def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
                                            "all-to-all", "reduce-scatter"))
                    and whole_list in line for line in text.splitlines())
 
-    def moves_of_a_column(fn, *args):  # collectives whose result has a row a particle
+    def moves_of_a_column(fn, *args):  # collectives with a result of a row a particle
         text = jax.jit(fn).lower(*args).compile().as_text()
-        return len(re.findall(rf"= \w+\[{p.n}[,\]]\S* (?:all-gather|all-reduce|"
-                              r"collective-permute|all-to-all|reduce-scatter)(?:-start)?\(",
-                              text))
+        ops = re.compile(r"= (.*?) (?:all-gather|all-reduce|collective-permute|all-to-all|"
+                         r"reduce-scatter)(?:-start)?\(")
+        shape = re.compile(rf"\[{p.n}[,\]]")  # one result, or any of a tuple's
+        return sum(bool(m and shape.search(m.group(1)))
+                   for m in map(ops.search, text.splitlines()))
 
     fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
     if even:  # the list allocated on the mesh: each device reads a window of the slots

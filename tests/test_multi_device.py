@@ -141,7 +141,7 @@ def test_a_once_list_walked_by_each_device_equals_one_device():
     reads its own slots and a window of its neighbours', on 4 devices (N = 1,024) and on
     2 (N = 4,096; the window's two halos are the other device's two ends). The same
     rates and gradient, and no collective moving a column of every particle in them;
-    without the halo the same rates move 5 (so the count sees them)."""
+    without the halo the same rates move 7 (so the count sees them)."""
     got = case("once_rates")
     assert got["32"]["moves_of_the_list"] == 0 and got["32"]["build_moves_of_the_list"] == 0
     for res in ("32", "31"):  # split, and whole on every device (31: N = 961)
