@@ -167,8 +167,11 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
             assert got[m:] == [frozenset(j for j in row if j < m) for row in want[m:]]
             assert np.all(np.asarray(b.idx)[m:, k_w:] == n)
             assert max(len(r) for r in got[m:]) > 0.6 * k_w  # the columns are sized to fit
+    # the build marks its own candidate overflows (cell_list.ROWS_OVERFLOW), apart from a
+    # halo's, so that the host widens the rows
+    rows_over = PEC.CELL_LIST_OVERFLOW | cell_list.ROWS_OVERFLOW
     for small, flag in ((dataclasses.replace(cap, wall_k=8), PEC.NEIGHBOR_LIST_OVERFLOW),
-                        (dataclasses.replace(cap, wall_candidates=8), PEC.CELL_LIST_OVERFLOW)):
+                        (dataclasses.replace(cap, wall_candidates=8), rows_over)):
         over = jax.jit(new.update)(pos, b.set(cell_list_capacity=small))
         assert int(over.error.code) == int(flag), flag
 
@@ -194,7 +197,7 @@ def test_wall_rows_list_the_mobile_neighbours_of_jax_mds_rows_in_their_own_colum
     tight = new.allocate(pos)
     tight = tight.set(cell_list_capacity=dataclasses.replace(tight.cell_list_capacity,
                                                              columns=len(held)))
-    assert int(jax.jit(new.update)(away, tight).error.code) == int(PEC.CELL_LIST_OVERFLOW)
+    assert int(jax.jit(new.update)(away, tight).error.code) == int(rows_over)
     # the occupied columns in the grid's order keep the sorted order: the same list, bit
     # for bit, as the sorts over every column of the grid
     every = tight.set(cell_list_capacity=dataclasses.replace(cap, columns=None))
