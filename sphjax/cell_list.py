@@ -702,8 +702,10 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             return slot_reach(idx)
         from sphjax import reorder
 
-        order = jnp.argsort(reorder.key_for(domain, spec)(position), stable=True)
-        return slot_reach(idx, reorder.inverse(order.astype(jnp.int32)))
+        # a list with each pair once has no wall rows: every slot is sorted
+        order = reorder.cell_permutation(reorder.key_for(domain, spec), position,
+                                         position.shape[0])
+        return slot_reach(idx, reorder.inverse(order))
 
     def sizes_of(nbrs):
         """(K, candidate slots) of each group of a list's rows."""

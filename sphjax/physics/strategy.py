@@ -40,7 +40,7 @@ import jax.numpy as jnp
 
 from sphjax import kernels
 from sphjax.neighbors import Pairs, even_blocks, gather_pairs, make_space, take_a, take_b
-from sphjax.physics.context import PairContext, Tape
+from sphjax.physics.context import PairContext, Tape, _ops_like
 from sphjax.physics.terms import Contribution, Fields, Group, every_term_once
 from sphjax.safe import safe_norm
 from sphjax.sharding import SlotRows, row_devices, split_rows
@@ -416,8 +416,7 @@ def by_local_blocks_once(fn, block_context, idx, block: int, replay_context,
         totals, beyond = jax.lax.fori_loop(0, n_blocks, record,
                                            jax.tree.map(varying_zeros, shapes))
         if window:
-            flat_ops = [jax.tree.map(lambda _, o=o: o, a) if isinstance(o, str) else o
-                        for o, a in zip(ops, totals, strict=True)]
+            flat_ops = [_ops_like(o, a) for o, a in zip(ops, totals, strict=True)]
             owned = iter(to_owners(flat_ops, totals))
             # a pair past the window would be lost: every sum is NaN instead, which the
             # guards report (a run's list flags it first: the chunk is re-run)
