@@ -54,6 +54,7 @@ class Checkpoint:
     source: str
     overrides: list
     acc: tuple | None = None  # the runner's diagnostic running sums, if it had any
+    halo_doublings: int = 0  # the runner's doublings of its halo (cell_list.OnceWidths)
 
 
 def path_in(directory: str | Path) -> Path:
@@ -102,6 +103,7 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
         "cell_list_capacity": _capacity(nbrs.cell_list_capacity),
         "extra_capacity": int(runner.extra_capacity),
         "reallocations": int(runner.reallocations),
+        "halo_doublings": int(getattr(runner, "halo_doublings", 0)),
         "acc_leaves": len(acc),
     }
     arrays["meta"] = np.asarray(json.dumps(meta))
@@ -174,4 +176,5 @@ def load(directory: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: incomplete checkpoint (missing {exc})") from None
     return Checkpoint(state, neighbors, meta["extra_capacity"], meta["reallocations"],
                       config_mod.with_new_defaults(meta["config"]), meta["source"],
-                      meta["overrides"], acc)
+                      meta["overrides"], acc,
+                      int(meta.get("halo_doublings", 0)))  # 0: written before it was kept

@@ -457,7 +457,8 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         if resume is None:
             writer = io.RunWriter(out, sc)
         else:
-            runner.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations)
+            runner.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations,
+                                     ck.halo_doublings)
             writer = io.RunWriter(out, sc, resume_step=int(state.step))
         writer.write(state, sc.params)
         return writer

@@ -355,7 +355,8 @@ class Runner:
         a = a if isinstance(a, jax.Array) else np.asarray(a)
         return sharding.place(a, self.mesh, a.shape[0] if split else None)
 
-    def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0):
+    def restore_neighbors(self, saved: dict, extra_capacity: int = 0, reallocations: int = 0,
+                          halo_doublings: int = 0):
         """Rebuild the neighbour list a checkpoint saved (``sphjax.checkpoint``): same
         capacity, same pairs and the same reference positions, so the resumed run
         rebuilds the list at exactly the steps the uninterrupted run would have. A list
@@ -363,6 +364,7 @@ class Runner:
         existed hold both ends) is built afresh from the saved reference positions."""
         self.extra_capacity = int(extra_capacity)
         self.reallocations = int(reallocations)
+        self.halo_doublings = int(halo_doublings)  # the halo as wide as the run had it
         ref = self._placed(saved["reference_position"], True)
         fresh = self._allocate(ref, self.extra_capacity)
         cap = saved["cell_list_capacity"]
@@ -378,7 +380,7 @@ class Runner:
                 sizes["columns"] = None if int(cap[3]) < 0 else int(cap[3])
             cap = dataclasses.replace(fresh.cell_list_capacity, **sizes)
         elif hasattr(fresh.cell_list_capacity, "halo"):  # the saved candidate slots, the
-            # fresh halo over this run's devices (checkpoints hold none)
+            # fresh halo over this run's devices, as many times doubled as the run's was
             cap = dataclasses.replace(fresh.cell_list_capacity, candidates=int(cap))
         idx = saved["idx"]  # by slot (checkpoint.save); the rows as this runner lays them
         layout = row_order(fresh)

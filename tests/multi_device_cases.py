@@ -512,6 +512,23 @@ def halo():
             found["steps"].append(int(end.step))
         found["small_vs_large"] = spread(runs["small"][2].particles.position,
                                          runs["large"][2].particles.position, scene.spec.dx)
+        # a checkpoint keeps the doublings: its list resumes with the halo doubled as
+        # often as the run's, not the halo a fresh allocation measures
+        from sphjax import checkpoint
+
+        # (of the start, where the doubled halo fits: at the end it no longer would)
+        r = runs["small"][1]
+        saved = sphjax.neighbors.slot_halo(r.allocate(scene.initial_state()))
+        with tempfile.TemporaryDirectory() as tmp:
+            checkpoint.save(tmp, scene.initial_state(), r, scene.config)
+            ck = checkpoint.load(tmp)
+        halos = []
+        for doublings in (ck.halo_doublings, 0):
+            resumed = sphjax.Runner(scene.spec, devices=4)
+            resumed.restore_neighbors(ck.neighbors, ck.extra_capacity, ck.reallocations,
+                                      doublings)
+            halos.append(sphjax.neighbors.slot_halo(resumed.neighbors))
+        found["resumed"] = {"doublings": ck.halo_doublings, "saved": saved, "halo": halos}
         # in cell order the list is rebuilt at the chunk's ends, not permuted (which
         # would move rows between the devices)
         found["list_moves"] = list_moves(scene, runs["small"][1], scene.initial_state())

@@ -180,7 +180,8 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     capacity), equal to a run allocated with it doubled from the start and to 1 device
     (float64: round-off, measured 5e-12 dx); in cell order (``neighbors.reorder``) the
     halo allocated at the start holds to the end, and the list is rebuilt at the chunk's
-    ends, not permuted (``reorder.rebuilt``)."""
+    ends, not permuted (``reorder.rebuilt``). A checkpoint of the doubled run resumes
+    with its halo doubled as often (``Runner.halo_doublings``), not re-learning it."""
     got = case("halo")
     for order in ("slots", "cells"):
         assert len(set(got[order]["steps"])) == 1 and got[order]["steps"][0] > 100, order
@@ -190,6 +191,12 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     assert small["halo"][0] is not None and small["halo"][1] > small["halo"][0]
     assert large["reallocations"] == 0 and large["halo"][0] == large["halo"][1] is not None
     assert small["vs_1"] < 1e-9 and large["vs_1"] < 1e-9 and slots["small_vs_large"] < 1e-9
+    # its checkpoint resumes with the doubled halo (a fresh allocation's is smaller)
+    resumed = slots["resumed"]
+    assert resumed["doublings"] == small["doublings"]
+    doubled, fresh = resumed["halo"]
+    # as the run allocated doubled from the start (large) has it, not a fresh one's
+    assert doubled == resumed["saved"] == large["halo"][0] > fresh == small["halo"][0]
     held = cells["small"]
     assert held["reallocations"] == 0 and held["halo"][0] == held["halo"][1] is not None
     assert held["vs_1"] < 1e-9 and cells["large"]["vs_1"] < 1e-9
