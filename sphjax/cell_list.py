@@ -35,6 +35,12 @@ build finds the same pairs with a bounded, linear cost:
    pairs fill the first ``wall_k`` of its K columns; the two groups of rows have their
    own candidate slots and row widths (``Widths``, the list's ``cell_list_capacity``).
 
+6. on several devices, a list with each pair once and a halo (``OnceWidths``) in cell
+   order (``NeighborSpec.reorder``) is rebuilt by each device from its window alone
+   (``fill_windows``): the steps above on the window's particles, sorted over the grid
+   columns the window occupies, with a check that no particle outside a window can be
+   within the reach of that window's own particles (``missed_pairs``).
+
 The result is jax-md's ``NeighborList`` (dense format, padding index N) with its
 ``NeighborListFns`` interface: the rest of the engine (rebuild when a particle has moved
 half the skin, overflow flags, re-allocation with extra capacity, checkpoints) uses it
@@ -191,6 +197,9 @@ class OnceWidths:
 
     candidates: int
     halo: int
+    #: the grid columns a device's window sort holds cells for (``COLUMN_MARGIN`` over
+    #: the most any window occupied at allocation); None: every column
+    columns: int | None = None
 
     def __int__(self) -> int:
         return self.candidates
@@ -227,6 +236,15 @@ def check_halo(nbrs, when=True):
     far = jax.lax.cond(when, slot_reach, lambda idx: jnp.zeros((), jnp.int32), nbrs.idx) > halo
     return nbrs.set(error=partition.PartitionError(nbrs.error.code).update(
         PEC.CELL_LIST_OVERFLOW | HALO_OVERFLOW, far))
+
+
+def _own(a):
+    """``a`` typed as each device's own inside ``shard_map`` ("varying" over ``AXIS``),
+    cast only where it is not already."""
+    typed = jax.typeof(a)
+    mat = getattr(typed, "manual_axis_type", None)
+    varying = getattr(mat, "varying", None) if mat is not None else getattr(typed, "vma", ())
+    return a if AXIS in (varying or ()) else jax.lax.pcast(a, (AXIS,), to="varying")
 
 
 def grid_for(domain: Domain, reach: float, subdivision: int = SUBDIVISION,
@@ -491,12 +509,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             out += ((cmap, used),)
         return out
 
-    def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None,
-             layout=None):
-        """The blocks of ``build``, group by group; ``n_iter`` (traced) set, a full build
-        does all of a group's blocks where it is true and none where false (leaving
-        ``into`` as it is)."""
-        n = position.shape[0]
+    def block_fn(n: int, mode: str):
+        """The build of one block of rows (``mode`` as ``build``'s) among ``n``
+        particles: those of the scene, or of a device's window (``fill_windows``)."""
 
         def one_block(rows, real, position, sorted_cells, k, width, walls):
             """Rows ``rows`` (slots, (B,)) of the list; ``real`` False for padding. The
@@ -510,7 +525,8 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                                  "indices; lower it")
             rank, every = sorted_cells[:2]
             order, start, pos_s = sorted_cells[2] if walls else every
-            cmap = sorted_cells[3][0] if len(sorted_cells) > 3 else None
+            at = 3 if n_wall else 2  # (cmap, used) after the runs, where there
+            cmap = sorted_cells[at][0] if len(sorted_cells) > at else None
             t = jnp.arange(width, dtype=jnp.int32)
             x = position[rows]
             # its cell again (the sort's arithmetic on the same positions: the same
@@ -560,6 +576,15 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             out = jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
             return out, most, most_candidates
 
+        return one_block
+
+    def fill(position, sorted_cells, sizes, mode="full", into=None, n_iter=None,
+             layout=None):
+        """The blocks of ``build``, group by group; ``n_iter`` (traced) set, a full build
+        does all of a group's blocks where it is true and none where false (leaving
+        ``into`` as it is)."""
+        n = position.shape[0]
+        one_block = block_fn(n, mode)
         groups = groups_of(n)
         d = row_devices()
         if layout is None and mode == "full" and d > 1 and n % d == 0:
@@ -690,6 +715,116 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             local, in_specs=(split, whole, jax.tree.map(lambda _: whole, sorted_cells), whole),
             out_specs=(split, whole, whole))(idx, position, sorted_cells, run)
 
+    def window_slots(k, local: int, d: int, halo: int):
+        """The slots of device ``k``'s window: the last ``halo`` of device k - 1, its own
+        ``local``, the first ``halo`` of device k + 1, around the ring of slots."""
+        n = local * d
+        return (k * local - halo + jnp.arange(local + 2 * halo, dtype=jnp.int32)) % n
+
+    def missed_pairs(pos_l, k, local: int, d: int, halo: int):
+        """Whether a particle of device ``k`` (``pos_l``, its own) may lie within the
+        reach of another device's particles without being in that device's window, so
+        that a window build (``fill_windows``) would miss the pair: each device's
+        particles are bounded, per axis, by an interval about one of them (an arc
+        along a periodic axis), and a particle farther than the reach from a device's
+        bounds, in the nearest image, is farther from each of its particles. A (),
+        true on the devices that found one."""
+        dtype = pos_l.dtype
+        ref = pos_l[local // 2]
+        rel = displacement(pos_l, ref)
+        bounds = jnp.stack([ref, jnp.min(rel, 0), jnp.max(rel, 0)])  # (3, dim)
+        every = jax.lax.all_gather(bounds, AXIS)  # (d, 3, dim): tiny
+        per = jnp.asarray(periodic)
+        side = jnp.asarray(box, dtype)
+        # errs on the side of flagging, by more than the rounding of the offsets from
+        # each device's reference particle (as the stencil's trimming does)
+        pad = reach * (1 + 1e-5 + 8 * float(jnp.finfo(dtype).eps) * float(g.max()))
+        n = local * d
+        s = k * local + jnp.arange(local, dtype=jnp.int32)  # own slots
+
+        def against(m, found):  # own particles against device m's bounds, (local, dim)
+            p = displacement(pos_l, every[m, 0])
+            lo, hi = every[m, 1], every[m, 2]
+            linear = jnp.maximum(jnp.maximum(lo - p, p - hi), 0.0)
+            around = jnp.maximum(side - (hi - lo) - linear, 0.0)  # the other way round
+            gap = jnp.where(per, jnp.minimum(linear, around), linear)
+            near = small_sum(gap * gap) <= pad * pad
+            before = (m * local - s) % n  # slots up to m's first
+            after = (s - ((m + 1) * local - 1)) % n  # from m's last
+            held = (m == k) | (before <= halo) | (after <= halo)
+            return found | jnp.any(near & ~held)
+
+        found = jax.lax.pcast(jnp.zeros((), bool), (AXIS,), to="varying")
+        return jax.lax.fori_loop(0, d, against, found)
+
+    def fill_windows(position, nbrs, sizes, stale):
+        """The rebuild of a list with a halo (``OnceWidths``) on several devices: each
+        device gathers its window (its own slots and ``halo`` of each neighbour's,
+        collective permutes), sorts the window's particles alone by cell and builds its
+        own rows from them, so that no device sorts or reads every particle. Where a
+        particle of another device outside a window may be within the reach of the
+        window's own particles (``missed_pairs``), the halo overflows: the host re-runs
+        the chunk with it doubled. Returns (idx, most, longest, used, missed)."""
+        from jax.sharding import PartitionSpec
+
+        cap = nbrs.cell_list_capacity
+        halo, columns = int(cap.halo), cap.columns
+        position = jax.lax.stop_gradient(position)  # indices only come of it
+        n = position.shape[0]
+        d = row_devices()
+        local = n // d
+        win = local + 2 * halo
+        (k_cols, width), = sizes
+        one_block = block_fn(win, "full")
+        sort = functools.partial(sort_by_cell, columns=columns)
+        b = even_blocks(local, max(-(-block // d), 1))[0]
+        n_blocks = -(-local // b)
+
+        def per_device(pos_l, idx_l, stale):
+            k = jax.lax.axis_index(AXIS)
+            to_next = [(i, (i + 1) % d) for i in range(d)]
+            to_prev = [(i, (i - 1) % d) for i in range(d)]
+            slots = window_slots(k, local, d, halo)
+
+            def gathered(pos_l):  # the window and its sort (where stale only)
+                window = jnp.concatenate([
+                    jax.lax.ppermute(pos_l[local - halo:], AXIS, to_next),  # k - 1's last
+                    pos_l,
+                    jax.lax.ppermute(pos_l[:halo], AXIS, to_prev)])  # k + 1's first
+                # the sort's order and ranks may come out typed as every device's alike
+                # (JAX 0.10.2's sort), though each device sorts its own window
+                return jax.tree.map(_own, (window, sort(window)))
+
+            skipped = jax.eval_shape(gathered, pos_l)
+            window, sorted_cells = jax.lax.cond(
+                stale, gathered, lambda _: jax.tree.map(
+                    lambda a: _own(jnp.zeros(a.shape, a.dtype)), skipped), pos_l)
+
+            def body(i, carry):
+                idx_l, most, longest = carry
+                start = jnp.minimum(i * b, local - b).astype(jnp.int32)
+                rows = halo + start + jnp.arange(b, dtype=jnp.int32)  # in the window
+                out, m, lng = one_block(rows, jnp.ones(b, bool), window, sorted_cells,
+                                        k_cols, width, False)
+                out = jnp.where(out < win, slots[jnp.minimum(out, win - 1)], n)
+                idx_l = jax.lax.dynamic_update_slice(idx_l, out, (start, jnp.int32(0)))
+                return idx_l, jnp.maximum(most, m), jnp.maximum(longest,
+                                                                lng.astype(jnp.int32))
+
+            zero = jax.lax.pcast(jnp.zeros((), jnp.int32), (AXIS,), to="varying")
+            idx_l, most, longest = jax.lax.fori_loop(
+                0, jnp.where(stale, n_blocks, 0), body, (idx_l, zero, zero))
+            used = sorted_cells[-1][1] if columns is not None else zero
+            missed = jax.lax.cond(stale, lambda x: missed_pairs(x, k, local, d, halo),
+                                  lambda _: _own(jnp.zeros((), bool)), pos_l)
+            return (idx_l, jax.lax.pmax(most, AXIS), jax.lax.pmax(longest, AXIS),
+                    jax.lax.pmax(used, AXIS), jax.lax.pmax(missed.astype(jnp.int32), AXIS))
+
+        split, whole = PartitionSpec(AXIS), PartitionSpec()
+        return jax.shard_map(per_device, in_specs=(split, split, whole),
+                             out_specs=(split, whole, whole, whole, whole))(
+            position, nbrs.idx, jnp.asarray(stale))
+
     # one compile per capacity and layout
     build_jit = jax.jit(build, static_argnames=("sizes", "mode", "layout", "columns"))
     occupied_jit = jax.jit(occupied_columns)
@@ -750,13 +885,33 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         if once and d > 1 and position.shape[0] % d == 0:  # each device a window of slots
             halo = halo_for(int(reach_jit(position, idx)), halo_doublings)
             if halo_fits(position.shape[0], d, halo):
-                cap = OnceWidths(widths[0], halo)
+                cap = OnceWidths(widths[0], halo, window_columns(
+                    position, d, halo, extra_capacity) if spec.reorder else None)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
             cell_list_capacity=cap, max_occupancy=k_all,
             format=partition.Dense, cell_size=float(np.min(cell_size)), cell_list_fn=None,
             update_fn=update_fn)
+
+    def window_columns(position, d: int, halo: int, extra_capacity: int):
+        """The grid columns a device's window sort holds (``OnceWidths.columns``): the
+        most any device's window occupies (``window_slots``), with ``COLUMN_MARGIN``
+        and ``COLUMN_EXTRA`` of headroom and the re-allocations' extra capacity; None
+        where that is every column. Measured in the order the chunks will hold the
+        particles (their cell order: ``fill_windows`` runs in it only); read on the
+        host, once an allocation."""
+        from sphjax import reorder
+
+        order = reorder.cell_permutation(reorder.key_for(domain, spec), position,
+                                         position.shape[0])
+        col = np.asarray(jax.device_get(cells_of(position[order])[1])) // last
+        n = col.shape[0]
+        local = n // d
+        most = max(np.unique(col[np.asarray(window_slots(k, local, d, halo))]).size
+                   for k in range(d))
+        columns = int(most * COLUMN_MARGIN) + COLUMN_EXTRA + extra_capacity
+        return None if columns >= n_cols else columns
 
     def update(position, nbrs, **_):
         """Rebuild when a particle has moved more than half the skin. The rows are
@@ -766,7 +921,21 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         moved = displacement(position, nbrs.reference_position)
         stale = jnp.max(jnp.sum(moved**2, axis=-1)) > (0.5 * spec.skin) ** 2
         sizes = sizes_of(nbrs)
-        columns = getattr(nbrs.cell_list_capacity, "columns", None)
+        cap = nbrs.cell_list_capacity
+        columns = getattr(cap, "columns", None)
+        reference = jnp.where(stale, position, nbrs.reference_position)
+        d = row_devices()
+        if spec.reorder and halo_fits(position.shape[0], d, getattr(cap, "halo", None)):
+            # in cell order, where a device's slots are a slab of cells: each device
+            # builds its rows from its window (in generation order a flow spreads a
+            # device's particles, and the bounds ``fill_windows`` checks grow with them)
+            idx, most, longest, used, missed = fill_windows(position, nbrs, sizes, stale)
+            err = flags(nbrs.error.code, (most,), (longest,), sizes, used, columns)
+            err = err.update(PEC.CELL_LIST_OVERFLOW | HALO_OVERFLOW, missed > 0)
+            return nbrs.set(idx=idx, reference_position=reference, error=partition.
+                            PartitionError(jnp.where(stale, err.code, nbrs.error.code)))
+        if isinstance(cap, OnceWidths):  # its columns are a window's: the sort holds all
+            columns = None
         sort = functools.partial(sort_by_cell, columns=columns)
         skipped = jax.eval_shape(sort, position)
         sorted_cells = jax.lax.cond(
@@ -774,10 +943,9 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             lambda _: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), skipped), position)
         idx, most, longest = fill(position, sorted_cells, sizes, "full", nbrs.idx, stale,
                                   getattr(nbrs.cell_list_capacity, "layout", None))
-        used = sorted_cells[3][1] if columns is not None else None
+        used = sorted_cells[-1][1] if columns is not None else None
         error = jnp.where(stale, flags(nbrs.error.code, most, longest, sizes, used,
                                        columns).code, nbrs.error.code)
-        reference = jnp.where(stale, position, nbrs.reference_position)
         return check_halo(nbrs.set(idx=idx, reference_position=reference,
                                    error=partition.PartitionError(error)), stale)
 

@@ -536,6 +536,107 @@ def halo():
     return out
 
 
+def window_build() -> dict:
+    """A list with each pair once and a halo, rebuilt in cell order on several devices,
+    each from its window (``cell_list``'s ``fill_windows``), for: the 2D Taylor-Green
+    lattice at res 64 (N = 4,096) on 4 devices and at res 128 on 2 (whose two halos are
+    the other device's ends), float64; a 3D periodic box of 40^3 in float32 on 4
+    devices (whose windows' sorts hold part of the grid's columns). Each lattice is
+    jittered by 0.3 dx and put in cell order (as ``neighbors.reorder`` holds it in a
+    chunk), then moved by up to 0.4 dx more and rebuilt. Its rows as sets against 1
+    device's whole build of the same positions; the collectives with a result of a row
+    a particle in the compiled rebuild, and its temporaries on one device, against the
+    same list rebuilt without the window (every device sorting every particle); an
+    update that is not stale, which keeps the list; the halo's overflow where one
+    particle of device 0 is moved into another device's slab (outside both of their
+    windows)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from sphjax import reorder
+
+    tg = ['run.dtype="float64"', "neighbors.reorder=true", "neighbors.block_rows=256"]
+    box3 = sphjax.from_dict({
+        "scene": {"geometry": "periodic_box", "dimension": 3,
+                  "effects": ["viscosity", "summation_density", "periodic"]},
+        "fluid": {"rho0": 1.0, "nu": 0.02, "c0": 10.0, "v_max": 1.0},
+        "geometry": {"size": [1.0, 1.0, 1.0], "resolution": 40},
+        "kernel": {"h_over_dx": 3.0}, "time": {"end_time": 1.0, "dt": 1e-3},
+        "neighbors": {"reorder": True, "block_rows": 512}, "run": {"dtype": "float32"}})
+    setups = {
+        "2d_4": (sphjax.load(CONFIGS / "taylor_green.toml",
+                             ["geometry.resolution=64", *tg]), 4),
+        "2d_2": (sphjax.load(CONFIGS / "taylor_green.toml",
+                             ["geometry.resolution=128", *tg]), 2),
+        "3d_4_float32": (box3, 4)}
+    return {name: _window_build(scene, d, reorder, NamedSharding, PartitionSpec)
+            for name, (scene, d) in setups.items()}
+
+
+def _window_build(scene, devices: int, reorder, NamedSharding, PartitionSpec) -> dict:
+    spec = scene.spec
+    assert spec.neighbors.once and spec.neighbors.reorder
+    dtype = np.dtype(spec.dtype)
+    box = np.asarray(spec.domain.box)
+    rng = np.random.default_rng(3)
+    x0 = np.mod(np.asarray(scene.particles.position, np.float64)
+                + 0.3 * spec.dx * rng.uniform(-1, 1, scene.particles.position.shape), box)
+    n = x0.shape[0]
+    order = reorder.cell_permutation(reorder.key_for(spec.domain, spec.neighbors),
+                                     jnp.asarray(x0.astype(dtype)), n)
+    x0 = x0[np.asarray(order)]
+    x1 = np.mod(x0 + 0.4 * spec.dx * rng.uniform(-1, 1, x0.shape), box)
+    x0, x1 = x0.astype(dtype), x1.astype(dtype)
+    fns = sphjax.neighbors.neighbor_fn(spec.domain, spec.neighbors)
+    plain = dataclasses.replace(spec.neighbors, reorder=False)  # the whole build's update
+    whole_fns = sphjax.neighbors.neighbor_fn(spec.domain, plain)
+    want = np.asarray(fns.allocate(jnp.asarray(x1)).idx)  # 1 device, no mesh
+    mesh = sharding.mesh_for(devices)
+    split = NamedSharding(mesh, PartitionSpec(sharding.AXIS))
+    out = {"n": n, "halo_bit": sphjax.cell_list.HALO_OVERFLOW}
+
+    def rows(idx):
+        return [sorted(int(j) for j in r if j < n) for r in np.asarray(idx)]
+
+    def row_moves(fn, *args):  # collectives with a result of a row a particle
+        text = jax.jit(fn).lower(*args).compile().as_text()
+        ops = re.compile(r"= (.*?) (?:all-gather|all-reduce|collective-permute|all-to-all|"
+                         r"reduce-scatter)(?:-start)?\(")
+        shape = re.compile(rf"\[{n}[,\]]")
+        return sum(bool(m and shape.search(m.group(1)))
+                   for m in map(ops.search, text.splitlines()))
+
+    def temps(fn, *args):
+        return int(jax.jit(fn).lower(*args).compile().memory_analysis().temp_size_in_bytes)
+
+    with sharding.using(mesh):
+        listed = fns.allocate(jax.device_put(jnp.asarray(x0), split))
+        cap = listed.cell_list_capacity
+        out["halo"], out["columns"] = cap.halo, cap.columns
+        stale = listed.set(reference_position=reorder.stale_reference(
+            spec, jax.device_put(jnp.asarray(x0), split)))
+        x1_split = jax.device_put(jnp.asarray(x1), split)
+        for name, f in (("window", fns), ("whole", whole_fns)):
+            got = jax.jit(f.update)(x1_split, stale)
+            again = jax.jit(f.update)(x1_split, got)  # not stale: kept as it is
+            out[name] = {
+                "equal": rows(got.idx) == rows(want),
+                "overflow": int(got.error.code),
+                "kept": bool(np.array_equal(np.asarray(again.idx), np.asarray(got.idx))
+                             and int(again.error.code) == int(got.error.code)),
+                "row_moves": row_moves(lambda x, nb, f=f: f.update(x, nb).idx, x1_split,
+                                       stale),
+                "temp": temps(lambda x, nb, f=f: f.update(x, nb).idx, x1_split, stale)}
+        local = n // devices
+        far = x1.copy()
+        # device 0's interior particle into the last device's slab (beside one of its
+        # particles): outside the window of every device whose particles are near it
+        other = (devices - 1) * local + local // 2 if devices > 2 else local + local // 2
+        far[local // 2] = np.mod(x1[other] + 0.1 * spec.dx, box)
+        got = jax.jit(fns.update)(jax.device_put(jnp.asarray(far), split), stale)
+        out["moved_overflow"] = int(got.error.code)
+    return out
+
+
 def _once_rates(res: int, halo_devices=(4,), whole: bool = True) -> dict:
     """``once_rates`` at ``res``: the list allocated on each of ``halo_devices`` (with a
     halo), and, ``whole``, placed on 4 devices without one."""
@@ -695,6 +796,7 @@ def stations():
 
 
 CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, local_rows, halo,
+                                  window_build,
                                   carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
                                   resume_walls, uneven_build, stations, once_rates)}

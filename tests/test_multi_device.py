@@ -205,6 +205,31 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     assert cells["list_moves"] == 0 and slots["list_moves"] == 0
 
 
+def test_a_rebuild_in_cell_order_reads_each_devices_window_only():
+    """In cell order (``neighbors.reorder``) a list with a halo is rebuilt by each device
+    from its window alone (``cell_list``'s ``fill_windows``: its own slots and the halo
+    of each neighbour's, sorted by cell on the device), for a jittered lattice in cell
+    order moved by up to 0.4 dx: the 2D one at N = 4,096 on 4 devices and at 16,384 on
+    2, float64, and a 3D box of 40^3 in float32 on 4 devices, where the windows' sorts
+    hold part of the grid's columns. Its rows equal, as sets, a 1-device build of the
+    same positions; its compiled rebuild has no collective whose result is a row a
+    particle (the same list rebuilt as before, every device sorting every particle, has
+    some), and fewer temporaries (measured 0.64 of them for the first); an update that
+    is not stale keeps the list. A particle moved outside the windows that hold its new
+    neighbours overflows the halo (``HALO_OVERFLOW``: the host re-runs the chunk with
+    it doubled), as no window holds that pair."""
+    got = case("window_build")
+    assert set(got) == {"2d_4", "2d_2", "3d_4_float32"}
+    for setup, found in got.items():
+        for name in ("window", "whole"):
+            run = found[name]
+            assert run["equal"] and run["overflow"] == 0 and run["kept"], (setup, name, run)
+        assert found["window"]["row_moves"] == 0 < found["whole"]["row_moves"], setup
+        assert found["window"]["temp"] < found["whole"]["temp"], setup
+        assert found["moved_overflow"] & found["halo_bit"], setup
+    assert got["3d_4_float32"]["columns"] is not None  # a share of the grid's columns
+
+
 def test_station_sampling_on_4_devices_equals_1_device():
     """The bend's station sampling on 4 devices, each depositing the particles it holds,
     the sums added over the devices: the velocity grids, coverage and wall pressures and
