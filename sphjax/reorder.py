@@ -163,7 +163,10 @@ def enter(spec: Spec, state: SimState, neighbors, neighbor_fn=None):
 def leave(state: SimState, neighbors, order, spec: Spec | None = None, neighbor_fn=None):
     """(state, list) of a reordered carry back in the original slot order: the list
     permuted, or, on several devices with ``spec`` and ``neighbor_fn`` given, rebuilt
-    (``rebuilt``)."""
+    (``rebuilt``). That rebuilt list is not held to its halo (``cell_list.OnceWidths``)
+    in the original order: the next reordered scan's ``enter`` rebuilds it before a
+    pass reads it; a caller stepping it directly rebuilds it first (``rebuilt``), or a
+    pair beyond its halo makes the rates NaN."""
     inv = inverse(order)
     state = permute(state, inv)
     if neighbor_fn is not None and row_devices() > 1:

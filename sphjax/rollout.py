@@ -364,7 +364,7 @@ class Runner:
         existed hold both ends) is built afresh from the saved reference positions."""
         self.extra_capacity = int(extra_capacity)
         self.reallocations = int(reallocations)
-        self.halo_doublings = int(halo_doublings)  # the halo as wide as the run had it
+        self.halo_doublings = int(halo_doublings)  # doubled as often as the run's
         ref = self._placed(saved["reference_position"], True)
         fresh = self._allocate(ref, self.extra_capacity)
         cap = saved["cell_list_capacity"]
