@@ -754,8 +754,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             held = (m == k) | (before <= halo) | (after <= halo)
             return found | jnp.any(near & ~held)
 
-        found = jax.lax.pcast(jnp.zeros((), bool), (AXIS,), to="varying")
-        return jax.lax.fori_loop(0, d, against, found)
+        return jax.lax.fori_loop(0, d, against, _own(jnp.zeros((), bool)))
 
     def fill_windows(position, nbrs, sizes, stale):
         """The rebuild of a list with a halo (``OnceWidths``) on several devices: each
@@ -811,7 +810,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                 return idx_l, jnp.maximum(most, m), jnp.maximum(longest,
                                                                 lng.astype(jnp.int32))
 
-            zero = jax.lax.pcast(jnp.zeros((), jnp.int32), (AXIS,), to="varying")
+            zero = _own(jnp.zeros((), jnp.int32))
             idx_l, most, longest = jax.lax.fori_loop(
                 0, jnp.where(stale, n_blocks, 0), body, (idx_l, zero, zero))
             used = sorted_cells[-1][1] if columns is not None else zero
@@ -830,16 +829,22 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
     occupied_jit = jax.jit(occupied_columns)
 
     @jax.jit
-    def reach_jit(position, idx):
+    def cell_order_jit(position):
+        """The slots in the cell order a reordered chunk holds them (a list with each
+        pair once has no wall rows: every slot is sorted)."""
+        from sphjax import reorder
+
+        return reorder.cell_permutation(reorder.key_for(domain, spec), position,
+                                        position.shape[0])
+
+    @jax.jit
+    def reach_jit(idx, order=None):
         """``slot_reach`` of a freshly built list in the order the chunks will hold it:
-        the cell order of ``position`` where the state is reordered in a chunk."""
-        if not spec.reorder:
+        ``order`` (``cell_order_jit``) where the state is reordered in a chunk."""
+        if order is None:
             return slot_reach(idx)
         from sphjax import reorder
 
-        # a list with each pair once has no wall rows: every slot is sorted
-        order = reorder.cell_permutation(reorder.key_for(domain, spec), position,
-                                         position.shape[0])
         return slot_reach(idx, reorder.inverse(order))
 
     def sizes_of(nbrs):
@@ -883,10 +888,11 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
                                                   columns)
         d = row_devices()
         if once and d > 1 and position.shape[0] % d == 0:  # each device a window of slots
-            halo = halo_for(int(reach_jit(position, idx)), halo_doublings)
+            order = cell_order_jit(position) if spec.reorder else None
+            halo = halo_for(int(reach_jit(idx, order)), halo_doublings)
             if halo_fits(position.shape[0], d, halo):
                 cap = OnceWidths(widths[0], halo, window_columns(
-                    position, d, halo, extra_capacity) if spec.reorder else None)
+                    position[order], d, halo, extra_capacity) if spec.reorder else None)
         return partition.NeighborList(
             idx=idx, reference_position=position,
             error=flags(jnp.zeros((), jnp.uint8), most, longest, sizes),
@@ -898,14 +904,10 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
         """The grid columns a device's window sort holds (``OnceWidths.columns``): the
         most any device's window occupies (``window_slots``), with ``COLUMN_MARGIN``
         and ``COLUMN_EXTRA`` of headroom and the re-allocations' extra capacity; None
-        where that is every column. Measured in the order the chunks will hold the
+        where that is every column. ``position`` in the order the chunks will hold the
         particles (their cell order: ``fill_windows`` runs in it only); read on the
         host, once an allocation."""
-        from sphjax import reorder
-
-        order = reorder.cell_permutation(reorder.key_for(domain, spec), position,
-                                         position.shape[0])
-        col = np.asarray(jax.device_get(cells_of(position[order])[1])) // last
+        col = np.asarray(jax.device_get(cells_of(position)[1])) // last
         n = col.shape[0]
         local = n // d
         most = max(np.unique(col[np.asarray(window_slots(k, local, d, halo))]).size

@@ -612,6 +612,9 @@ def _window_build(scene, devices: int, reorder, NamedSharding, PartitionSpec) ->
         listed = fns.allocate(jax.device_put(jnp.asarray(x0), split))
         cap = listed.cell_list_capacity
         out["halo"], out["columns"] = cap.halo, cap.columns
+        grid, _ = sphjax.cell_list.grid_for(spec.domain, spec.neighbors.cutoff
+                                            + spec.neighbors.skin, n=n)
+        out["grid_columns"] = int(np.prod(grid[:-1]))  # what a sort over every column holds
         stale = listed.set(reference_position=reorder.stale_reference(
             spec, jax.device_put(jnp.asarray(x0), split)))
         x1_split = jax.device_put(jnp.asarray(x1), split)
