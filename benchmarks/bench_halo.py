@@ -17,7 +17,11 @@ alternated ``--rounds`` times (two chunks each), with the median ratio halo / ev
 particle and its range. ``--window-share`` sets
 ``sharding.WINDOW_SHARE`` (the largest share of the particles a device's window may be
 for the halo to be used) for this run, to measure where the rule draws its line.
-``--reorder``: the particles in cell order inside each chunk (``neighbors.reorder``).
+``--reorder``: the particles in cell order (``neighbors.reorder``), kept between chunks
+as a ``Runner`` keeps them (``make_chunk(carry_order=True)``), and, for comparison, a
+third chunk that puts the state and the list in cell order at its start and back at its
+end (``reorder.enter`` / ``leave``: each rebuilds the list on several devices), as
+chunks ran before the runner carried the order.
 
 Runs as users run (float32, x64 off). The forced devices share this machine's cores,
 so the times show the overheads of each way, not a speed-up.
@@ -80,44 +84,65 @@ def main(argv=None):
                          "--side or a larger --window-share")
     lists = {"halo": nbrs,
              "every particle": nbrs.set(cell_list_capacity=int(nbrs.cell_list_capacity))}
-    chunk = rollout.make_chunk(spec, runner.neighbor_fn, a.steps)
-    # the memory as a run compiles it: the list donated (outputs aliased to it)
-    donated = rollout.make_chunk(spec, runner.neighbor_fn, a.steps,
-                                 donate_neighbors=True)
     t_end = jnp.asarray(1e9, state.time.dtype)
+    fn = runner.neighbor_fn
+
+    def chunks(carry: bool):
+        # the memory as a run compiles it: the list donated (outputs aliased to it)
+        return (rollout.make_chunk(spec, fn, a.steps, carry_order=carry),
+                rollout.make_chunk(spec, fn, a.steps, donate_neighbors=True,
+                                   carry_order=carry))
+
+    made = {name: chunks(a.reorder) for name in lists}
+    args = {name: (scene.params, state, listed, runner.acc, t_end)
+            for name, listed in lists.items()}
+    if a.reorder:  # the carried chunks start from a state and its list in cell order
+        enter = jax.jit(lambda s, n: rollout._enter(spec, s, n, fn))
+        with sharding.using(runner.mesh):
+            for name, listed in lists.items():
+                ordered, entered, order = enter(state, listed)
+                args[name] = (scene.params, ordered, entered, runner.acc, t_end, order)
+        lists["halo, entered and left"] = nbrs
+        made["halo, entered and left"] = chunks(False)
+        args["halo, entered and left"] = (scene.params, state, nbrs, runner.acc, t_end)
     print(f"{jax.device_count()} {jax.default_backend()} devices; float32, x64 "
           f"{'on' if jax.config.jax_enable_x64 else 'off'}; {n:,} particles, K = "
           f"{nbrs.idx.shape[1]}, halo {halo:,} slots: a device reads {n // a.devices + 2 * halo:,}"
           f" of {n:,}")
     timed = {}
     with sharding.using(runner.mesh):
-        for name, listed in lists.items():
+        for name in lists:
+            chunk, donated = made[name]
             t0 = time.perf_counter()
-            exe = chunk.lower(scene.params, state, listed, runner.acc, t_end).compile()
+            exe = chunk.lower(*args[name]).compile()
             compile_s = time.perf_counter() - t0
-            mem = memory_of(donated.lower(scene.params, state, listed, runner.acc,
-                                          t_end).compile())
-            out = exe(scene.params, state, listed, runner.acc, t_end)
+            mem = memory_of(donated.lower(*args[name]).compile())
+            out = exe(*args[name])
             jax.block_until_ready(out)
             if bool(out[1].did_buffer_overflow):
                 raise SystemExit(f"bench_halo: the {name} chunk overflowed its list")
             timed[name] = exe
             print(f"{name}: compile {compile_s:.1f} s, XLA {mem['total'] / n:,.0f} B a "
                   f"particle a device (temporaries {mem['temp'] / n:,.0f})", flush=True)
-        ratios = []
+        ratios = {"halo / every particle": []}
+        if a.reorder:
+            ratios["halo, entered and left / halo"] = []
         for r in range(a.rounds):
             t = {}
             for name, exe in timed.items():
                 t0 = time.perf_counter()
                 for _ in range(2):
-                    jax.block_until_ready(exe(scene.params, state, lists[name], runner.acc,
-                                              t_end))
+                    jax.block_until_ready(exe(*args[name]))
                 t[name] = (time.perf_counter() - t0) / (2 * a.steps)
-            ratios.append(t["halo"] / t["every particle"])
-            print(f"round {r + 1}: s/step halo {t['halo']:.4f}, every particle "
-                  f"{t['every particle']:.4f}, ratio {ratios[-1]:.3f}", flush=True)
-    print(f"halo / every particle: median {statistics.median(ratios):.3f} "
-          f"({min(ratios):.3f}-{max(ratios):.3f}, {a.rounds} rounds)")
+            for pair, got in ratios.items():
+                top, bottom = pair.split(" / ")
+                got.append(t[top] / t[bottom])
+            print(f"round {r + 1}: s/step " + ", ".join(f"{k} {v:.4f}" for k, v in t.items())
+                  + "; " + ", ".join(f"{k} {v[-1]:.3f}" for k, v in ratios.items()),
+                  flush=True)
+    for pair, got in ratios.items():
+        print(f"{pair}: median {statistics.median(got):.3f} "
+              f"({min(got):.3f}-{max(got):.3f}, {a.rounds} rounds)")
 
 
 if __name__ == "__main__":

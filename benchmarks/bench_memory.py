@@ -82,9 +82,11 @@ def occupied_columns(scene) -> str:
             f"{int(np.prod(grid)) / len(pos):.1f} cells a particle")
 
 
-def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1) -> dict:
+def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1,
+                 entry: bool = False) -> dict:
     """memory_analysis of a ``steps``-step chunk at N = n with a K = k list (on one of
-    ``devices`` devices)."""
+    ``devices`` devices); ``entry`` (with ``neighbors.reorder``): of the runner's entry
+    into the cell order instead (``rollout._enter``, once a run, the list donated)."""
     import dataclasses
 
     import jax
@@ -93,7 +95,7 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1)
 
     from sphjax import sharding
     from sphjax.profiling import memory_of
-    from sphjax.rollout import make_chunk
+    from sphjax.rollout import _enter, make_chunk
 
     spec = scene.spec
     fns, nbrs = nbrs_like
@@ -123,11 +125,18 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1)
         acc = jax.tree.map(lambda x: like(x.shape, x.dtype), diagnostics.Accumulators.zeros(
             st, scene.particles.position.dtype))
     steps = -(-steps // every) * every  # whole sampling intervals
-    chunk = make_chunk(spec, fns, steps, observe, every,
-                       donate_neighbors=True)  # as Runner compiles it
+    # as Runner compiles it: with neighbors.reorder, on a carry already in cell order
+    ordered = bool(spec.neighbors.reorder)
+    chunk = make_chunk(spec, fns, steps, observe, every, donate_neighbors=True,
+                       carry_order=ordered)
+    args = (params, state, nbrs, acc, jnp.asarray(1e9, state.time.dtype))
+    if ordered:
+        args += (like((n,), jnp.int32),)
+    if entry:
+        chunk = jax.jit(lambda s, nb: _enter(spec, s, nb, fns), donate_argnums=(1,))
+        args = (state, nbrs)
     with sharding.using(mesh):
-        exe = chunk.lower(params, state, nbrs, acc,
-                          jnp.asarray(1e9, state.time.dtype)).compile()
+        exe = chunk.lower(*args).compile()
     return memory_of(exe)
 
 

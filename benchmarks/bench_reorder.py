@@ -24,8 +24,10 @@ from its initial state. ``-shuffled``: the same with the mobile slots randomly p
 before the run (walls stay last), as the reservoir leaves a long open run's slots.
 Chunks are ``--steps`` long (default: 60 for the box as in ``bench_paired``, the
 config's ``run.chunk_steps`` = 50 for the bend). ``--memory RESOLUTION`` prints instead
-the device memory per particle of a compiled chunk of the paper's bend, off and on: the
-list gathers at the chunk's ends hold a second N x K index array.
+the device memory per particle of a compiled chunk of the paper's bend, off and on (on:
+as ``Runner`` compiles it, on a carry already in cell order), and of the runner's entry
+into the cell order (once a run: its permutation of the list holds a second N x K index
+array).
 """
 
 from __future__ import annotations
@@ -167,11 +169,13 @@ def memory(resolution: int):
         sc = scene(resolution, on)
         n = sc.particles.n
         fns = sphjax.neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors)
-        mem = chunk_memory(sc, (fns, ref_list.set(update_fn=fns.update)), n, k, 2)
-        per = {key: v / n for key, v in mem.items()}
-        print(f"| {str(on).lower()} | {n:,} | {k} | {per['argument']:,.0f} | "
-              f"{per['output']:,.0f} | {per['temp']:,.0f} | {per['alias']:,.0f} | "
-              f"{per['total']:,.0f} |", flush=True)
+        like = (fns, ref_list.set(update_fn=fns.update))
+        for what, entry in [("", False), (", entering", True)][:1 + on]:
+            mem = chunk_memory(sc, like, n, k, 2, entry=entry)
+            per = {key: v / n for key, v in mem.items()}
+            print(f"| {str(on).lower()}{what} | {n:,} | {k} | {per['argument']:,.0f} | "
+                  f"{per['output']:,.0f} | {per['temp']:,.0f} | {per['alias']:,.0f} | "
+                  f"{per['total']:,.0f} |", flush=True)
 
 
 def main(argv=None):

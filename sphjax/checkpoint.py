@@ -32,7 +32,9 @@ import numpy as np
 
 from sphjax import config as config_mod
 from sphjax import sharding
+from sphjax._jax_md import partition
 from sphjax.neighbors import rows_by_slot
+from sphjax.reorder import list_to_original_slots
 from sphjax.scene import enable_float64_if
 from sphjax.state import SUMS, Particles, SimState
 
@@ -78,18 +80,23 @@ def save(directory: str | Path, state: SimState, runner, config: dict, source: s
     """Write ``state`` and ``runner``'s neighbour list and running sums (or ``neighbors``
     and ``acc`` given in their place) atomically; returns the path. Over several
     processes every one calls it, taking part in gathering the arrays, and the first
-    writes the file."""
+    writes the file. The list is in the runner's order (``Runner.order``: cell order
+    between the chunks of a reordered run) and is written by original slot."""
     path = path_in(directory)
     nbrs = runner.neighbors if neighbors is None else neighbors
     acc = tuple((getattr(runner, "acc", ()) if acc is None else acc) or ())
-    state, nbrs, acc = sharding.to_host((state, nbrs, acc))
+    order = getattr(runner, "order", None) if neighbors is None else None
+    state, nbrs, acc, order = sharding.to_host((state, nbrs, acc, order))
     if not sharding.is_lead():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = _state_arrays(state)
     # by slot, whatever the rows' order over the devices: resumes on any device count
-    arrays["neighbors.idx"] = rows_by_slot(nbrs)
-    arrays["neighbors.reference_position"] = np.asarray(nbrs.reference_position)
+    idx, ref = rows_by_slot(nbrs), np.asarray(nbrs.reference_position)
+    if order is not None:
+        idx, ref = list_to_original_slots(idx, ref, order,
+                                          dense=nbrs.format is partition.Dense)
+    arrays["neighbors.idx"], arrays["neighbors.reference_position"] = idx, ref
     arrays["neighbors.error"] = np.asarray(nbrs.error.code)
     for i, leaf in enumerate(acc):
         arrays[f"acc.{i}"] = np.asarray(leaf)

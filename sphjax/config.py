@@ -245,10 +245,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                           "the rates when blocked); \"auto\" = "
                           f"{AUTO_BLOCK_ROWS_CPU:,} on a CPU (cache-sized blocks), "
                           f"{AUTO_BLOCK_ROWS:,} on a GPU", lo=1),
-        "reorder": Key(bool, False, "inside a chunk, permute the particles into cell "
-                       "order at every neighbour-list rebuild (memory locality of the pair "
-                       "gathers; results equal to round-off; snapshots, checkpoints and "
-                       "the Python API keep the original slot order; sphjax.reorder)"),
+        "reorder": Key(bool, False, "permute the particles into cell order at every "
+                       "neighbour-list rebuild, kept between a run's chunks (memory "
+                       "locality of the pair gathers; results equal to round-off; "
+                       "snapshots, checkpoints and the Python API keep the original slot "
+                       "order; sphjax.reorder)"),
         "pairs": Key(str, "auto", "'once': the list holds each pair in one of its rows and "
                      "the rates add its share to both ends (half the slots and gathers; "
                      "sorted-cell build, scenes without walls or open boundaries, whose "

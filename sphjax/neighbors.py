@@ -49,10 +49,10 @@ class NeighborSpec:
     (``partition.neighbor_list``, for comparison and the sparse format).
     blocked: evaluate the rates (``sphjax.physics.strategy.by_rows``) in blocks of
     ``block_rows`` rows, so that no temporary grows with N x K; dense only.
-    reorder: inside a chunk, permute the mobile particle slots into cell order at every
-    rebuild of the list (``sphjax.reorder``), so that a row's neighbours lie near it in
-    memory; the results equal the unordered ones to round-off and every state leaving a
-    chunk is in the original slot order.
+    reorder: permute the mobile particle slots into cell order at every rebuild of the
+    list (``sphjax.reorder``), so that a row's neighbours lie near it in memory; the
+    results equal the unordered ones to round-off and every state a chunk returns is in
+    the original slot order (a ``Runner`` keeps the cell order between its chunks).
     once: each pair is listed in one of its two rows (``sphjax.cell_list``), and the
     rates add a pair's share to both ends (``sphjax.physics.strategy``): half the slots
     and half the gathers. Only the sorted-cell build makes such lists; ``Spec`` sets it

@@ -1,4 +1,4 @@
-"""Particles in cell order inside a chunk (``neighbors.reorder``).
+"""Particles in cell order (``neighbors.reorder``).
 
 A row of the neighbour list gathers its neighbours' values by slot. Open boundaries
 recycle slots through the reservoir, so after a while a slot's neighbours lie anywhere in
@@ -7,14 +7,17 @@ sorted-cell build (row-major cells of a third of cut-off + skin, the last axis f
 every time the list is rebuilt, so that consecutive slots are neighbours in space and a
 row's neighbours are a few contiguous stretches of memory:
 
-* the permutation lives only inside a jitted chunk (``rollout.make_chunk``) or a
-  ``rollout.simulate`` scan: ``enter`` puts the state and the list in the cell order of
-  the positions at the start; at every rebuild the step (``sphjax.step``) calls
-  ``resort``, which permutes the mobile slots ``0 .. N - Spec.wall_rows - 1`` (the wall
-  rows stay last, in place) and every per-particle array of the state before the list is
-  rebuilt on the permuted positions; ``leave`` puts the state and the list back in the
-  original slot order. The carry holds ``order`` (N,) int32, the original slot of each
-  current slot;
+* ``enter`` puts the state and the list in the cell order of the positions at the
+  start of a scan (a jitted chunk, ``rollout.make_chunk``, or a ``rollout.simulate``
+  scan); at every rebuild the step (``sphjax.step``) calls ``resort``, which permutes the
+  mobile slots ``0 .. N - Spec.wall_rows - 1`` (the wall rows stay last, in place) and
+  every per-particle array of the state before the list is rebuilt on the permuted
+  positions; ``leave`` puts the state and the list back in the original slot order. The
+  carry holds ``order`` (N,) int32, the original slot of each current slot. A
+  ``rollout.Runner`` enters once and keeps the carry between its chunks
+  (``make_chunk(carry_order=True)``), handing out each chunk's state by ``restore``:
+  the list stays in cell order, and a checkpoint writes it by original slot
+  (``list_to_original_slots``);
 * whatever depends on the order of the slots uses the original one: the reservoir's
   "k-th crossing particle, k-th parked slot" (``open_boundary.recycle``), the guards'
   ``fail_particle``, the state an ``observe`` function sees. Sums (the rates, the station
@@ -22,12 +25,12 @@ row's neighbours are a few contiguous stretches of memory:
   steps as without (its reference positions travel with the slots).
 
 The cost: one ``argsort`` of the mobile slots and a gather of the state per rebuild, and
-a gather of the list (rows and indices) at the start and the end of each chunk, which
-holds a second N x K index array for that moment. On several devices (a mesh) the list
-is rebuilt at the chunk's ends instead (``rebuilt``): a permutation moves rows between
-the devices, and XLA gathers the whole list on each for it; two rebuilds a chunk
-instead, and the list rebuilds at other steps than without the reordering (the sums
-are the same pairs', to round-off).
+a gather of the list (rows and indices) where a scan enters and leaves the cell order
+(once a run in a ``Runner``; each ``simulate``), which holds a second N x K index array
+for that moment. On several devices (a mesh) the list is rebuilt there instead
+(``rebuilt``): a permutation moves rows between the devices, and XLA gathers the whole
+list on each for it; the list then rebuilds at other steps than without the reordering
+(the sums are the same pairs', to round-off).
 """
 
 from __future__ import annotations
@@ -202,6 +205,32 @@ def make_resort(spec: Spec):
         return state, neighbors.set(reference_position=ref), order
 
     return resort
+
+
+def to_original_slots(values, order):
+    """A host array (N, ...) by current slot put by original slot (``order``: the
+    original slot of each current slot, as ``Runner.order``): ``out[order[i]] =
+    values[i]``."""
+    values = np.asarray(values)
+    out = np.empty_like(values)
+    out[np.asarray(order)] = values
+    return out
+
+
+def list_to_original_slots(idx, reference_position, order, dense: bool = True):
+    """A list's host arrays by current slot (``dense``: (N, K) rows by slot, as
+    ``neighbors.rows_by_slot`` gives them; otherwise sparse (2, E) pairs) and its
+    reference positions (N, d), in the original slot order (``order`` as in
+    ``to_original_slots``): each index ``j`` reads ``order[j]`` (the padding N stays N)
+    and each row moves to its original slot. What ``checkpoint.save`` writes of a list
+    that ``Runner`` holds in cell order."""
+    order = np.asarray(order)
+    n = order.shape[0]
+    idx = np.asarray(idx)
+    idx = np.concatenate([order, [n]]).astype(idx.dtype)[idx]
+    if dense:
+        idx = to_original_slots(idx, order)
+    return idx, to_original_slots(reference_position, order)
 
 
 def first_in_order(mask, order):

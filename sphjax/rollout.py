@@ -134,31 +134,47 @@ def _leave(spec: Spec, sim, neighbor_fn):
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
-               donate_neighbors: bool = False):
+               donate_neighbors: bool = False, carry_order: bool = False):
     """Jitted ``chunk(params, state, neighbors, acc, t_end) -> (state, neighbors, acc)``.
 
     ``observe(params, state, acc) -> acc`` (optional) runs after every ``sample_every``
     steps inside the scan (running diagnostics); ``acc`` is passed through otherwise.
     ``donate_neighbors``: the input list's buffers are reused for the output list (the
     (N, K) index array is most of a chunk's arguments); the caller must not use the list
-    it passed in again. With ``spec.neighbors.reorder`` the particles are in cell order
-    inside the chunk only (``sphjax.reorder``): the state and the list returned are in
-    the original slot order, as those given.
+    it passed in again. With ``spec.neighbors.reorder`` (and not ``carry_order``) the
+    particles are in cell order inside the chunk only (``sphjax.reorder``): the state and
+    the list returned are in the original slot order, as those given.
+
+    ``carry_order`` (with ``spec.neighbors.reorder``): the chunk neither enters nor
+    leaves the cell order; it is ``chunk(params, state, neighbors, acc, t_end, order) ->
+    (state, neighbors, acc, order)`` on a reordered carry (``reorder.enter``), which it
+    returns still in cell order, so that chunks in a row keep it (``Runner``): no
+    permutation of the list, nor rebuild, at a chunk's ends.
     """
     step = make_step(spec, neighbor_fn)
     every = sample_every if observe is not None else 1
     if n_steps % every:
         raise ValueError(f"chunk of {n_steps} steps is not a multiple of sample_every = "
                          f"{every}")
+    if carry_order and not spec.neighbors.reorder:
+        raise ValueError("make_chunk(carry_order=True) needs neighbors.reorder")
+
+    def scan(params, start, acc, t_end):
+        body = _observed_body(step, params, t_end, observe, every)
+        (sim, acc), _ = jax.lax.scan(body, (start, acc), None, length=n_steps // every)
+        return sim, acc
 
     def chunk(params: Params, state: SimState, neighbors, acc, t_end):
-        body = _observed_body(step, params, t_end, observe, every)
-        start = _enter(spec, state, neighbors, neighbor_fn)
-        (sim, acc), _ = jax.lax.scan(body, (start, acc), None, length=n_steps // every)
+        sim, acc = scan(params, _enter(spec, state, neighbors, neighbor_fn), acc, t_end)
         state, neighbors = _leave(spec, sim, neighbor_fn)
         return state, neighbors, acc
 
-    return jax.jit(chunk, donate_argnums=(2,) if donate_neighbors else ())
+    def ordered_chunk(params: Params, state: SimState, neighbors, acc, t_end, order):
+        (state, neighbors, order), acc = scan(params, (state, neighbors, order), acc, t_end)
+        return state, neighbors, acc, order
+
+    return jax.jit(ordered_chunk if carry_order else chunk,
+                   donate_argnums=(2,) if donate_neighbors else ())
 
 
 def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_end=jnp.inf,
@@ -287,6 +303,12 @@ class Runner:
         Devices the list's rows are split over (``sphjax.sharding``; the scene's
         ``run.devices``). The states it returns are the same global arrays, in the
         original slot order, whatever the count.
+    order : jax.Array or None
+        With ``neighbors.reorder``, after a chunk: the original slot of each slot of the
+        list ``neighbors``, which stays in cell order between chunks (the states the
+        runner returns are in the original order); None otherwise, or before a chunk.
+        A state passed to ``advance`` that is the one it last returned goes on from the
+        carried cell order; any other enters it afresh (``reorder.enter``).
 
     Examples
     --------
@@ -318,12 +340,29 @@ class Runner:
         if self.neighbor_fn is None:
             self.neighbor_fn = make_neighbor_fn(self.spec.domain, self.spec.neighbors)
         # the list is donated: a chunk that overflows is re-run on a fresh allocation
+        self._ordered = bool(self.spec.neighbors.reorder)
         self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps,
-                                 self.observe, self.sample_every, donate_neighbors=True)
+                                 self.observe, self.sample_every, donate_neighbors=True,
+                                 carry_order=self._ordered)
+        # reorder only: (the state returned, it in cell order, the order, the list)
+        self._carry = None
+        if self._ordered:
+            spec, fn = self.spec, self.neighbor_fn
+            self._enter = jax.jit(lambda state, nbrs: _enter(spec, state, nbrs, fn),
+                                  donate_argnums=(1,))
+            self._restore = jax.jit(reorder.restore)
+            self._leave = jax.jit(lambda state, nbrs, order: _leave(
+                spec, (state, nbrs, order), fn)[1], donate_argnums=(1,))
+
+    @property
+    def order(self):
+        carry = self._carry
+        return carry[2] if carry is not None and self.neighbors is carry[3] else None
 
     def allocate(self, state: SimState):
         particles = sharding.to_host(state.particles)
         check_wall_rows(self.spec, particles)
+        self._carry = None  # the list is for ``state``, in its slot order
         nbrs = self._allocate(particles.position, self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
         self.neighbors = nbrs.set(reference_position=jnp.array(nbrs.reference_position,
@@ -364,6 +403,7 @@ class Runner:
         existed hold both ends) is built afresh from the saved reference positions."""
         self.extra_capacity = int(extra_capacity)
         self.reallocations = int(reallocations)
+        self._carry = None  # the saved list is by slot
         self.halo_doublings = int(halo_doublings)  # doubled as often as the run's
         ref = self._placed(saved["reference_position"], True)
         fresh = self._allocate(ref, self.extra_capacity)
@@ -399,6 +439,12 @@ class Runner:
 
     def advance(self, params: Params, state: SimState, t_end: float) -> SimState:
         """One chunk, re-run with a larger list until no overflow. Raises on guards."""
+        carry, self._carry = self._carry, None
+        # the state returned last, and the list it left (not one set in its place)
+        carried = carry is not None and state is carry[0] and self.neighbors is carry[3]
+        if carry is not None and not carried and self.neighbors is carry[3]:
+            with sharding.using(self.mesh):  # another state: the list back in the slot
+                self.neighbors = self._leave(carry[1], self.neighbors, carry[2])  # order
         if self.neighbors is None:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
@@ -406,21 +452,32 @@ class Runner:
         state = self.place(state)
         while True:
             with sharding.using(self.mesh):  # traced (once) and run under the mesh
-                new_state, new_neighbors, new_acc = self._chunk(params, state,
-                                                                self.neighbors, self.acc,
-                                                                t_end)
+                if self._ordered:
+                    if carried:  # the cell order the last chunk left, its list
+                        start, order = carry[1], carry[2]
+                    else:
+                        start, self.neighbors, order = self._enter(state, self.neighbors)
+                    new_state, new_neighbors, new_acc, new_order = self._chunk(
+                        params, start, self.neighbors, self.acc, t_end, order)
+                    start = order = None
+                else:
+                    new_state, new_neighbors, new_acc = self._chunk(params, state,
+                                                                    self.neighbors,
+                                                                    self.acc, t_end)
             if not bool(new_neighbors.did_buffer_overflow):
                 break
             if tries >= self.max_reallocations:
-                raise self._overflow_error(state, new_neighbors, tries)
+                raise self._overflow_error(state, new_neighbors, tries,
+                                           new_order if self._ordered else None)
             tries += 1
             old = capacity(new_neighbors)
             halo, rows = halo_overflowed(new_neighbors.error), rows_overflowed(
                 new_neighbors.error)
             # the overflowed chunk's outputs go before the larger list is allocated: two
             # (N, K) lists at once would be a device's peak (18 GB each at 16 M particles)
-            new_state = new_neighbors = new_acc = None
+            new_state = new_neighbors = new_acc = new_order = None
             self.neighbors = None  # the chunk's input list (donated, unless not honoured)
+            carried = False  # re-entered from the start state, on the larger list
             dense = self.spec.neighbors.format == "dense"
             per_particle = old if dense else old // state.particles.n
             if halo:  # a wider halo
@@ -431,6 +488,11 @@ class Runner:
             self.allocate(state)
             state = self.place(state)
         self.neighbors = new_neighbors
+        if self._ordered:  # the list stays in cell order; the caller gets the slot order
+            with sharding.using(self.mesh):
+                ordered, new_state = new_state, self._restore(new_state, new_order)
+            if int(new_state.status) == 0:
+                self._carry = (new_state, ordered, new_order, new_neighbors)
         if int(new_state.status) != 0:  # the sums keep their last good chunk
             new_state = sharding.to_host(new_state)  # the report reads particles
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
@@ -467,16 +529,20 @@ class Runner:
         if sharding.is_lead():
             sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
 
-    def _overflow_error(self, state: SimState, neighbors, tries: int) -> SimulationError:
+    def _overflow_error(self, state: SimState, neighbors, tries: int,
+                        order=None) -> SimulationError:
         """The list still overflows after ``tries`` re-allocations in this chunk: report
-        the chunk's start state (the last good one) and the most crowded particle."""
-        neighbors, state = sharding.to_host((neighbors, state))
+        the chunk's start state (the last good one) and the most crowded particle
+        (``order``: the original slot of each of the list's slots, a reordered chunk's)."""
+        neighbors, state, order = sharding.to_host((neighbors, state, order))
         n = state.particles.n
         if self.spec.neighbors.format == "dense":
             counts = np.sum(rows_by_slot(neighbors) < n, axis=1)
         else:
             idx = np.asarray(neighbors.idx)
             counts = np.bincount(idx[0][idx[0] < n], minlength=n)
+        if order is not None:  # by original slot
+            counts = reorder.to_original_slots(counts, order)
         failed = state._replace(
             status=jnp.asarray(int(Status.NEIGHBOR_OVERFLOW), jnp.int32),
             fail_step=state.step,

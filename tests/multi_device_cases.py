@@ -59,11 +59,18 @@ def chunk_temp_bytes(scene, runner, state) -> int:
 
 def list_moves(scene, runner, state) -> int:
     """Collectives whose result is more of the runner's neighbour list than a device's
-    rows (the whole list, or a row group), in its compiled chunk (rebuilds and rates)."""
+    rows (the whole list, or a row group), in its compiled chunk (rebuilds and rates)
+    and, reordered, its entry into the cell order (``Runner._enter``)."""
     state = runner.place(state)
+    args = (scene.params, state, runner.neighbors, runner.acc,
+            jnp.asarray(1.0, state.time.dtype))
+    ordered = runner.spec.neighbors.reorder
+    if ordered:  # a reordered runner's chunk takes the cell order
+        args += (jnp.arange(state.particles.n, dtype=jnp.int32),)  # (its shape, here)
     with sharding.using(runner.mesh):
-        text = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
-                                   jnp.asarray(1.0, state.time.dtype)).compile().as_text()
+        text = runner._chunk.lower(*args).compile().as_text()
+        if ordered:
+            text += runner._enter.lower(state, runner.neighbors).compile().as_text()
     n, k = runner.neighbors.idx.shape
     wall_k = getattr(runner.neighbors.cell_list_capacity, "wall_k", k)
     d = runner.mesh.size
@@ -529,8 +536,8 @@ def halo():
                                       doublings)
             halos.append(sphjax.neighbors.slot_halo(resumed.neighbors))
         found["resumed"] = {"doublings": ck.halo_doublings, "saved": saved, "halo": halos}
-        # in cell order the list is rebuilt at the chunk's ends, not permuted (which
-        # would move rows between the devices)
+        # in cell order the list is rebuilt where the run enters it, not permuted (which
+        # would move rows between the devices), and kept between the chunks
         found["list_moves"] = list_moves(scene, runs["small"][1], scene.initial_state())
         out[name] = found
     return out

@@ -179,9 +179,10 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     the chunk is re-run with the halo doubled and the rows as they were (no extra
     capacity), equal to a run allocated with it doubled from the start and to 1 device
     (float64: round-off, measured 5e-12 dx); in cell order (``neighbors.reorder``) the
-    halo allocated at the start holds to the end, and the list is rebuilt at the chunk's
-    ends, not permuted (``reorder.rebuilt``). A checkpoint of the doubled run resumes
-    with its halo doubled as often (``Runner.halo_doublings``), not re-learning it."""
+    halo allocated at the start holds to the end, and the list is rebuilt where the run
+    enters the order, not permuted (``reorder.rebuilt``), and kept between chunks. A
+    checkpoint of the doubled run resumes with its halo doubled as often
+    (``Runner.halo_doublings``), not re-learning it."""
     got = case("halo")
     for order in ("slots", "cells"):
         assert len(set(got[order]["steps"])) == 1 and got[order]["steps"][0] > 100, order

@@ -205,6 +205,55 @@ def test_periodic_box_reordered_equals_unordered_and_names_the_same_failing_part
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=0)
 
 
+def _pairs(idx) -> set:
+    """The unordered pairs {i, j} of a dense (N, K) list by slot (padding N)."""
+    idx = np.asarray(idx)
+    n = idx.shape[0]
+    i, j = np.nonzero(idx < n)
+    a, b = i, idx[i, j]
+    return set(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist(), strict=True))
+
+
+def test_chunks_in_a_row_keep_the_cell_order_and_checkpoint_by_original_slot(tmp_path):
+    """The runner enters the cell order once for chunks in a row (the list stays in cell
+    order between them, ``Runner.order``), returns every chunk's state in the original
+    slot order, and saves the list by original slot: the unordered run's pairs. A state
+    it did not return enters again."""
+    from sphjax import checkpoint
+
+    scene, state = _box()
+    state = shuffled(scene.spec, state)
+    runners = {on: sphjax.Runner(_with(scene, on), chunk_steps=10) for on in (False, True)}
+    ordered = runners[True]
+    entries = []
+    enter = ordered._enter
+    ordered._enter = lambda *a: entries.append(1) or enter(*a)
+    ends = {on: r.run(scene.params, state, 1e9, max_steps=30) for on, r in runners.items()}
+    assert_same_run(ends[False], ends[True])
+    assert len(entries) == 1  # three chunks, one entry
+    order = np.asarray(ordered.order)
+    n = state.particles.n
+    assert sorted(order.tolist()) == list(range(n)) and np.any(order != np.arange(n))
+    # the carried state is the returned one in cell order
+    carried = ordered._carry[1]
+    np.testing.assert_array_equal(np.asarray(carried.particles.position),
+                                  np.asarray(ends[True].particles.position)[order])
+
+    saved = {}
+    for on, runner in runners.items():
+        checkpoint.save(tmp_path / str(on), ends[on], runner, scene.config)
+        saved[on] = checkpoint.load(tmp_path / str(on)).neighbors
+    assert _pairs(saved[True]["idx"]) == _pairs(saved[False]["idx"])
+    assert len(_pairs(saved[False]["idx"])) > 20 * n  # a real list, not an empty one
+    np.testing.assert_allclose(saved[True]["reference_position"],
+                               saved[False]["reference_position"], rtol=0, atol=1e-9)
+
+    # the start state again (not the one returned): entered afresh, the same run
+    again = ordered.run(scene.params, state, 1e9, max_steps=10)
+    assert len(entries) == 2
+    assert_same_run(runners[False].run(scene.params, state, 1e9, max_steps=10), again)
+
+
 def test_the_particle_setting_a_collapsing_dt_is_named_by_its_original_slot():
     """dt below the floor at the first step: both runs name the same (original) slot as
     the one that sets dt (on the symmetric Taylor-Green lattice many particles share the
