@@ -76,16 +76,18 @@ def _state_arrays(state: SimState) -> dict:
 
 
 def save(directory: str | Path, state: SimState, runner, config: dict, source: str = "",
-         overrides=(), neighbors=None, acc=None) -> Path:
+         overrides=(), neighbors=None, acc=None, order=None) -> Path:
     """Write ``state`` and ``runner``'s neighbour list and running sums (or ``neighbors``
     and ``acc`` given in their place) atomically; returns the path. Over several
     processes every one calls it, taking part in gathering the arrays, and the first
     writes the file. The list is in the runner's order (``Runner.order``: cell order
-    between the chunks of a reordered run) and is written by original slot."""
+    between the chunks of a reordered run; ``order`` with ``neighbors`` given, the
+    original slot of each of their slots, None for the slot order) and is written by
+    original slot."""
     path = path_in(directory)
     nbrs = runner.neighbors if neighbors is None else neighbors
     acc = tuple((getattr(runner, "acc", ()) if acc is None else acc) or ())
-    order = getattr(runner, "order", None) if neighbors is None else None
+    order = getattr(runner, "order", None) if neighbors is None else order
     state, nbrs, acc, order = sharding.to_host((state, nbrs, acc, order))
     if not sharding.is_lead():
         return path

@@ -474,9 +474,11 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
 
     def save_checkpoint(s, always: bool = False):
         if ck_every or always:
-            s, nbrs, acc = sharding.to_host((s, runner.neighbors, runner.acc))
+            # a reordered runner's list is in cell order (runner.order), saved by slot
+            s, nbrs, acc, order = sharding.to_host((s, runner.neighbors, runner.acc,
+                                                    runner.order))
             return together(checkpoint.save, out, s, runner, sc.config, sc.source,
-                            stored_overrides, neighbors=nbrs, acc=acc)
+                            stored_overrides, neighbors=nbrs, acc=acc, order=order)
         return None
 
     start = time.perf_counter()

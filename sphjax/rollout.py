@@ -439,12 +439,15 @@ class Runner:
 
     def advance(self, params: Params, state: SimState, t_end: float) -> SimState:
         """One chunk, re-run with a larger list until no overflow. Raises on guards."""
-        carry, self._carry = self._carry, None
-        # the state returned last, and the list it left (not one set in its place)
+        # the state returned last, and the list it left (not one set in its place); the
+        # carry stays until the list changes, so that ``order`` describes the list held
+        # (a checkpoint after an interrupt reads it)
+        carry = self._carry
         carried = carry is not None and state is carry[0] and self.neighbors is carry[3]
         if carry is not None and not carried and self.neighbors is carry[3]:
             with sharding.using(self.mesh):  # another state: the list back in the slot
                 self.neighbors = self._leave(carry[1], self.neighbors, carry[2])  # order
+        self._carry = carry if carried else None
         if self.neighbors is None:
             self.allocate(state)
         t_end = jnp.asarray(t_end, state.time.dtype)
@@ -491,8 +494,9 @@ class Runner:
         if self._ordered:  # the list stays in cell order; the caller gets the slot order
             with sharding.using(self.mesh):
                 ordered, new_state = new_state, self._restore(new_state, new_order)
-            if int(new_state.status) == 0:
-                self._carry = (new_state, ordered, new_order, new_neighbors)
+            # a failed chunk's state is not gone on from, but its list is in cell order
+            good = int(new_state.status) == 0
+            self._carry = (new_state if good else None, ordered, new_order, new_neighbors)
         if int(new_state.status) != 0:  # the sums keep their last good chunk
             new_state = sharding.to_host(new_state)  # the report reads particles
             raise SimulationError(describe_failure(self.spec, new_state), new_state)

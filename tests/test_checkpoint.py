@@ -203,3 +203,39 @@ def test_a_walled_scene_resumes_bit_for_bit_with_its_wall_rows_own_columns(tmp_p
     d = arrays(three)
     assert int(d["step"]) == 80
     assert np.allclose(d["particles.position"], a["particles.position"], atol=1e-4)
+
+
+def test_a_reordered_run_checkpoints_its_list_by_original_slot_and_resumes(tmp_path):
+    """``neighbors.reorder``: the runner holds its list in cell order between chunks, and
+    the run's checkpoint writes it by original slot, matching the state beside it: every
+    particle within half the skin (0.25 dx) of its saved reference position (measured
+    0.088 dx; the list left in cell order put them 8.1 dx away), and the listed pairs
+    exactly those within h + skin = 3.5 dx of those positions (brute force, periodic).
+    The resumed run ends where an uninterrupted reordered one does to float32 round-off:
+    1e-4 dx (measured 1.8e-5 dx; the entry's order sums the rates in another order; the
+    list in cell order gave 2.5e-3 dx)."""
+    sets = [*SETS, "--set", "neighbors.reorder=true"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert cli.main(["run", SCENE, "--out", str(split), "--max-steps", "100", *sets]) == 0
+    at_100 = arrays(split)
+    pos, ref = at_100["particles.position"], at_100["neighbors.reference_position"]
+    idx = at_100["neighbors.idx"]
+    n, dx = pos.shape[0], 1.0 / 16  # the unit box at resolution 16
+
+    def wrapped(d):  # the periodic unit box's nearest image
+        return (d + 0.5) % 1.0 - 0.5
+
+    assert np.linalg.norm(wrapped(pos - ref), axis=1).max() <= 0.25 * dx
+    i, k = np.nonzero(idx < n)
+    j = idx[i, k]
+    listed = set(zip(np.minimum(i, j).tolist(), np.maximum(i, j).tolist(), strict=True))
+    dist = np.linalg.norm(wrapped(ref[:, None] - ref[None]), axis=-1)
+    a, b = np.nonzero(np.triu(dist < 3.5 * dx, 1))
+    assert listed == set(zip(a.tolist(), b.tolist(), strict=True)) and len(listed) > 10 * n
+
+    assert cli.main(["run", "--resume", str(split), "--max-steps", "100", "--no-progress"]) == 0
+    assert cli.main(["run", SCENE, "--out", str(straight), "--max-steps", "200", *sets]) == 0
+    got, want = arrays(split), arrays(straight)
+    assert int(got["step"]) == int(want["step"]) == 200
+    moved = wrapped(got["particles.position"] - want["particles.position"])
+    assert np.abs(moved).max() <= 1e-4 * dx
