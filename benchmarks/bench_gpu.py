@@ -93,7 +93,8 @@ def run_case(case: str, steps: int, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     run = statistics.median(times)
     n = scene.particles.n
-    pairs = neighbour_stats(scene.spec, state.particles, runner.neighbors.idx)["pairs"]
+    pairs = neighbour_stats(scene.spec, state.particles, runner.neighbors.idx,
+                            runner.order)["pairs"]
     dev = jax.devices()[0]
     stats = dev.memory_stats() or {}
     total = None if mem is None else (mem.argument_size_in_bytes + mem.output_size_in_bytes

@@ -120,7 +120,7 @@ def measure(resolution: int, h_over_dx: float, fmt: str, sort: bool, steps: int,
     state, times = time_chunks(runner, scene.params, state, repeats)
     run = statistics.median(times)
     n = scene.particles.n
-    nb = neighbour_stats(scene.spec, state.particles, runner.neighbors)
+    nb = neighbour_stats(scene.spec, state.particles, runner.neighbors, runner.order)
     mem = runner._chunk.memory
     row = dict(resolution=resolution, h_over_dx=h_over_dx, format=fmt, sorted=sort, n=n,
                n_active=int(jnp.sum(state.particles.kind != Kind.PARKED)), steps=steps,

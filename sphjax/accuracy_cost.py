@@ -151,7 +151,8 @@ def measure(run: dict, repeats: int, configs: Path = CONFIGS) -> dict:
     mem = runner._chunk.memory
     row["xla_bytes_per_particle"] = mem["total"] / scene.particles.n if mem else float("nan")
     row["mean_neighbours"] = neighbour_stats(scene.spec, state.particles,
-                                             runner.neighbors)["mean_neighbours"]
+                                             runner.neighbors,
+                                             runner.order)["mean_neighbours"]
     row["wall_per_sim_s"] = run_s / max(row["sim_time"], 1e-30)
     row["us_per_particle_step"] = run_s / max(row["steps"], 1) / scene.particles.n * 1e6
     if row["status"] != "ok":

@@ -248,8 +248,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "reorder": Key(bool, False, "permute the particles into cell order at every "
                        "neighbour-list rebuild, kept between a run's chunks (memory "
                        "locality of the pair gathers; results equal to round-off; "
-                       "snapshots, checkpoints and the Python API keep the original slot "
-                       "order; sphjax.reorder)"),
+                       "snapshots, checkpoints and the states the Python API returns "
+                       "keep the original slot order, a Runner's list the cell order, "
+                       "Runner.order; sphjax.reorder)"),
         "pairs": Key(str, "auto", "'once': the list holds each pair in one of its rows and "
                      "the rates add its share to both ends (half the slots and gathers; "
                      "sorted-cell build, scenes without walls or open boundaries, whose "

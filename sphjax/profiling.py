@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sphjax.neighbors import even_blocks, gather_pairs, make_space, rows_by_slot
+from sphjax.reorder import idx_to_original_slots
 from sphjax.rollout import Runner
 from sphjax.spec import Spec
 from sphjax.state import Kind
@@ -85,16 +86,19 @@ def timed_runner(spec: Spec, chunk_steps: int, neighbor_fn=None) -> Runner:
     return runner
 
 
-def neighbour_stats(spec: Spec, particles, idx) -> dict:
+def neighbour_stats(spec: Spec, particles, idx, order=None) -> dict:
     """Neighbours within the support h per particle (mean over all and over non-parked
     particles) and the number of distinct pairs (each pair once): the pairs the rates
     evaluate, so where wall rows list mobile neighbours only (``NeighborSpec.wall_rows``)
     the pairs of two walls, never evaluated, are not counted. ``idx``: the list's rows
     by slot (``neighbors.rows_by_slot`` of a list laid out over devices), or the list
-    itself."""
+    itself; ``order``: where the list is in cell order (``Runner.order`` between a
+    reordered runner's chunks), the original slot of each of its slots."""
     if hasattr(idx, "idx"):  # a NeighborList: its rows by slot
-        idx = jnp.asarray(rows_by_slot(idx)) if spec.neighbors.format == "dense" \
-            else idx.idx
+        idx = rows_by_slot(idx) if spec.neighbors.format == "dense" else idx.idx
+    if order is not None:
+        idx = idx_to_original_slots(idx, order, spec.neighbors.format == "dense")
+    idx = jnp.asarray(idx)
     displacement, _ = make_space(spec.domain)
     dense = spec.neighbors.format == "dense"
     n = particles.n

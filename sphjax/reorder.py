@@ -224,13 +224,18 @@ def list_to_original_slots(idx, reference_position, order, dense: bool = True):
     ``to_original_slots``): each index ``j`` reads ``order[j]`` (the padding N stays N)
     and each row moves to its original slot. What ``checkpoint.save`` writes of a list
     that ``Runner`` holds in cell order."""
+    return (idx_to_original_slots(idx, order, dense),
+            to_original_slots(reference_position, order))
+
+
+def idx_to_original_slots(idx, order, dense: bool = True):
+    """A list's host index array by current slot in the original slot order, as in
+    ``list_to_original_slots``."""
     order = np.asarray(order)
     n = order.shape[0]
     idx = np.asarray(idx)
     idx = np.concatenate([order, [n]]).astype(idx.dtype)[idx]
-    if dense:
-        idx = to_original_slots(idx, order)
-    return idx, to_original_slots(reference_position, order)
+    return to_original_slots(idx, order) if dense else idx
 
 
 def first_in_order(mask, order):

@@ -306,7 +306,9 @@ class Runner:
     order : jax.Array or None
         With ``neighbors.reorder``, after a chunk: the original slot of each slot of the
         list ``neighbors``, which stays in cell order between chunks (the states the
-        runner returns are in the original order); None otherwise, or before a chunk.
+        runner returns are in the original order; ``profiling.neighbour_stats`` and
+        ``checkpoint.save`` take it with the list); None where the list is in the slot
+        order: otherwise, or before a chunk has entered the cell order.
         A state passed to ``advance`` that is the one it last returned goes on from the
         carried cell order; any other enters it afresh (``reorder.enter``).
 
@@ -460,6 +462,8 @@ class Runner:
                         start, order = carry[1], carry[2]
                     else:
                         start, self.neighbors, order = self._enter(state, self.neighbors)
+                        # the list is in cell order from here (an interrupt's checkpoint)
+                        self._carry = (None, start, order, self.neighbors)
                     new_state, new_neighbors, new_acc, new_order = self._chunk(
                         params, start, self.neighbors, self.acc, t_end, order)
                     start = order = None
@@ -490,13 +494,13 @@ class Runner:
             self.reallocations += 1
             self.allocate(state)
             state = self.place(state)
-        self.neighbors = new_neighbors
         if self._ordered:  # the list stays in cell order; the caller gets the slot order
             with sharding.using(self.mesh):
                 ordered, new_state = new_state, self._restore(new_state, new_order)
             # a failed chunk's state is not gone on from, but its list is in cell order
             good = int(new_state.status) == 0
             self._carry = (new_state if good else None, ordered, new_order, new_neighbors)
+        self.neighbors = new_neighbors  # with its order (an interrupt's checkpoint)
         if int(new_state.status) != 0:  # the sums keep their last good chunk
             new_state = sharding.to_host(new_state)  # the report reads particles
             raise SimulationError(describe_failure(self.spec, new_state), new_state)
@@ -511,7 +515,10 @@ class Runner:
             return state
         n = state.particles.n
         self.check_split(state)
-        self.neighbors = sharding.place(self.neighbors, self.mesh, n)  # split by rows
+        held = self.neighbors
+        self.neighbors = sharding.place(held, self.mesh, n)  # split by rows
+        if self._carry is not None and self._carry[3] is held:  # its order goes with it
+            self._carry = (*self._carry[:3], self.neighbors)
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 

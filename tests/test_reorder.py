@@ -217,9 +217,11 @@ def _pairs(idx) -> set:
 def test_chunks_in_a_row_keep_the_cell_order_and_checkpoint_by_original_slot(tmp_path):
     """The runner enters the cell order once for chunks in a row (the list stays in cell
     order between them, ``Runner.order``), returns every chunk's state in the original
-    slot order, and saves the list by original slot: the unordered run's pairs. A state
-    it did not return enters again."""
+    slot order, and saves the list by original slot: the unordered run's pairs, which
+    ``profiling.neighbour_stats`` counts given ``Runner.order``. A state it did not
+    return enters again."""
     from sphjax import checkpoint
+    from sphjax.profiling import neighbour_stats
 
     scene, state = _box()
     state = shuffled(scene.spec, state)
@@ -238,6 +240,14 @@ def test_chunks_in_a_row_keep_the_cell_order_and_checkpoint_by_original_slot(tmp
     carried = ordered._carry[1]
     np.testing.assert_array_equal(np.asarray(carried.particles.position),
                                   np.asarray(ends[True].particles.position)[order])
+
+    # the list's pairs within h, by original slot as the states are (the unordered
+    # run's, exactly: the same pairs at round-off distances from h are unlikely)
+    stats = {on: neighbour_stats(scene.spec, ends[on].particles, r.neighbors, r.order)
+             for on, r in runners.items()}
+    assert stats[True] == stats[False] and stats[False]["pairs"] > 10 * n
+    assert neighbour_stats(scene.spec, ends[True].particles, ordered.neighbors) != \
+        stats[False]  # the list read as if by slot: other counts
 
     saved = {}
     for on, runner in runners.items():
