@@ -203,7 +203,9 @@ def test_dam_break_density_within_one_percent(dam_break):
     "(99.6 % within); with the sorted-cell build's order every particle stayed within "
     "(max 0.83 %), measured with this test's run, until its wall rows listed their "
     "mobile neighbours only (neighbors.wall_neighbors): in that order the test fails "
-    "again (the full suite of 2026-12-22, later; the particle's excess not measured)"))
+    "again (the full suite of 2026-12-22, later; the particle's excess not measured); "
+    "on the host of the last session of 2026-12-24 it passed, at that session's start "
+    "commit too"))
 def test_dam_break_density_needs_the_extrapolated_wall_pressure():
     """With the dynamic boundary's eq. 9 wall density (the paper's walls) the splash on the
     far wall compresses single particles past 1 %: measured at H/16 1 of 256 at +1.1 % at
