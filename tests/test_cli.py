@@ -135,11 +135,17 @@ def shell_sigint():
     signal.signal(signal.SIGINT, old)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("signum, reorder", [(signal.SIGINT, False), (signal.SIGTERM, False),
+                                             (signal.SIGINT, True)])
 def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
-        tmp_path, monkeypatch, capsys, signum, shell_sigint):
+        tmp_path, monkeypatch, capsys, signum, reorder, shell_sigint):
+    """Interrupted between chunks: the last chunk's state is saved and resumes. With
+    ``neighbors.reorder`` the runner's list is then in cell order and the checkpoint
+    writes it by original slot: every particle within half the skin (dx/4) of its saved
+    reference position."""
+    order = ["--set", "neighbors.reorder=true"] if reorder else []
     _interrupt_after(monkeypatch, 2, signum)
-    code = _run_tg(tmp_path, "--set", "output.every_steps=1000")
+    code = _run_tg(tmp_path, "--set", "output.every_steps=1000", *order)
     assert code == 130
     err = capsys.readouterr().err
     assert f"continue with: sphjax run --resume {tmp_path}" in err
@@ -149,11 +155,14 @@ def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
     snaps = io.read_run(tmp_path)["snapshots"]
     assert snaps[-1]["step"] == 20
     np.testing.assert_array_equal(snaps[-1]["position"], np.asarray(ck.state.particles.position))
+    moved = np.asarray(ck.state.particles.position) - ck.neighbors["reference_position"]
+    moved = (moved + 0.5) % 1.0 - 0.5  # the unit periodic box
+    assert np.linalg.norm(moved, axis=1).max() <= 0.25 / 16
     monkeypatch.undo()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the CLI restored it
     # the resumed run reaches the end state of an uninterrupted one
     assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 0
-    assert _run_tg(tmp_path / "whole") == 0
+    assert _run_tg(tmp_path / "whole", *order) == 0
     resumed = io.read_run(tmp_path)["snapshots"][-1]
     whole = io.read_run(tmp_path / "whole")["snapshots"][-1]
     assert resumed["step"] == whole["step"]
