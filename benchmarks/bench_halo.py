@@ -97,7 +97,7 @@ def main(argv=None):
     args = {name: (scene.params, state, listed, runner.acc, t_end)
             for name, listed in lists.items()}
     if a.reorder:  # the carried chunks start from a state and its list in cell order
-        enter = jax.jit(lambda s, n: rollout._enter(spec, s, n, fn))
+        enter = rollout.make_enter(spec, fn)
         with sharding.using(runner.mesh):
             for name, listed in lists.items():
                 ordered, entered, order = enter(state, listed)

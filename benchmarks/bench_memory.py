@@ -86,7 +86,7 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1,
                  entry: bool = False) -> dict:
     """memory_analysis of a ``steps``-step chunk at N = n with a K = k list (on one of
     ``devices`` devices); ``entry`` (with ``neighbors.reorder``): of the runner's entry
-    into the cell order instead (``rollout._enter``, once a run, the list donated)."""
+    into the cell order instead (``rollout.make_enter``, once a run, the list donated)."""
     import dataclasses
 
     import jax
@@ -95,7 +95,7 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1,
 
     from sphjax import sharding
     from sphjax.profiling import memory_of
-    from sphjax.rollout import _enter, make_chunk
+    from sphjax.rollout import make_chunk, make_enter
 
     spec = scene.spec
     fns, nbrs = nbrs_like
@@ -127,14 +127,14 @@ def chunk_memory(scene, nbrs_like, n: int, k: int, steps: int, devices: int = 1,
     steps = -(-steps // every) * every  # whole sampling intervals
     # as Runner compiles it: with neighbors.reorder, on a carry already in cell order
     ordered = bool(spec.neighbors.reorder)
-    chunk = make_chunk(spec, fns, steps, observe, every, donate_neighbors=True,
-                       carry_order=ordered)
-    args = (params, state, nbrs, acc, jnp.asarray(1e9, state.time.dtype))
-    if ordered:
-        args += (like((n,), jnp.int32),)
     if entry:
-        chunk = jax.jit(lambda s, nb: _enter(spec, s, nb, fns), donate_argnums=(1,))
-        args = (state, nbrs)
+        chunk, args = make_enter(spec, fns, donate_neighbors=True), (state, nbrs)
+    else:
+        chunk = make_chunk(spec, fns, steps, observe, every, donate_neighbors=True,
+                           carry_order=ordered)
+        args = (params, state, nbrs, acc, jnp.asarray(1e9, state.time.dtype))
+        if ordered:
+            args += (like((n,), jnp.int32),)
     with sharding.using(mesh):
         exe = chunk.lower(*args).compile()
     return memory_of(exe)

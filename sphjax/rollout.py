@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,17 @@ from sphjax.neighbors import neighbor_fn as make_neighbor_fn
 from sphjax.spec import Spec
 from sphjax.state import Kind, Params, SimState, Status
 from sphjax.step import make_step
+
+
+class _Carry(NamedTuple):
+    """What a reordered ``Runner`` keeps between chunks: the state it returned last
+    (None where no chunk is to go on from it), that state in cell order, ``order`` (the
+    original slot of each slot) and the list in that order."""
+
+    returned: object
+    state: SimState
+    order: jax.Array
+    neighbors: object
 
 
 class SimulationError(RuntimeError):
@@ -131,6 +143,14 @@ def _enter(spec: Spec, state, neighbors, neighbor_fn):
 def _leave(spec: Spec, sim, neighbor_fn):
     """(state, neighbors) in the original slot order at the end of a scan."""
     return reorder.leave(*sim, spec, neighbor_fn) if len(sim) > 2 else sim
+
+
+def make_enter(spec: Spec, neighbor_fn, donate_neighbors: bool = False):
+    """Jitted ``enter(state, neighbors) -> (state, neighbors, order)``: a reordered scan's
+    carry (``reorder.enter``), what ``make_chunk(carry_order=True)`` takes;
+    ``donate_neighbors`` as there."""
+    return jax.jit(lambda state, nbrs: _enter(spec, state, nbrs, neighbor_fn),
+                   donate_argnums=(1,) if donate_neighbors else ())
 
 
 def make_chunk(spec: Spec, neighbor_fn, n_steps: int, observe=None, sample_every: int = 1,
@@ -346,12 +366,10 @@ class Runner:
         self._chunk = make_chunk(self.spec, self.neighbor_fn, self.chunk_steps,
                                  self.observe, self.sample_every, donate_neighbors=True,
                                  carry_order=self._ordered)
-        # reorder only: (the state returned, it in cell order, the order, the list)
-        self._carry = None
+        self._carry = None  # reorder only: a _Carry
         if self._ordered:
             spec, fn = self.spec, self.neighbor_fn
-            self._enter = jax.jit(lambda state, nbrs: _enter(spec, state, nbrs, fn),
-                                  donate_argnums=(1,))
+            self._enter = make_enter(spec, fn, donate_neighbors=True)
             self._restore = jax.jit(reorder.restore)
             self._leave = jax.jit(lambda state, nbrs, order: _leave(
                 spec, (state, nbrs, order), fn)[1], donate_argnums=(1,))
@@ -359,7 +377,8 @@ class Runner:
     @property
     def order(self):
         carry = self._carry
-        return carry[2] if carry is not None and self.neighbors is carry[3] else None
+        return carry.order if carry is not None and self.neighbors is carry.neighbors \
+            else None
 
     def allocate(self, state: SimState):
         particles = sharding.to_host(state.particles)
@@ -445,10 +464,11 @@ class Runner:
         # carry stays until the list changes, so that ``order`` describes the list held
         # (a checkpoint after an interrupt reads it)
         carry = self._carry
-        carried = carry is not None and state is carry[0] and self.neighbors is carry[3]
-        if carry is not None and not carried and self.neighbors is carry[3]:
+        held = carry is not None and self.neighbors is carry.neighbors
+        carried = held and state is carry.returned
+        if held and not carried:
             with sharding.using(self.mesh):  # another state: the list back in the slot
-                self.neighbors = self._leave(carry[1], self.neighbors, carry[2])  # order
+                self.neighbors = self._leave(carry.state, self.neighbors, carry.order)
         self._carry = carry if carried else None
         if self.neighbors is None:
             self.allocate(state)
@@ -459,11 +479,11 @@ class Runner:
             with sharding.using(self.mesh):  # traced (once) and run under the mesh
                 if self._ordered:
                     if carried:  # the cell order the last chunk left, its list
-                        start, order = carry[1], carry[2]
+                        start, order = carry.state, carry.order
                     else:
                         start, self.neighbors, order = self._enter(state, self.neighbors)
                         # the list is in cell order from here (an interrupt's checkpoint)
-                        self._carry = (None, start, order, self.neighbors)
+                        self._carry = _Carry(None, start, order, self.neighbors)
                     new_state, new_neighbors, new_acc, new_order = self._chunk(
                         params, start, self.neighbors, self.acc, t_end, order)
                     start = order = None
@@ -499,7 +519,8 @@ class Runner:
                 ordered, new_state = new_state, self._restore(new_state, new_order)
             # a failed chunk's state is not gone on from, but its list is in cell order
             good = int(new_state.status) == 0
-            self._carry = (new_state if good else None, ordered, new_order, new_neighbors)
+            self._carry = _Carry(new_state if good else None, ordered, new_order,
+                                 new_neighbors)
         self.neighbors = new_neighbors  # with its order (an interrupt's checkpoint)
         if int(new_state.status) != 0:  # the sums keep their last good chunk
             new_state = sharding.to_host(new_state)  # the report reads particles
@@ -517,8 +538,8 @@ class Runner:
         self.check_split(state)
         held = self.neighbors
         self.neighbors = sharding.place(held, self.mesh, n)  # split by rows
-        if self._carry is not None and self._carry[3] is held:  # its order goes with it
-            self._carry = (*self._carry[:3], self.neighbors)
+        if self._carry is not None and self._carry.neighbors is held:  # its order goes
+            self._carry = self._carry._replace(neighbors=self.neighbors)  # with it
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 

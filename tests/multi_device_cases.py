@@ -60,7 +60,7 @@ def chunk_temp_bytes(scene, runner, state) -> int:
 def list_moves(scene, runner, state) -> int:
     """Collectives whose result is more of the runner's neighbour list than a device's
     rows (the whole list, or a row group), in its compiled chunk (rebuilds and rates)
-    and, reordered, its entry into the cell order (``Runner._enter``)."""
+    and, reordered, its entry into the cell order (``Runner._enter``, ``rollout.make_enter``)."""
     state = runner.place(state)
     args = (scene.params, state, runner.neighbors, runner.acc,
             jnp.asarray(1.0, state.time.dtype))

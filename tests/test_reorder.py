@@ -237,7 +237,7 @@ def test_chunks_in_a_row_keep_the_cell_order_and_checkpoint_by_original_slot(tmp
     n = state.particles.n
     assert sorted(order.tolist()) == list(range(n)) and np.any(order != np.arange(n))
     # the carried state is the returned one in cell order
-    carried = ordered._carry[1]
+    carried = ordered._carry.state
     np.testing.assert_array_equal(np.asarray(carried.particles.position),
                                   np.asarray(ends[True].particles.position)[order])
 
