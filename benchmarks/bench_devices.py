@@ -80,10 +80,8 @@ def collective_share(runner, params, state, out: Path) -> float:
 
 def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     import jax
-    import jax.numpy as jnp
 
     import sphjax
-    from sphjax import sharding
     from sphjax.profiling import memory_of
 
     scene, state = scene_for(case)
@@ -92,9 +90,7 @@ def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     n = state.particles.n
     state = runner.place(state)  # laid out as the chunk's outputs
     t0 = time.perf_counter()
-    with sharding.using(runner.mesh):
-        exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
-                                  jnp.asarray(1e9, state.time.dtype)).compile()
+    exe = runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
     mem = memory_of(exe)
     warm = runner.advance(scene.params, state, 1e9)  # the jit cache compiles again

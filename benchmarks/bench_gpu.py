@@ -4,6 +4,7 @@ the paper's 4 M particles, in about 10 minutes on an H100.
     python benchmarks/bench_gpu.py                 # on the GPU machine
     python benchmarks/bench_gpu.py --quick         # a smoke run at small sizes (any CPU)
     python benchmarks/bench_gpu.py --cases box:100 bend:38 --steps 20
+    python benchmarks/bench_gpu.py --reorder both  # each case unordered, then in cell order
 
 Float32 with x64 off. Each case is laid out on the host, its chunk compiled (timed
 apart), one chunk run to warm up, then ``--repeats`` chunks of ``--steps`` steps timed
@@ -35,7 +36,7 @@ DEFAULT = ["box:100", "bend:38", "box:159", "bend:60"]
 QUICK = ["box:20", "bend:6"]
 
 
-def scene_of(case: str):
+def scene_of(case: str, reorder: bool = False):
     import sphjax
 
     kind, size = case.split(":")
@@ -43,24 +44,23 @@ def scene_of(case: str):
     if kind == "box":
         from bench_paired import _box
 
-        return _box(sphjax, size)
+        return _box(sphjax, size, reorder=reorder)
     if kind == "bend":
         scene = sphjax.load(ROOT / "configs" / "bend_re43000.toml", [
             f"geometry.resolution={size}", 'run.dtype="float32"', "time.end_time=1e9",
-            "neighbors.block_rows=16384"])
+            "neighbors.block_rows=16384", f"neighbors.reorder={str(reorder).lower()}"])
         return scene, scene.initial_state()
     raise SystemExit(f"--cases: {case!r}; accepted: box:SIDE, bend:RESOLUTION")
 
 
-def run_case(case: str, steps: int, repeats: int) -> dict:
+def run_case(case: str, steps: int, repeats: int, reorder: bool = False) -> dict:
     import jax
-    import jax.numpy as jnp
 
     import sphjax
     from sphjax.profiling import neighbour_stats
 
     t0 = time.perf_counter()
-    scene, state = scene_of(case)
+    scene, state = scene_of(case, reorder)
     layout_s = time.perf_counter() - t0
     observed = {}
     if scene.stations is not None:  # a bend samples its stations, as `sphjax run` does
@@ -76,11 +76,8 @@ def run_case(case: str, steps: int, repeats: int) -> dict:
                         acc=diagnostics.Accumulators.zeros(st, state.particles.position.dtype))
     runner = sphjax.Runner(scene.spec, chunk_steps=steps, **observed)
     runner.allocate(state)
-    chunk = runner._chunk
-    args = (scene.params, state, runner.neighbors, runner.acc,
-            jnp.asarray(1e9, state.time.dtype))
     t0 = time.perf_counter()
-    exe = chunk.lower(*args).compile()
+    exe = runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
     mem = exe.memory_analysis()
     state = runner.advance(scene.params, state, 1e9)  # warm-up (the jit cache has it)
@@ -100,7 +97,7 @@ def run_case(case: str, steps: int, repeats: int) -> dict:
     total = None if mem is None else (mem.argument_size_in_bytes + mem.output_size_in_bytes
                                       + mem.temp_size_in_bytes
                                       - getattr(mem, "alias_size_in_bytes", 0))
-    return dict(case=case, device=str(dev.device_kind), n=n, layout_s=layout_s,
+    return dict(case=case, reorder=reorder, device=str(dev.device_kind), n=n, layout_s=layout_s,
                 compile_s=compile_s, s_per_step=run / steps, steps=steps,
                 particle_steps_per_s=n * steps / run, pairs_per_s=pairs * steps / run,
                 xla_bytes_per_particle=None if total is None else total / n,
@@ -115,22 +112,27 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    ap.add_argument("--reorder", choices=("off", "on", "both"), default="off",
+                    help="neighbors.reorder (particles in cell order between chunks): "
+                    "off (the default path), on, or both, each case run both ways in turn")
     a = ap.parse_args(argv)
     import jax
 
     cases = a.cases or (QUICK if a.quick else DEFAULT)
+    orders = {"off": (False,), "on": (True,), "both": (False, True)}[a.reorder]
     print(f"devices: {jax.devices()}, x64 {jax.config.jax_enable_x64}", flush=True)
-    print("| case | N | compile (s) | s/step | particle-steps/s | pair interactions/s | "
+    print("| case | reorder | N | compile (s) | s/step | particle-steps/s | pair interactions/s | "
           "XLA B/particle | peak device GB | K |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows = []
-    for case in cases:
-        r = run_case(case, a.steps, a.repeats)
+    for case, reorder in ((c, o) for c in cases for o in orders):
+        r = run_case(case, a.steps, a.repeats, reorder)
         rows.append(r)
         peak = "n/a" if r["peak_bytes_in_use"] is None else f"{r['peak_bytes_in_use'] / 1e9:.1f}"
         xla = "n/a" if r["xla_bytes_per_particle"] is None else \
             f"{r['xla_bytes_per_particle']:,.0f}"
-        print(f"| {case} | {r['n']:,} | {r['compile_s']:.1f} | {r['s_per_step']:.4f} | "
+        print(f"| {case} | {'on' if reorder else 'off'} | {r['n']:,} | {r['compile_s']:.1f} | "
+              f"{r['s_per_step']:.4f} | "
               f"{r['particle_steps_per_s']:.3g} | {r['pairs_per_s']:.3g} | {xla} | {peak} | "
               f"{r['slots']} |", flush=True)
     if a.json:

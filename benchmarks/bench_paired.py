@@ -33,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 STEPS = {"box": 60, "bend": 30}
 
 
-def _box(sphjax, side: int = 31, blocked="auto", block_rows="auto"):
+def _box(sphjax, side: int = 31, blocked="auto", block_rows="auto", reorder=False):
     import jax.numpy as jnp
 
-    given = {"blocked": blocked, "block_rows": block_rows}
+    given = {"blocked": blocked, "block_rows": block_rows, "reorder": reorder or "auto"}
     given = {k: v for k, v in given.items() if v != "auto"}  # "auto": the default, unset
     extra = {"neighbors": given} if given else {}
     scene = sphjax.from_dict({**extra,

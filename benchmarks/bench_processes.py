@@ -45,7 +45,6 @@ def worker(a) -> None:
     if a.processes > 1:
         sharding.initialize(a.coordinator, a.processes, a.process_id)
     import jax
-    import jax.numpy as jnp
     from bench_devices import scene_for
 
     import sphjax
@@ -55,9 +54,7 @@ def worker(a) -> None:
     runner.allocate(state)
     state = runner.place(state)
     t0 = time.perf_counter()
-    with sharding.using(runner.mesh):
-        runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
-                            jnp.asarray(1e9, state.time.dtype)).compile()
+    runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(runner.advance(scene.params, state, 1e9))  # the jit's own compile
     times = []

@@ -35,7 +35,6 @@ def prepared(side: int, steps: int):
     """(n, compile s, advance) for the box at ``side``^3: ``advance()`` runs one chunk of
     ``steps`` steps from the state the last left and returns its wall time."""
     import jax
-    import jax.numpy as jnp
     from bench_paired import _box
 
     import sphjax
@@ -43,10 +42,8 @@ def prepared(side: int, steps: int):
     scene, state = _box(sphjax, side)
     runner = sphjax.Runner(scene.spec, chunk_steps=steps)
     runner.allocate(state)
-    args = (scene.params, state, runner.neighbors, runner.acc,
-            jnp.asarray(1e9, state.time.dtype))
     t0 = time.perf_counter()
-    runner._chunk.lower(*args).compile()  # the chunk's compile alone, as bench_gpu.py
+    runner.compile(scene.params, state)  # the chunk's compile alone, as bench_gpu.py
     compile_s = time.perf_counter() - t0
     state = runner.advance(scene.params, state, 1e9)  # the warm-up chunk
     jax.block_until_ready(state)

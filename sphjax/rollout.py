@@ -543,6 +543,24 @@ class Runner:
         self.acc = sharding.place(self.acc, self.mesh, n)
         return sharding.place(state, self.mesh, n)
 
+    def compile(self, params: Params, state: SimState, t_end: float = 1e9):
+        """The chunk ``advance`` runs on ``state``, lowered and compiled ahead of time
+        (jax's ``Compiled``: ``memory_analysis()``, ``as_text()``), for its compile time
+        and memory apart from a run's; the list is allocated first if there is none, and
+        a run over several devices laid out as ``place`` lays it. With
+        ``neighbors.reorder`` it is the chunk on a carry in cell order (the state's
+        shapes, and the order's beside them), not the entry into that order. Runs
+        nothing: the runner's list, state and order are as they were."""
+        if self.neighbors is None:
+            self.allocate(state)
+        state = self.place(state)
+        args = (params, state, self.neighbors, self.acc, jnp.asarray(t_end, state.time.dtype))
+        if self._ordered:  # the order: one int32 a slot, laid out as the slots' kinds are
+            kind = state.particles.kind
+            args += (jax.ShapeDtypeStruct(kind.shape, jnp.int32, sharding=kind.sharding),)
+        with sharding.using(self.mesh):
+            return self._chunk.lower(*args).compile()
+
     def check_split(self, state: SimState, resumed: bool = False) -> None:
         """Warn, once a runner (on the first process), where the devices do not divide
         the particles of ``state`` (``sharding.warn_uneven``); at step 0 of a run not

@@ -1,5 +1,6 @@
 """Chunked scan: overflow recovery, guards that stop runs with a report, exact end time."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -143,3 +144,32 @@ def test_float32_run_keeps_time_the_sum_of_its_steps():
     assert int(end.step) == 400 and end.time.dtype == jnp.float32
     exact = 400 * float(np.float32(1e-3))
     assert abs(float(end.time) - exact) <= np.spacing(np.float32(exact))
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder):
+    """``Runner.compile`` (the benchmarks' compile time and memory) lowers the chunk with
+    the arguments ``advance`` gives it, the cell order's among them where
+    ``neighbors.reorder``: run on them, it gives ``advance``'s state exactly (the same
+    program on the same inputs). Compiling leaves the runner's list and order alone."""
+    scene = load("taylor_green", "geometry.resolution=16", 'run.dtype="float32"',
+                 f"neighbors.reorder={str(reorder).lower()}")
+    state = scene.initial_state()
+    runner = sphjax.Runner(scene.spec, chunk_steps=4)
+    exe = runner.compile(scene.params, state)
+    nbrs = runner.neighbors
+    assert exe.memory_analysis().argument_size_in_bytes > nbrs.idx.nbytes  # the list's in
+    assert runner.order is None and nbrs is not None
+    args = (scene.params, state, nbrs, runner.acc, jnp.asarray(1e9, state.time.dtype))
+    # the chunk (and the entry) donate the list: theirs is a copy of the runner's
+    copy = jax.tree.map(lambda a: jnp.array(a, copy=True), nbrs)
+    if reorder:  # as advance enters the order
+        start, copy, order = runner._enter(state, copy)
+        out = exe(scene.params, start, copy, runner.acc, args[-1], order)
+        by_exe = sphjax.reorder.restore(out[0], out[3])
+    else:
+        by_exe = exe(scene.params, state, copy, runner.acc, args[-1])[0]
+    by_advance = runner.advance(scene.params, state, 1e9)
+    assert int(by_advance.step) == 4
+    np.testing.assert_array_equal(np.asarray(by_exe.particles.position),
+                                  np.asarray(by_advance.particles.position))
