@@ -93,7 +93,7 @@ def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     exe = runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
     mem = memory_of(exe)
-    warm = runner.advance(scene.params, state, 1e9)  # the jit cache compiles again
+    warm = runner.advance(scene.params, state, 1e9)  # the warm-up chunk
     jax.block_until_ready(warm)
     times = []
     for _ in range(repeats):

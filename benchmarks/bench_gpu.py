@@ -80,7 +80,7 @@ def run_case(case: str, steps: int, repeats: int, reorder: bool = False) -> dict
     exe = runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
     mem = exe.memory_analysis()
-    state = runner.advance(scene.params, state, 1e9)  # warm-up (the jit cache has it)
+    state = runner.advance(scene.params, state, 1e9)  # warm-up (it reuses the compiled chunk)
     jax.block_until_ready(state)
     times = []
     for _ in range(repeats):

@@ -56,7 +56,7 @@ def worker(a) -> None:
     t0 = time.perf_counter()
     runner.compile(scene.params, state)
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(runner.advance(scene.params, state, 1e9))  # the jit's own compile
+    jax.block_until_ready(runner.advance(scene.params, state, 1e9))  # warm-up
     times = []
     for _ in range(a.repeats):
         t0 = time.perf_counter()

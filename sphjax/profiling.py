@@ -61,6 +61,10 @@ class CompiledChunk:
             self.memory = memory_of(exe)
         return exe(*args)
 
+    def lower(self, *args):
+        """The jitted chunk's ``lower`` (``Runner.compile``), not counted here."""
+        return self.jitted.lower(*args)
+
 
 def memory_of(executable) -> dict | None:
     """Bytes of arguments, outputs, temporaries and their total (aliased buffers once)."""

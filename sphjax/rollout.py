@@ -482,8 +482,13 @@ class Runner:
                         start, order = carry.state, carry.order
                     else:
                         start, self.neighbors, order = self._enter(state, self.neighbors)
-                        # the list is in cell order from here (an interrupt's checkpoint)
-                        self._carry = _Carry(None, start, order, self.neighbors)
+                    # on several devices, laid out as ``place`` lays a state (the entry's
+                    # and the chunk's outputs are as XLA chose): the chunk compiles once
+                    start, self.neighbors, order = sharding.place(
+                        (start, self.neighbors, order), self.mesh, state.particles.n)
+                    # the list is in cell order from here (an interrupt's checkpoint)
+                    self._carry = _Carry(carry.returned if carried else None, start, order,
+                                         self.neighbors)
                     new_state, new_neighbors, new_acc, new_order = self._chunk(
                         params, start, self.neighbors, self.acc, t_end, order)
                     start = order = None
@@ -546,11 +551,12 @@ class Runner:
     def compile(self, params: Params, state: SimState, t_end: float = 1e9):
         """The chunk ``advance`` runs on ``state``, lowered and compiled ahead of time
         (jax's ``Compiled``: ``memory_analysis()``, ``as_text()``), for its compile time
-        and memory apart from a run's; the list is allocated first if there is none, and
-        a run over several devices laid out as ``place`` lays it. With
-        ``neighbors.reorder`` it is the chunk on a carry in cell order (the state's
-        shapes, and the order's beside them), not the entry into that order. Runs
-        nothing: the runner's list, state and order are as they were."""
+        and memory apart from a run's. The list is allocated first if there is none, and
+        on several devices the state, list and sums are laid out as ``place`` lays them,
+        as ``advance`` lays out each chunk's arguments. With ``neighbors.reorder`` it is
+        the chunk on a carry in cell order (the state's shapes, and the order's beside
+        them), not the entry into that order. Runs nothing; the first ``advance`` on
+        arguments laid out so reuses the compiled program rather than compiling again."""
         if self.neighbors is None:
             self.allocate(state)
         state = self.place(state)

@@ -50,26 +50,17 @@ def spread(a, b, dx):
 
 def chunk_temp_bytes(scene, runner, state) -> int:
     """Temporaries of the runner's compiled chunk on one device (XLA's analysis)."""
-    state = runner.place(state)
-    with sharding.using(runner.mesh):
-        exe = runner._chunk.lower(scene.params, state, runner.neighbors, runner.acc,
-                                  jnp.asarray(1.0, state.time.dtype)).compile()
-    return int(exe.memory_analysis().temp_size_in_bytes)
+    return int(runner.compile(scene.params, state).memory_analysis().temp_size_in_bytes)
 
 
 def list_moves(scene, runner, state) -> int:
     """Collectives whose result is more of the runner's neighbour list than a device's
     rows (the whole list, or a row group), in its compiled chunk (rebuilds and rates)
     and, reordered, its entry into the cell order (``Runner._enter``, ``rollout.make_enter``)."""
-    state = runner.place(state)
-    args = (scene.params, state, runner.neighbors, runner.acc,
-            jnp.asarray(1.0, state.time.dtype))
-    ordered = runner.spec.neighbors.reorder
-    if ordered:  # a reordered runner's chunk takes the cell order
-        args += (jnp.arange(state.particles.n, dtype=jnp.int32),)  # (its shape, here)
-    with sharding.using(runner.mesh):
-        text = runner._chunk.lower(*args).compile().as_text()
-        if ordered:
+    text = runner.compile(scene.params, state).as_text()  # the cell order's too, reordered
+    if runner.spec.neighbors.reorder:
+        state = runner.place(state)
+        with sharding.using(runner.mesh):
             text += runner._enter.lower(state, runner.neighbors).compile().as_text()
     n, k = runner.neighbors.idx.shape
     wall_k = getattr(runner.neighbors.cell_list_capacity, "wall_k", k)
@@ -508,6 +499,9 @@ def halo():
                 "large": run("taylor_green.toml", over, 4, halo_doublings=1)}
         found = {"steps": [int(a.step)]}
         for size, (_, r, end) in runs.items():
+            # the programs its chunks compiled: one a list's sizes (each re-allocation
+            # its own), the entry's and the chunks' outputs laid out alike
+            found[f"compiles_{size}"] = r._chunk._cache_size()
             first = sphjax.Runner(scene.spec, devices=4, halo_doublings=int(size == "large")
                                   ).allocate(scene.initial_state())
             found[size] = {"reallocations": r.reallocations, "doublings": r.halo_doublings,

@@ -204,6 +204,14 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
     # a reordered chunk rebuilds its list at its ends: permuting it moved rows between
     # the devices (all-gathers of the whole list: 2 in this chunk, in the code before)
     assert cells["list_moves"] == 0 and slots["list_moves"] == 0
+    # one program a list's sizes: a re-allocation compiles its own, nothing else does.
+    # In cell order the entry's and the chunks' outputs are laid out as the runner lays
+    # a state (``Runner.advance``); before, the first chunks took XLA's layouts and the
+    # run compiled 3 programs for one list
+    for order in ("slots", "cells"):
+        for size in ("small", "large"):
+            run = got[order]
+            assert run[f"compiles_{size}"] == 1 + run[size]["reallocations"], (order, size)
 
 
 def test_a_rebuild_in_cell_order_reads_each_devices_window_only():
