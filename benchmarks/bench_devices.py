@@ -1,7 +1,7 @@
 """Memory per device and time per step against the device count (``run.devices``).
 
     python benchmarks/bench_devices.py [--devices 1 2 4] [--cases box:31 bend]
-        [--weak box:20] [--steps 10] [--repeats 3]
+        [--weak box:20] [--steps 10] [--repeats 3] [--reorder]
 
 Runs in the mode users run (float32, x64 off). On a machine with one device the script
 forces ``max(--devices)`` CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count``)
@@ -15,7 +15,10 @@ chunk on one device (arguments + outputs + temporaries - aliased, as
 time, s/step of ``--steps``-step chunks (median of ``--repeats``, after one warm-up
 chunk), and the share of the step's device time in collectives (all-gather, all-reduce,
 collective-permute, all-to-all; from one profiled chunk). ``--weak``: the same box with
-about ``devices`` times the particles on ``devices`` devices.
+about ``devices`` times the particles on ``devices`` devices. ``--reorder``: every case
+with ``neighbors.reorder = true`` (the particles in cell order, kept between chunks), its
+timed chunks each going on from the state the last returned, as a run's do (without it,
+each timed chunk starts from the warm-up's start state).
 Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
 particles), ``bend`` (``configs/bend_re43000_cpu.toml``) and ``bend:blocked`` (the same
 with its rates in blocks of 4,096 rows, the layout ``neighbors.blocked = "auto"`` takes
@@ -49,19 +52,21 @@ def _force_devices(argv) -> None:
                                    f" --xla_force_host_platform_device_count={max(a.devices)}")
 
 
-def scene_for(case: str):
+def scene_for(case: str, reorder: bool = False):
     from bench_paired import _bend, _box
 
     import sphjax
 
     name, _, side = case.partition(":")
     if name == "box":
-        return _box(sphjax, int(side or 31))
+        return _box(sphjax, int(side or 31), reorder=reorder)
     if name == "bend" and side in ("", "blocked"):
-        if not side:
+        if not side and not reorder:
             return _bend(sphjax)
-        scene = sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml",
-                            ["neighbors.blocked=true", "neighbors.block_rows=4096"])
+        over = ["neighbors.reorder=true"] if reorder else []
+        if side:
+            over += ["neighbors.blocked=true", "neighbors.block_rows=4096"]
+        scene = sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml", over)
         return scene, scene.initial_state()
     raise SystemExit(f"--cases: {case!r}; accepted: box:SIDE, bend, bend:blocked")
 
@@ -78,13 +83,14 @@ def collective_share(runner, params, state, out: Path) -> float:
     return coll / max(sum(total.values()), 1)
 
 
-def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
+def measure(case: str, devices: int, steps: int, repeats: int, reorder: bool = False
+            ) -> dict:
     import jax
 
     import sphjax
     from sphjax.profiling import memory_of
 
-    scene, state = scene_for(case)
+    scene, state = scene_for(case, reorder)
     runner = sphjax.Runner(scene.spec, chunk_steps=steps, devices=devices)
     runner.allocate(state)
     n = state.particles.n
@@ -95,12 +101,16 @@ def measure(case: str, devices: int, steps: int, repeats: int) -> dict:
     mem = memory_of(exe)
     warm = runner.advance(scene.params, state, 1e9)  # the warm-up chunk
     jax.block_until_ready(warm)
+    # reordered, each chunk goes on from the last (a state the runner did not return
+    # would leave and enter the cell order again)
+    start = warm if reorder else state
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(runner.advance(scene.params, state, 1e9))
+        out = jax.block_until_ready(runner.advance(scene.params, start, 1e9))
         times.append((time.perf_counter() - t0) / steps)
-    share = collective_share(runner, scene.params, state,
+        start = out if reorder else start
+    share = collective_share(runner, scene.params, start,
                              ROOT / "runs" / "bench_devices" / f"{case}_{devices}")
     return {"case": case, "n": n, "devices": devices, "compile_s": compile_s,
             "s_per_step": statistics.median(times), "spread": (min(times), max(times)),
@@ -127,17 +137,19 @@ def main(argv=None):
     ap.add_argument("--weak", nargs="*", default=[])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--reorder", action="store_true", help="neighbors.reorder = true")
     a = ap.parse_args(argv)
     print(f"{jax.device_count()} {jax.default_backend()} devices "
           f"({jax.devices()[0].device_kind}); float32, x64 "
-          f"{'on' if jax.config.jax_enable_x64 else 'off'}")
+          f"{'on' if jax.config.jax_enable_x64 else 'off'}; neighbors.reorder "
+          f"{'on' if a.reorder else 'off'}")
     print("| case | N | devices | XLA B/particle a device | temporaries | compile (s) | "
           "s/step (range) | collectives |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = [(c, d) for c in a.cases for d in a.devices]
     rows += [(weak_case(c, d), d) for c in a.weak for d in a.devices]
     for c, d in rows:
-        r = measure(c, d, a.steps, a.repeats)
+        r = measure(c, d, a.steps, a.repeats, a.reorder)
         lo, hi = r["spread"]
         print(f"| {r['case']} | {r['n']:,} | {d} | {r['bytes_per_particle']:,.0f} | "
               f"{r['temp_per_particle']:,.0f} | {r['compile_s']:.1f} | "
