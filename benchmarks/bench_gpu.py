@@ -111,7 +111,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help=f"cases {' '.join(QUICK)}")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write the rows here (rewritten after each case)")
     ap.add_argument("--reorder", choices=("off", "on", "both"), default="off",
                     help="neighbors.reorder (particles in cell order between chunks): "
                     "off (the default path), on, or both, each case run both ways in turn")
@@ -135,8 +136,8 @@ def main(argv=None):
               f"{r['s_per_step']:.4f} | "
               f"{r['particle_steps_per_s']:.3g} | {r['pairs_per_s']:.3g} | {xla} | {peak} | "
               f"{r['slots']} |", flush=True)
-    if a.json:
-        a.json.write_text(json.dumps(rows, indent=1))
+        if a.json:  # after each case: a run stopped at a time limit keeps the rows so far
+            a.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
