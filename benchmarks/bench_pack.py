@@ -12,15 +12,17 @@ listed slots' places among the candidates random. Each way's result is checked e
 to the build's before it is timed.
 
 - ``scatter``: the build's way, an inclusive cumulative sum of the mask
-  (``cell_list.row_cumsum``) and one flat scatter of the kept slots;
+  (``cell_list.row_cumsum``) and one flat scatter of the kept slots (a copy of the end of
+  ``cell_list``'s ``one_block``: a change there is not followed here);
 - ``search``: the same cumulative sum, then a binary search of it for each of the K
   places (log2(width) gathers of (rows, K));
 - ``top_k``: ``lax.top_k`` of the listed slots' reversed places;
 - ``sort``: a stable sort of each row by (not listed, place).
 
 Float32 with x64 off. Jitted, compiled and run once before timing; the ways alternate
-``--rounds`` times, each timing ``--calls`` calls; printed: ms a block, and the median
-ratio to ``scatter`` with its range over the rounds.
+``--rounds`` times, each timing ``--calls`` calls; printed: ms a block (the median over
+the rounds), and the median over the rounds of each round's ratio to ``scatter``, with
+its range. The block is 1,024 rows, the CPU's default, on any device.
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def ways(rows: int, width: int, k: int, n: int):
 
     def sort(near, j, order):
         key = jnp.where(near, t, width + t)
-        key, got = jax.lax.sort((key, j), dimension=1, num_keys=1)
+        key, got = jax.lax.sort((key, j), dimension=1, num_keys=1, is_stable=True)
         return jnp.where(key[:, :k] < width, order[got[:, :k]], n)
 
     return {name: jax.jit(f) for name, f in
@@ -136,7 +138,8 @@ def main(argv=None):
                 out = f(near, j, order)
             out.block_until_ready()
             times[name].append((time.perf_counter() - t0) / a.calls)
-    print("| packing | ms a block, median | against scatter, median (range) |")
+    print("| packing | ms a block, median | against scatter: median of the rounds' ratios "
+          "(range) |")
     print("| --- | --- | --- |")
     for name, ts in times.items():
         ratio = [x / s for x, s in zip(ts, times["scatter"], strict=True)]

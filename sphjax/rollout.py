@@ -482,13 +482,17 @@ class Runner:
                         start, order = carry.state, carry.order
                     else:
                         start, self.neighbors, order = self._enter(state, self.neighbors)
-                    # on several devices, laid out as ``place`` lays a state (the entry's
-                    # and the chunk's outputs are as XLA chose): the chunk compiles once
-                    start, self.neighbors, order = sharding.place(
-                        (start, self.neighbors, order), self.mesh, state.particles.n)
-                    # the list is in cell order from here (an interrupt's checkpoint)
-                    self._carry = _Carry(carry.returned if carried else None, start, order,
-                                         self.neighbors)
+                        # the list is in cell order from here (an interrupt's checkpoint)
+                        self._carry = _Carry(None, start, order, self.neighbors)
+                    carry = None  # (its arrays, as they were laid out, not held)
+                    if self.mesh is not None:
+                        # laid out as ``place`` lays a state (the entry's and the chunk's
+                        # outputs are as XLA chose): the chunk compiles once
+                        start, nbrs, order = sharding.place(
+                            (start, self.neighbors, order), self.mesh, state.particles.n)
+                        self._carry = self._carry._replace(state=start, order=order,
+                                                           neighbors=nbrs)
+                        self.neighbors = nbrs
                     new_state, new_neighbors, new_acc, new_order = self._chunk(
                         params, start, self.neighbors, self.acc, t_end, order)
                     start = order = None
@@ -562,8 +566,9 @@ class Runner:
         state = self.place(state)
         args = (params, state, self.neighbors, self.acc, jnp.asarray(t_end, state.time.dtype))
         if self._ordered:  # the order: one int32 a slot, laid out as the slots' kinds are
-            kind = state.particles.kind
-            args += (jax.ShapeDtypeStruct(kind.shape, jnp.int32, sharding=kind.sharding),)
+            kind = state.particles.kind  # (on one device, as the entry leaves it: unset)
+            where = None if self.mesh is None else kind.sharding
+            args += (jax.ShapeDtypeStruct(kind.shape, jnp.int32, sharding=where),)
         with sharding.using(self.mesh):
             return self._chunk.lower(*args).compile()
 

@@ -533,8 +533,35 @@ def halo():
         # in cell order the list is rebuilt where the run enters it, not permuted (which
         # would move rows between the devices), and kept between the chunks
         found["list_moves"] = list_moves(scene, runs["small"][1], scene.initial_state())
+        found["compiled_by_advance"] = chunks_compiled_after_compile(scene)
         out[name] = found
     return out
+
+
+def chunks_compiled_after_compile(scene) -> int:
+    """Chunk programs XLA compiles in the first two ``advance`` calls of a fresh 4-device
+    runner whose chunk ``Runner.compile`` compiled first (XLA's compile log): 0 where it
+    lowered the layout ``advance`` gives the chunk."""
+    import logging
+
+    messages = []
+    handler = logging.Handler()
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("jax")
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.WARNING)
+    try:
+        runner = sphjax.Runner(scene.spec, chunk_steps=4, devices=4)
+        state = scene.initial_state()
+        runner.compile(scene.params, state)
+        with jax.log_compiles():
+            for _ in range(2):
+                state = runner.advance(scene.params, state, 1e9)
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+    return sum(m.startswith("Finished XLA compilation") and "chunk)" in m for m in messages)
 
 
 def window_build() -> dict:

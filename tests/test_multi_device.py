@@ -212,6 +212,9 @@ def test_a_halo_that_the_flow_outgrows_is_doubled_and_matches_1_device():
         for size in ("small", "large"):
             run = got[order]
             assert run[f"compiles_{size}"] == 1 + run[size]["reallocations"], (order, size)
+        # and ``Runner.compile`` lowers that layout: a fresh runner's first chunks, after
+        # it, compile none of their own
+        assert got[order]["compiled_by_advance"] == 0, order
 
 
 def test_a_rebuild_in_cell_order_reads_each_devices_window_only():

@@ -1,5 +1,7 @@
 """Chunked scan: overflow recovery, guards that stop runs with a report, exact end time."""
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -147,11 +149,14 @@ def test_float32_run_keeps_time_the_sum_of_its_steps():
 
 
 @pytest.mark.parametrize("reorder", [False, True])
-def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder):
+def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder, caplog):
     """``Runner.compile`` (the benchmarks' compile time and memory) lowers the chunk with
     the arguments ``advance`` gives it, the cell order's among them where
     ``neighbors.reorder``: run on them, it gives ``advance``'s state exactly (the same
-    program on the same inputs). Compiling leaves the runner's list and order alone."""
+    program on the same inputs), and the first ``advance`` compiles no chunk of its own
+    (XLA's compile log: an order lowered with a device's sharding, where the entry
+    leaves it unset, made it compile again). Compiling leaves the runner's list and
+    order alone."""
     scene = load("taylor_green", "geometry.resolution=16", 'run.dtype="float32"',
                  f"neighbors.reorder={str(reorder).lower()}")
     state = scene.initial_state()
@@ -169,7 +174,13 @@ def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder):
         by_exe = sphjax.reorder.restore(out[0], out[3])
     else:
         by_exe = exe(scene.params, state, copy, runner.acc, args[-1])[0]
-    by_advance = runner.advance(scene.params, state, 1e9)
+    caplog.set_level(logging.WARNING, logger="jax")
+    with jax.log_compiles():
+        by_advance = runner.advance(scene.params, state, 1e9)
+        jax.jit(lambda x: x + 1)(1.0)  # a compile the log must show
+    finished = [m for m in caplog.messages if m.startswith("Finished XLA compilation")]
+    assert any("jit(<lambda>)" in m for m in finished), finished
+    assert not any("chunk)" in m for m in finished), finished
     assert int(by_advance.step) == 4
     np.testing.assert_array_equal(np.asarray(by_exe.particles.position),
                                   np.asarray(by_advance.particles.position))
