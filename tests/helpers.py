@@ -5,8 +5,10 @@ tests/test_bend.py)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
+import logging
 from pathlib import Path
 
 import jax
@@ -27,6 +29,28 @@ def load_script(relative: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+@contextlib.contextmanager
+def compile_log():
+    """XLA's compile log inside the block (``jax.log_compiles``): yields a list that fills
+    with a message ("Finished XLA compilation of jit(NAME) ...") for each program
+    compiled."""
+    finished = []
+    handler = logging.Handler()
+    handler.emit = lambda record: (finished.append(record.getMessage())
+                                   if record.getMessage().startswith("Finished XLA compilation")
+                                   else None)
+    logger = logging.getLogger("jax")
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.WARNING)
+    try:
+        with jax.log_compiles():
+            yield finished
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
 
 
 def load(name: str, *overrides: str) -> sphjax.Scene:

@@ -542,26 +542,15 @@ def chunks_compiled_after_compile(scene) -> int:
     """Chunk programs XLA compiles in the first two ``advance`` calls of a fresh 4-device
     runner whose chunk ``Runner.compile`` compiled first (XLA's compile log): 0 where it
     lowered the layout ``advance`` gives the chunk."""
-    import logging
+    from helpers import compile_log  # (this file's folder, tests/, is on the path)
 
-    messages = []
-    handler = logging.Handler()
-    handler.emit = lambda record: messages.append(record.getMessage())
-    logger = logging.getLogger("jax")
-    level = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.WARNING)
-    try:
-        runner = sphjax.Runner(scene.spec, chunk_steps=4, devices=4)
-        state = scene.initial_state()
-        runner.compile(scene.params, state)
-        with jax.log_compiles():
-            for _ in range(2):
-                state = runner.advance(scene.params, state, 1e9)
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(level)
-    return sum(m.startswith("Finished XLA compilation") and "chunk)" in m for m in messages)
+    runner = sphjax.Runner(scene.spec, chunk_steps=4, devices=4)
+    state = scene.initial_state()
+    runner.compile(scene.params, state)
+    with compile_log() as finished:
+        for _ in range(2):
+            state = runner.advance(scene.params, state, 1e9)
+    return sum("chunk)" in m for m in finished)
 
 
 def window_build() -> dict:

@@ -1,12 +1,10 @@
 """Chunked scan: overflow recovery, guards that stop runs with a report, exact end time."""
 
-import logging
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load
+from helpers import compile_log, load
 
 import sphjax
 from sphjax.state import Status
@@ -149,7 +147,7 @@ def test_float32_run_keeps_time_the_sum_of_its_steps():
 
 
 @pytest.mark.parametrize("reorder", [False, True])
-def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder, caplog):
+def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder):
     """``Runner.compile`` (the benchmarks' compile time and memory) lowers the chunk with
     the arguments ``advance`` gives it, the cell order's among them where
     ``neighbors.reorder``: run on them, it gives ``advance``'s state exactly (the same
@@ -165,20 +163,18 @@ def test_compiled_chunk_is_the_one_advance_runs_and_runs_nothing(reorder, caplog
     nbrs = runner.neighbors
     assert exe.memory_analysis().argument_size_in_bytes > nbrs.idx.nbytes  # the list's in
     assert runner.order is None and nbrs is not None
-    args = (scene.params, state, nbrs, runner.acc, jnp.asarray(1e9, state.time.dtype))
+    t_end = jnp.asarray(1e9, state.time.dtype)
     # the chunk (and the entry) donate the list: theirs is a copy of the runner's
     copy = jax.tree.map(lambda a: jnp.array(a, copy=True), nbrs)
     if reorder:  # as advance enters the order
         start, copy, order = runner._enter(state, copy)
-        out = exe(scene.params, start, copy, runner.acc, args[-1], order)
+        out = exe(scene.params, start, copy, runner.acc, t_end, order)
         by_exe = sphjax.reorder.restore(out[0], out[3])
     else:
-        by_exe = exe(scene.params, state, copy, runner.acc, args[-1])[0]
-    caplog.set_level(logging.WARNING, logger="jax")
-    with jax.log_compiles():
+        by_exe = exe(scene.params, state, copy, runner.acc, t_end)[0]
+    with compile_log() as finished:
         by_advance = runner.advance(scene.params, state, 1e9)
         jax.jit(lambda x: x + 1)(1.0)  # a compile the log must show
-    finished = [m for m in caplog.messages if m.startswith("Finished XLA compilation")]
     assert any("jit(<lambda>)" in m for m in finished), finished
     assert not any("chunk)" in m for m in finished), finished
     assert int(by_advance.step) == 4
