@@ -119,7 +119,7 @@ def neighbour_stats(spec: Spec, particles, idx, order=None) -> dict:
             # the last block is shifted back to end at the last row: count a row once
             fresh = (rows >= i * rows_a_block)[:, None]
             within = (pairs.mask & (pairs.r < spec.h) & fresh).astype(jnp.int32)
-            own = own.at[rows].add(within.sum(axis=1))
+            own = own.at[rows].add(within.sum(axis=1, dtype=jnp.int32))
             if once:  # each pair in one row: count it at its other end
                 other = other.at[ib.ravel()].add(within.ravel(), mode="drop")
             return own, other

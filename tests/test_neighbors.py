@@ -1,5 +1,7 @@
 """Neighbour-list sums equal brute-force all-pairs sums (2D/3D, periodic or not)."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -383,7 +385,10 @@ def test_neighbour_stats_in_blocks_count_every_listed_pair_within_h_once(case):
     # a pair within float32's rounding of r = h may fall either side
     tied = int(np.sum((idx < n) & (np.abs(r - spec.h) < 1e-6 * spec.h)))
     ends = 2 if spec.neighbors.once else 1
-    got = neighbour_stats(spec, p, nbrs.idx)
+    with warnings.catch_warnings():  # x64 is on in the suite: a count summed as int64
+        # into the int32 counts warns (JAX's FutureWarning: an error in a later JAX)
+        warnings.simplefilter("error", FutureWarning)
+        got = neighbour_stats(spec, p, nbrs.idx)
     assert abs(got["mean_neighbours"] * n - count.sum()) <= ends * tied + 1e-6 * n
     assert abs(got["pairs"] - 0.5 * count.sum()) <= 0.5 * ends * tied + 1e-6 * n
     assert count.mean() > 10 and tied < 1e-3 * count.sum()
