@@ -36,10 +36,12 @@ then one device's, per particle of the whole scene:
     python benchmarks/bench_memory.py --config configs/bend_re43000.toml --resolutions 60 \
         --block-rows 16384 --devices 4
 
-``--set KEY=VALUE`` overrides the measured scenes' config (not the capacity's
-allocation; no ``neighbors.*`` keys), as ``sphjax run --set`` does: ``--set
-open.reservoir=R`` with one resolution gives that scene the parked slots that let the
-devices divide its particle count (the reservoir that does depends on the resolution).
+The measured scenes have ``run.devices = D``, as a run over D devices has, so an open
+scene's default reservoir takes the parked slots that make the devices divide its
+particle count (``scene.even_reservoir``). ``--set KEY=VALUE`` overrides the measured
+scenes' config (not the capacity's allocation; no ``neighbors.*`` keys), as ``sphjax run
+--set`` does: ``--set open.reservoir=R`` sets the reservoir (then the devices may not
+divide the count, and the state and list are held whole on each device).
 """
 
 from __future__ import annotations
@@ -176,13 +178,16 @@ def main(argv=None):
         if a.config:
             from sphjax.scene import load
 
+            # run.devices as a run over them has it: an open scene's default reservoir
+            # takes the parked slots that make the devices divide its particles
             return load(a.config, [f"geometry.resolution={res}", 'run.dtype="float32"',
                                    f"neighbors.blocked={str(blocked).lower()}",
                                    f"neighbors.block_rows={a.block_rows}"]
-                        + (a.set if measured else []))
+                        + ([f"run.devices={a.devices}", *a.set] if measured else []))
         cfg = bend_config(res)
         cfg["neighbors"] = {**cfg["neighbors"], "blocked": blocked,
                             "block_rows": a.block_rows}
+        cfg["run"] = {**cfg.get("run", {}), "devices": a.devices if measured else 1}
         return from_dict(cfg)
 
     ref = scene(a.capacity_resolution, True, measured=False)

@@ -362,9 +362,10 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
     from sphjax import scene as scene_mod
 
     if resume is None:
-        sc = scene_mod.build(cfg, text)
+        sc = scene_mod.build(cfg, text, devices)
         stored_overrides, ck = list(overrides), None
         state = sc.initial_state()
+        _tell_even_reservoir(cfg, sc)
     else:
         sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
         state = ck.state
@@ -594,6 +595,21 @@ def _runner_for(sc, ck=None, devices=None):
     return Runner(sc.spec, chunk_steps=sc.config["run"]["chunk_steps"],
                   devices=sc.config["run"]["devices"] if devices is None else devices,
                   max_reallocations=sc.config["neighbors"]["max_reallocations"], **observed)
+
+
+def _tell_even_reservoir(cfg: dict, sc) -> None:
+    """Say (on the first process) where the scene's default reservoir was raised so that
+    the run's devices divide its particles (``scene.even_reservoir``)."""
+    from sphjax import scene as scene_mod
+    from sphjax import sharding
+
+    got = sc.config["open"]["reservoir"]
+    if cfg["open"]["reservoir"] is not None or got is None or not sharding.is_lead():
+        return
+    default = scene_mod.particle_counts(cfg)["parked"]
+    print(f"open.reservoir: {got:,} parked particles, {got - default} more than the default "
+          f"{default:,}, so that the devices divide the {sc.particles.n:,} particles (set "
+          "open.reservoir to choose the count)", file=sys.stderr)
 
 
 def _announce(sc, state, resumed: bool, mesh=None) -> None:

@@ -177,7 +177,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "zone_layers": Key(int, 5, "columns in the inflow and outflow zones (paper: 5)",
                            lo=1, hi=20),
         "reservoir": Key(int, None, "parked particles at the start; default 2 x the "
-                         "inflow-zone count", lo=0),
+                         "inflow-zone count and the fewest more that make run.devices "
+                         "divide the particles", lo=0),
         "parking_spots": Key(int, None, "reservoir capacity; default 2 x reservoir + "
                              "the inflow-zone count", lo=1),
         "outflow": Key(str, "convective", "outflow-zone equations: the paper's "

@@ -224,7 +224,10 @@ def _tank_containment(cfg: dict, layout):
                        upper=(planes["right"], planes.get("top", float("inf"))))
 
 
-def build(cfg: dict, source: str = "") -> Scene:
+def build(cfg: dict, source: str = "", devices=None) -> Scene:
+    """The scene of a resolved config (``config.resolve``); ``devices``: the devices its
+    run splits over (``run.devices`` for None), which an open scene's default reservoir
+    is rounded up for (``even_reservoir``)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -234,6 +237,9 @@ def build(cfg: dict, source: str = "") -> Scene:
     from sphjax.spec import Containment, Spec, TimeSpec
     from sphjax.state import Kind, Params
 
+    if devices is None:
+        devices = cfg["run"]["devices"]
+    cfg = even_reservoir(cfg, jax.device_count() if devices == "all" else int(devices))
     dtype_name = cfg["run"]["dtype"]
     enable_float64_if(dtype_name)
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
@@ -541,6 +547,38 @@ def _lattice_disc(radius: float) -> int:
         if s2 > 0:
             n += 2 * max(0, math.ceil(math.sqrt(s2) - 0.5))
     return 2 * n  # x < 0 mirrors x > 0
+
+
+def even_reservoir(cfg: dict, devices: int) -> dict:
+    """``cfg``, or a copy with the default reservoir (``open.reservoir`` unset: 2 x the
+    inflow zone's particles) raised by the fewest parked slots that make ``devices``
+    divide the scene's particles, so that a run over them holds its state and list split
+    (JAX splits evenly only). Only for an open scene (``open_boundaries``) whose
+    ``open.reservoir`` is not set. ``open.parking_spots``, if unset, is set to its
+    default for the reservoir before, so the parking grid and the domain stay as they
+    are (spots set too few for the slots added leave ``cfg`` as it is).
+
+    The parked slots added come after the other mobile slots (the walls stay last) and
+    are fed to the inlet after every other parked particle (the k-th parked slot in slot
+    order is fed k-th): until the reservoir would have run dry they take no part in the
+    flow, and the other slots' particles move as without them (only where parked
+    particles outnumber the default reservoir may a particle leaving the outlet park on
+    another spot). The copy's ``open`` keys are the values used, so that a checkpoint
+    resumes on any device count into a scene of its particle count."""
+    op = cfg["open"]
+    if (devices <= 1 or op["reservoir"] is not None
+            or cfg["scene"]["geometry"] not in ("channel_open", "pipe", "pipe_bend")
+            or "open_boundaries" not in cfg["scene"]["effects"]):
+        return cfg
+    counts = particle_counts(cfg)
+    pad = -sum(counts.values()) % devices
+    if pad == 0:
+        return cfg
+    parked = counts["parked"]  # the default, 2 x the inflow zone's count
+    spots = 2 * parked + parked // 2 if op["parking_spots"] is None else op["parking_spots"]
+    if spots < parked + pad:  # parking spots set too few to take them: left as set
+        return cfg
+    return {**cfg, "open": {**op, "reservoir": parked + pad, "parking_spots": spots}}
 
 
 def _open_reservoir(cfg: dict, zone_count: int) -> int:

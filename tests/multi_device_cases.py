@@ -366,6 +366,60 @@ def resume_walls():
                                         "output.every_steps=20"], resumed_on=2)
 
 
+def even_reservoir():
+    """``sphjax run`` of the open channel shortened to 1,106 particles (not divisible by
+    4) with ``run.devices = 4`` to step 100 (a checkpoint), resumed on 1 device to
+    t = 0.4 s (particles enter, leave and are recycled); against an uninterrupted 1-device
+    run of the scene as it is (float64). The default reservoir takes the 2 parked slots
+    more that make the count divisible."""
+    import contextlib
+    import io
+
+    from sphjax import checkpoint, cli
+
+    over = ["geometry.length=2.0625", "time.end_time=0.4", "run.chunk_steps=20",
+            "output.every_steps=100", 'run.dtype="float64"']
+    sets = [a for o in over for a in ("--set", o)]
+    cfg = str(CONFIGS / "channel_open.toml")
+    told = io.StringIO()
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        split, whole = Path(tmp) / "split", Path(tmp) / "whole"
+        with contextlib.redirect_stderr(told):
+            rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
+                            "--max-steps", "100", "--no-progress"])]
+        split_at = checkpoint.load(split)
+        rc.append(cli.main(["run", "--resume", str(split), "--set", "run.devices=1",
+                            "--no-progress"]))
+        rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
+        a, b = checkpoint.load(split).state, checkpoint.load(whole).state
+    scene = sphjax.load(CONFIGS / "channel_open.toml", over)
+    n, walls = scene.particles.n, scene.spec.wall_rows
+    extra = a.particles.n - n
+    # the padded run's slots: the scene's mobile ones, the parked slots added, its walls
+    mapped = np.r_[np.arange(n - walls), np.arange(n - walls + extra, n + extra)]
+    ka, kb = np.asarray(a.particles.kind)[mapped], np.asarray(b.particles.kind)
+    moving = kb != sphjax.Kind.PARKED
+    pa = np.asarray(a.particles.position)[mapped]
+    return {"rc": rc, "n": [int(n), int(a.particles.n)],
+            "checkpoint": [int(split_at.state.step), int(split_at.state.particles.n)],
+            "reservoir": [split_at.config["open"]["reservoir"],
+                          int(np.sum(np.asarray(scene.particles.kind)
+                                     == sphjax.Kind.PARKED))],
+            "steps": [int(a.step), int(b.step)],
+            "told": [line for line in told.getvalue().splitlines() if "open.reservoir" in line],
+            "warned": [str(w.message) for w in caught if "do not divide" in str(w.message)],
+            "same_kinds": bool((ka == kb).all()),
+            "kinds_changed": int((kb != np.asarray(scene.particles.kind)).sum()),
+            "extra_kinds": sorted(set(np.asarray(a.particles.kind)[n - walls:n - walls + extra]
+                                      .tolist())),
+            "positions": spread(pa[moving], np.asarray(b.particles.position)[moving],
+                                scene.spec.dx),
+            "velocity": float(np.abs(np.asarray(a.particles.velocity)[mapped]
+                                     - np.asarray(b.particles.velocity)).max()),
+            "mass_in": [float(a.mass_in), float(b.mass_in)]}
+
+
 def uneven_build():
     """The sorted-cell build of a list of 400 rows with wall rows of their own
     (``NeighborSpec.wall_rows``), on 4 devices against 1, at allocation and after a
@@ -819,7 +873,8 @@ CASES = {f.__name__: f for f in (taylor_green, bend, channel, channel_blocked, l
                                   window_build,
                                   carried, overflow, overflow_walls,
                                   gradient_float32, calibration, resume,
-                                  resume_walls, uneven_build, stations, once_rates)}
+                                  resume_walls, even_reservoir, uneven_build, stations,
+                                  once_rates)}
 
 if __name__ == "__main__":
     assert jax.device_count() == 4, jax.devices()

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sphjax import Kind
+
 SCRIPT = Path(__file__).with_name("multi_device_cases.py")
 
 
@@ -334,6 +336,25 @@ def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_2_devices():
     assert got["rc"] == [0, 0, 0]
     assert got["checkpoint_step"] == 40 and got["steps"][0] == got["steps"][1] > 40
     assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # float64 round-off
+
+
+def test_a_default_reservoir_made_even_runs_split_and_resumes_on_1_device():
+    """With ``run.devices = 4``, the open channel of 1,106 particles takes 2 parked slots
+    more (``scene.even_reservoir``, said on stderr), so its run holds the state split
+    (no warning), and its checkpoint resumes on 1 device with that count to the end of
+    an uninterrupted 1-device run of the scene as it is: the added slots parked, every
+    other slot the same kind, position and velocity (float64 round-off)."""
+    got = case("even_reservoir")
+    assert got["rc"] == [0, 0, 0]
+    assert got["n"] == [1106, 1108] and got["checkpoint"] == [100, 1108]
+    assert got["reservoir"] == [162, 160]
+    assert len(got["told"]) == 1 and "2 more than the default 160" in got["told"][0]
+    assert got["warned"] == []
+    assert got["steps"][0] == got["steps"][1] > 100
+    assert got["kinds_changed"] > 50 and got["mass_in"][0] > 0  # recycled, as in the channel
+    assert got["same_kinds"] and got["extra_kinds"] == [int(Kind.PARKED)]
+    assert got["positions"] < 1e-9 and got["velocity"] < 1e-9  # measured 1.6e-13 dx
+    assert got["mass_in"][0] == got["mass_in"][1]
 
 
 def test_the_build_on_uneven_shares_equals_one_device():

@@ -1,0 +1,62 @@
+"""An open scene's default reservoir takes the parked slots that make its run's devices
+divide its particles (``scene.even_reservoir``); the run over 4 devices and its resume on
+1 are in ``tests/test_multi_device.py``."""
+
+import numpy as np
+import pytest
+from helpers import load
+
+from sphjax import Kind
+from sphjax.scene import particle_counts
+
+OPEN = {"channel_open": [], "bend_re500_cpu": ["geometry.resolution=4"]}
+
+
+@pytest.mark.parametrize("name", sorted(OPEN))
+def test_the_default_reservoir_takes_the_slots_that_make_the_devices_divide(name):
+    plain = load(name, *OPEN[name])
+    n0, walls = plain.particles.n, plain.spec.wall_rows
+    parked0 = int(np.sum(np.asarray(plain.particles.kind) == Kind.PARKED))
+    assert plain.config["open"]["reservoir"] is None and walls > 0
+    padded = 0
+    for devices in (3, 4, 7, 8):
+        sc = load(name, *OPEN[name], f"run.devices={devices}")
+        n, extra = sc.particles.n, -n0 % devices
+        assert n == n0 + extra and n % devices == 0, (devices, n0, n)
+        assert sum(particle_counts(sc.config).values()) == n  # the counts a run sizes by
+        if extra == 0:  # already divisible: the scene as it is
+            assert sc.config["open"] == plain.config["open"]
+            continue
+        padded += 1
+        assert sc.config["open"]["reservoir"] == parked0 + extra
+        assert sc.config["open"]["parking_spots"] == 2 * parked0 + parked0 // 2  # the default
+        assert sc.spec.domain == plain.spec.domain  # the same parking grid, so box and cells
+        assert sc.spec.wall_rows == walls
+        # the slots: the scene's mobile ones, the parked ones added, its walls (last)
+        mapped = np.r_[np.arange(n0 - walls), np.arange(n0 - walls + extra, n)]
+        added = np.arange(n0 - walls, n0 - walls + extra)
+        for field in ("position", "velocity", "density", "mass", "kind"):
+            a, b = np.asarray(getattr(plain.particles, field)), np.asarray(
+                getattr(sc.particles, field))
+            np.testing.assert_array_equal(b[mapped], a, err_msg=f"{devices} {field}")
+        assert np.all(np.asarray(sc.particles.kind)[added] == Kind.PARKED)
+        # on free parking spots, apart from the others
+        pos = np.asarray(sc.particles.position)
+        gaps = np.linalg.norm(pos[added][:, None] - pos[mapped][None], axis=-1)
+        assert gaps.min() > sc.spec.h
+    assert padded >= 2  # the cases above did add slots
+
+
+def test_a_set_reservoir_a_closed_scene_and_too_few_spots_are_left_as_they_are():
+    """Only the default reservoir is raised: one the user set (the run warns instead,
+    ``sharding.warn_uneven``), a scene without one, and parking spots set too few for
+    the slots keep their counts."""
+    plain = load("channel_open")
+    parked0 = int(np.sum(np.asarray(plain.particles.kind) == Kind.PARKED))
+    odd = load("channel_open", f"open.reservoir={parked0 + 1}", "run.devices=4")
+    assert odd.particles.n == plain.particles.n + 1 and odd.particles.n % 4
+    tight = load("channel_open", "geometry.length=2.0625", f"open.parking_spots={parked0}",
+                 "run.devices=4")
+    assert tight.particles.n % 4 and tight.config["open"]["reservoir"] is None
+    closed = load("taylor_green", "geometry.resolution=31", "run.devices=4")
+    assert closed.particles.n == 31**2
