@@ -210,7 +210,9 @@ def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = 
         fix = (f"for a new run, raise open.reservoir by {pad} parked slots, {spots}; a "
                "checkpoint resumes only into a scene of its own particle count")
     else:
-        fix = f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}"
+        fix = (f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}; or, "
+               f"with open.reservoir unset, build the scene with run.devices = {devices}, "
+               "which raises the default reservoir so")
     warnings.warn(f"run.devices: {devices} devices do not divide the {n:,} particles, so "
                   f"the state and the list are held whole on every device; {fix}",
                   stacklevel=3)

@@ -77,7 +77,8 @@ def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
 
     with pytest.warns(UserWarning, match=r"8 devices do not divide the 16,303,772 "
                       r"particles, so the state and the list are held whole on every "
-                      r"device; set open.reservoir = 1004 \(it is 1000\)"):
+                      r"device; set open.reservoir = 1004 \(it is 1000\).*; or, with "
+                      r"open.reservoir unset, build the scene with run.devices = 8"):
         sharding.warn_uneven(16_303_772, 8, True, 1000)
     # resumed (its reservoir's size unknown): for a new run, as a checkpoint keeps its count
     with pytest.warns(UserWarning, match=r"for a new run, raise open.reservoir by 4 .*"
