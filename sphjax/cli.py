@@ -181,7 +181,9 @@ def _resume_scene(resume, path, overrides):
             f"--resume: {', '.join(changed)} differ from the checkpointed run; a resumed run "
             f"may change only {', '.join(sorted('.'.join(k) for k in RESUME_MAY_CHANGE))}")
     _size_check(cfg)
-    sc = scene_mod.build(cfg, text)
+    # the checkpoint's own particle count governs: a run whose reservoir was raised for
+    # its devices holds that reservoir in its config; no other is raised on resuming
+    sc = scene_mod.build(cfg, text, devices=1)
     if ck.state.particles.position.shape != sc.particles.position.shape:
         raise checkpoint.CheckpointError(
             f"checkpoint has {ck.state.particles.n} particles, the scene "
@@ -365,11 +367,13 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
         sc = scene_mod.build(cfg, text, devices)
         stored_overrides, ck = list(overrides), None
         state = sc.initial_state()
-        _tell_even_reservoir(cfg, sc)
     else:
         sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
         state = ck.state
-    return sc, ck, state, stored_overrides, _runner_for(sc, ck, devices), replaced
+    runner = _runner_for(sc, ck, devices)  # first: a device count there is not fails here
+    if resume is None:
+        _tell_even_reservoir(cfg, sc)
+    return sc, ck, state, stored_overrides, runner, replaced
 
 
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,

@@ -177,10 +177,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "zone_layers": Key(int, 5, "columns in the inflow and outflow zones (paper: 5)",
                            lo=1, hi=20),
         "reservoir": Key(int, None, "parked particles at the start; default 2 x the "
-                         "inflow-zone count and the fewest more that make run.devices "
-                         "divide the particles", lo=0),
+                         "inflow-zone count and the fewest more that make the run's "
+                         "devices (run.devices; --distributed: all) divide the particles",
+                         lo=0),
         "parking_spots": Key(int, None, "reservoir capacity; default 2 x reservoir + "
-                             "the inflow-zone count", lo=1),
+                             "the inflow-zone count (of the reservoir before it is raised "
+                             "for the devices)", lo=1),
         "outflow": Key(str, "convective", "outflow-zone equations: the paper's "
                        "eqs. 14-16 or also carry outgoing pressure waves",
                        choices=("convective", "characteristic")),

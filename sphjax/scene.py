@@ -239,6 +239,8 @@ def build(cfg: dict, source: str = "", devices=None) -> Scene:
 
     if devices is None:
         devices = cfg["run"]["devices"]
+    # the count asked for, not checked against the devices there are (the Runner checks
+    # that, sharding.device_count): a scene can be built for a run elsewhere
     cfg = even_reservoir(cfg, jax.device_count() if devices == "all" else int(devices))
     dtype_name = cfg["run"]["dtype"]
     enable_float64_if(dtype_name)
@@ -561,20 +563,24 @@ def even_reservoir(cfg: dict, devices: int) -> dict:
     The parked slots added come after the other mobile slots (the walls stay last) and
     are fed to the inlet after every other parked particle (the k-th parked slot in slot
     order is fed k-th): until the reservoir would have run dry they take no part in the
-    flow, and the other slots' particles move as without them (only where parked
-    particles outnumber the default reservoir may a particle leaving the outlet park on
-    another spot). The copy's ``open`` keys are the values used, so that a checkpoint
-    resumes on any device count into a scene of its particle count."""
+    flow, and the other slots' particles move as without them, to round-off (the cell
+    grid's refinement and the choice of blocked rates follow the particle count). They
+    take parking spots: where parked particles outnumber the default reservoir, a
+    particle leaving the outlet may park on another spot, and the parking lot is full
+    that many particles sooner. The copy's ``open`` keys are the values used, so that a
+    checkpoint resumes into a scene of its particle count (``cli._resume_scene`` builds
+    it for one device: nothing is raised on resuming)."""
     op = cfg["open"]
+    # these geometries always have open boundaries (config.IMPLIED_EFFECTS)
     if (devices <= 1 or op["reservoir"] is not None
-            or cfg["scene"]["geometry"] not in ("channel_open", "pipe", "pipe_bend")
-            or "open_boundaries" not in cfg["scene"]["effects"]):
+            or cfg["scene"]["geometry"] not in ("channel_open", "pipe", "pipe_bend")):
         return cfg
     counts = particle_counts(cfg)
     pad = -sum(counts.values()) % devices
     if pad == 0:
         return cfg
-    parked = counts["parked"]  # the default, 2 x the inflow zone's count
+    parked = counts["parked"]  # the default, 2 x the inflow zone's count z
+    # parking spots' default, 2 x reservoir + z (geometry.reservoir_sizes), for it
     spots = 2 * parked + parked // 2 if op["parking_spots"] is None else op["parking_spots"]
     if spots < parked + pad:  # parking spots set too few to take them: left as set
         return cfg

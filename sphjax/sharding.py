@@ -212,7 +212,8 @@ def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = 
     else:
         fix = (f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}; or, "
                f"with open.reservoir unset, build the scene with run.devices = {devices}, "
-               "which raises the default reservoir so")
+               "which raises the default reservoir so where open.parking_spots is unset "
+               "or has room")
     warnings.warn(f"run.devices: {devices} devices do not divide the {n:,} particles, so "
                   f"the state and the list are held whole on every device; {fix}",
                   stacklevel=3)

@@ -4,7 +4,7 @@ divide its particles (``scene.even_reservoir``); the run over 4 devices and its 
 
 import numpy as np
 import pytest
-from helpers import load
+from helpers import CONFIGS, load
 
 from sphjax import Kind
 from sphjax.scene import particle_counts
@@ -60,3 +60,30 @@ def test_a_set_reservoir_a_closed_scene_and_too_few_spots_are_left_as_they_are()
     assert tight.particles.n % 4 and tight.config["open"]["reservoir"] is None
     closed = load("taylor_green", "geometry.resolution=31", "run.devices=4")
     assert closed.particles.n == 31**2
+
+
+def test_a_checkpoint_resumes_into_its_own_particle_count_on_any_device_count(tmp_path):
+    """Checkpoints of the channel of 1,106 particles as it is (written by a 1-device
+    run) and made even for 4 devices (1,108), resumed for 1, 3 and 4 devices, with the
+    scene file given and without: each resumed scene has its checkpoint's particles
+    (a resume raises no reservoir; the even one is in the checkpoint's config)."""
+    import sphjax
+    from sphjax import checkpoint, cli
+
+    over = ["geometry.length=2.0625"]
+    for devices, n in ((1, 1106), (4, 1108)):
+        sc = load("channel_open", *over, f"run.devices={devices}")
+        assert sc.particles.n == n
+        runner = sphjax.Runner(sc.spec, devices=1)
+        state = sc.initial_state()
+        runner.allocate(state)
+        where = tmp_path / str(devices)
+        checkpoint.save(where, state, runner, sc.config, sc.source,
+                        [*over, f"run.devices={devices}"])
+        for resumed_on in (1, 3, 4):
+            for path, given in ((None, []), (CONFIGS / "channel_open.toml", over)):
+                got, ck, _ = cli._resume_scene(where, path,
+                                               [*given, f"run.devices={resumed_on}"])
+                assert got.particles.n == ck.state.particles.n == n, (devices, resumed_on,
+                                                                      path)
+                assert got.config["open"]["reservoir"] == sc.config["open"]["reservoir"]
