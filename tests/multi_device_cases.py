@@ -394,6 +394,7 @@ def even_reservoir():
         rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
         a, b = checkpoint.load(split).state, checkpoint.load(whole).state
     scene = sphjax.load(CONFIGS / "channel_open.toml", over)
+    every = sphjax.load(CONFIGS / "channel_open.toml", [*over, 'run.devices="all"'])
     n, walls = scene.particles.n, scene.spec.wall_rows
     extra = a.particles.n - n
     # the padded run's slots: the scene's mobile ones, the parked slots added, its walls
@@ -401,7 +402,7 @@ def even_reservoir():
     ka, kb = np.asarray(a.particles.kind)[mapped], np.asarray(b.particles.kind)
     moving = kb != sphjax.Kind.PARKED
     pa = np.asarray(a.particles.position)[mapped]
-    return {"rc": rc, "n": [int(n), int(a.particles.n)],
+    return {"rc": rc, "n": [int(n), int(a.particles.n)], "n_all": int(every.particles.n),
             "checkpoint": [int(split_at.state.step), int(split_at.state.particles.n)],
             "reservoir": [split_at.config["open"]["reservoir"],
                           int(np.sum(np.asarray(scene.particles.kind)

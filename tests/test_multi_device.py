@@ -340,14 +340,16 @@ def test_checkpoint_of_a_list_laid_out_by_device_resumes_on_2_devices():
 
 
 def test_a_default_reservoir_made_even_runs_split_and_resumes_on_1_device():
-    """With ``run.devices = 4``, the open channel of 1,106 particles takes 2 parked slots
-    more (``scene.even_reservoir``, said on stderr), so its run holds the state split
-    (no warning), and its checkpoint resumes on 1 device with that count to the end of
-    an uninterrupted 1-device run of the scene as it is: the added slots parked, every
-    other slot the same kind, position and velocity (float64 round-off)."""
+    """With ``run.devices = 4`` (or "all" of 4), the open channel of 1,106 particles takes
+    2 parked slots more (``scene.even_reservoir``, said on stderr), so its run holds the
+    state split (no warning), and its checkpoint resumes on 1 device with that count to
+    the end of an uninterrupted 1-device run of the scene as it is: the added slots
+    parked, every other slot the same kind, and those not parked at the same positions
+    (float64 round-off)."""
     got = case("even_reservoir")
     assert got["rc"] == [0, 0, 0]
     assert got["n"] == [1106, 1108] and got["checkpoint"] == [100, 1108]
+    assert got["n_all"] == 1108  # run.devices = "all": the 4 devices this process sees
     assert got["reservoir"] == [162, 160]
     assert len(got["told"]) == 1 and "2 more than the default 160" in got["told"][0]
     assert got["warned"] == []
