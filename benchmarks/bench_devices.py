@@ -22,7 +22,9 @@ each timed chunk starts from the warm-up's start state).
 Cases: ``box:SIDE`` (the 3D periodic Taylor-Green box of ``bench_paired``, SIDE^3
 particles), ``bend`` (``configs/bend_re43000_cpu.toml``) and ``bend:blocked`` (the same
 with its rates in blocks of 4,096 rows, the layout ``neighbors.blocked = "auto"`` takes
-for the paper's 4 M particles).
+for the paper's 4 M particles). The bend is built with ``run.devices`` as a run over
+them is: on D devices its default reservoir takes the parked slots that make D divide
+its 26,260 particles (none for 1, 2 and 4; 4 more for 8).
 """
 
 from __future__ import annotations
@@ -52,8 +54,11 @@ def _force_devices(argv) -> None:
                                    f" --xla_force_host_platform_device_count={max(a.devices)}")
 
 
-def scene_for(case: str, reorder: bool = False):
-    from bench_paired import _bend, _box
+def scene_for(case: str, reorder: bool = False, devices: int = 1):
+    """The case's scene and start state, built as a run over ``devices`` builds it (the
+    bend's default reservoir raised so that they divide its particles,
+    ``scene.even_reservoir``)."""
+    from bench_paired import _box
 
     import sphjax
 
@@ -61,9 +66,7 @@ def scene_for(case: str, reorder: bool = False):
     if name == "box":
         return _box(sphjax, int(side or 31), reorder=reorder)
     if name == "bend" and side in ("", "blocked"):
-        if not side and not reorder:
-            return _bend(sphjax)
-        over = ["neighbors.reorder=true"] if reorder else []
+        over = [f"run.devices={devices}"] + (["neighbors.reorder=true"] if reorder else [])
         if side:
             over += ["neighbors.blocked=true", "neighbors.block_rows=4096"]
         scene = sphjax.load(ROOT / "configs" / "bend_re43000_cpu.toml", over)
@@ -90,7 +93,7 @@ def measure(case: str, devices: int, steps: int, repeats: int, reorder: bool = F
     import sphjax
     from sphjax.profiling import memory_of
 
-    scene, state = scene_for(case, reorder)
+    scene, state = scene_for(case, reorder, devices)
     runner = sphjax.Runner(scene.spec, chunk_steps=steps, devices=devices)
     runner.allocate(state)
     n = state.particles.n

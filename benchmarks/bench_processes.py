@@ -49,7 +49,7 @@ def worker(a) -> None:
 
     import sphjax
 
-    scene, state = scene_for(a.case)
+    scene, state = scene_for(a.case, devices=jax.device_count())
     runner = sphjax.Runner(scene.spec, chunk_steps=a.steps, devices="all")
     runner.allocate(state)
     state = runner.place(state)
