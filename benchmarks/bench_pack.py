@@ -11,9 +11,8 @@ slots and the number each row lists are the box's own list's (its first rows), t
 listed slots' places among the candidates random. Each way's result is checked equal
 to the build's before it is timed.
 
-- ``scatter``: the build's way, an inclusive cumulative sum of the mask
-  (``cell_list.row_cumsum``) and one flat scatter of the kept slots (a copy of the end of
-  ``cell_list``'s ``one_block``: a change there is not followed here);
+- ``scatter``: the build's way, ``cell_list.pack_rows`` (an inclusive cumulative sum of
+  the mask, ``cell_list.row_cumsum``, and one flat scatter of the kept slots);
 - ``search``: the same cumulative sum, then a binary search of it for each of the K
   places (log2(width) gathers of (rows, K));
 - ``top_k``: ``lax.top_k`` of the listed slots' reversed places;
@@ -64,18 +63,13 @@ def ways(rows: int, width: int, k: int, n: int):
     import jax.numpy as jnp
     import numpy as np
 
-    from sphjax.cell_list import row_cumsum
+    from sphjax.cell_list import pack_rows, row_cumsum
 
     b_ix = jnp.arange(rows)[:, None]
     t = jnp.arange(width, dtype=jnp.int32)[None, :]
 
     def scatter(near, j, order):
-        place = row_cumsum(near.astype(jnp.int32)) - 1
-        keep = near & (place < k)
-        flat = jnp.where(keep, b_ix * k + place, rows * k)
-        got = jnp.full(rows * k, n, jnp.int32).at[flat.reshape(-1)].set(
-            j.reshape(-1), mode="drop").reshape(rows, k)
-        return jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
+        return pack_rows(near, j, order, k)
 
     def search(near, j, order):
         c = row_cumsum(near.astype(jnp.int32))  # the first slot whose count reaches q + 1

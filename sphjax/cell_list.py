@@ -125,6 +125,21 @@ SPLIT = (1.0, 1.618034, 20.0)
 assert min(SPLIT) > 0
 
 
+def pack_rows(near, j, order, k: int):
+    """(B, K) rows of a list: each row's slots of sorted order ``j`` (B, W) where
+    ``near``, in their order, as particle ids (``order``, (N,): the sorted order's
+    particles; N for an empty slot), beyond K dropped (the build counts them apart). One
+    cumulative sum and one flat scatter of sorted slots; the ids are read for the K kept
+    ones only (``benchmarks/bench_pack.py`` times it against other ways)."""
+    b, n = near.shape[0], order.shape[0]
+    place = row_cumsum(near.astype(jnp.int32)) - 1
+    keep = near & (place < k)
+    flat = jnp.where(keep, jnp.arange(b)[:, None] * k + place, b * k)
+    got = jnp.full(b * k, n, jnp.int32).at[flat.reshape(-1)].set(
+        j.reshape(-1), mode="drop").reshape(b, k)
+    return jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
+
+
 def row_cumsum(x):
     """Inclusive cumulative sum along axis 1 of a non-negative integer (B, W) array whose
     row totals are below 2^24, exact. As float32 products with triangular matrices of
@@ -565,16 +580,7 @@ def _sorted_fns(domain: Domain, spec: NeighborSpec, found, update_fn
             most = jnp.max(jnp.sum(near, axis=1, dtype=jnp.int32))
             if mode == "count":
                 return most, most_candidates
-            # pack the pairs into the row's K slots (one flat scatter of sorted slots;
-            # the particle ids are read for the K kept ones only)
-            place = row_cumsum(near.astype(jnp.int32)) - 1
-            keep = near & (place < k)
-            rows_k = rows.shape[0] * k
-            flat = jnp.where(keep, b_ix * k + place, rows_k)
-            got = jnp.full(rows_k, n, jnp.int32).at[flat.reshape(-1)].set(
-                j.reshape(-1), mode="drop").reshape(rows.shape[0], k)
-            out = jnp.where(got < n, order[jnp.minimum(got, n - 1)], n)
-            return out, most, most_candidates
+            return pack_rows(near, j, order, k), most, most_candidates
 
         return one_block
 
