@@ -331,30 +331,46 @@ def calibration():
     return out
 
 
-def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20"),
-           resumed_on=1):
-    """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on ``resumed_on``
-    devices to the end (t = 0.1); against an uninterrupted 1-device run (float64)."""
+def split_then_resumed(config, over, max_steps: int, resumed_on: int):
+    """``sphjax run`` of ``config`` with ``over`` on 4 devices to ``max_steps`` (a
+    checkpoint), resumed on ``resumed_on`` devices to the end, and an uninterrupted run
+    with ``over`` alone: (return codes, the checkpoint after the first run, the resumed
+    run's end state, the uninterrupted one's, the first run's stderr, the uneven-split
+    warnings of all three)."""
+    import contextlib
+    import io
+
     from sphjax import checkpoint, cli
 
-    over = [*overrides, 'run.dtype="float64"']
     sets = [a for o in over for a in ("--set", o)]
     cfg = str(CONFIGS / config)
-    with tempfile.TemporaryDirectory() as tmp:
+    told = io.StringIO()
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         split, whole = Path(tmp) / "split", Path(tmp) / "whole"
-        rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
-                        "--max-steps", "40", "--no-progress"])]
-        at = int(checkpoint.load(split).state.step)
+        with contextlib.redirect_stderr(told):
+            rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
+                            "--max-steps", str(max_steps), "--no-progress"])]
+        at = checkpoint.load(split)
         rc.append(cli.main(["run", "--resume", str(split), "--set",
                             f"run.devices={resumed_on}", "--no-progress"]))
         rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
         a, b = checkpoint.load(split).state, checkpoint.load(whole).state
-        scene = sphjax.load(CONFIGS / config, over)
-        return {"rc": rc, "checkpoint_step": at, "steps": [int(a.step), int(b.step)],
-                "positions": spread(a.particles.position, b.particles.position,
-                                    scene.spec.dx),
-                "velocity": float(np.abs(np.asarray(a.particles.velocity)
-                                         - np.asarray(b.particles.velocity)).max())}
+    warned = [str(w.message) for w in caught if "do not divide" in str(w.message)]
+    return rc, at, a, b, told.getvalue(), warned
+
+
+def resume(config="taylor_green.toml", overrides=(*TG, "output.every_steps=20"),
+           resumed_on=1):
+    """``sphjax run`` on 4 devices to step 40 (a checkpoint), resumed on ``resumed_on``
+    devices to the end (t = 0.1); against an uninterrupted 1-device run (float64)."""
+    over = [*overrides, 'run.dtype="float64"']
+    rc, at, a, b, _, _ = split_then_resumed(config, over, 40, resumed_on)
+    scene = sphjax.load(CONFIGS / config, over)
+    return {"rc": rc, "checkpoint_step": int(at.state.step), "steps": [int(a.step), int(b.step)],
+            "positions": spread(a.particles.position, b.particles.position, scene.spec.dx),
+            "velocity": float(np.abs(np.asarray(a.particles.velocity)
+                                     - np.asarray(b.particles.velocity)).max())}
 
 
 def resume_walls():
@@ -372,27 +388,9 @@ def even_reservoir():
     t = 0.4 s (particles enter, leave and are recycled); against an uninterrupted 1-device
     run of the scene as it is (float64). The default reservoir takes the 2 parked slots
     more that make the count divisible."""
-    import contextlib
-    import io
-
-    from sphjax import checkpoint, cli
-
     over = ["geometry.length=2.0625", "time.end_time=0.4", "run.chunk_steps=20",
             "output.every_steps=100", 'run.dtype="float64"']
-    sets = [a for o in over for a in ("--set", o)]
-    cfg = str(CONFIGS / "channel_open.toml")
-    told = io.StringIO()
-    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        split, whole = Path(tmp) / "split", Path(tmp) / "whole"
-        with contextlib.redirect_stderr(told):
-            rc = [cli.main(["run", cfg, "--out", str(split), *sets, "--set", "run.devices=4",
-                            "--max-steps", "100", "--no-progress"])]
-        split_at = checkpoint.load(split)
-        rc.append(cli.main(["run", "--resume", str(split), "--set", "run.devices=1",
-                            "--no-progress"]))
-        rc.append(cli.main(["run", cfg, "--out", str(whole), *sets, "--no-progress"]))
-        a, b = checkpoint.load(split).state, checkpoint.load(whole).state
+    rc, split_at, a, b, told, warned = split_then_resumed("channel_open.toml", over, 100, 1)
     scene = sphjax.load(CONFIGS / "channel_open.toml", over)
     every = sphjax.load(CONFIGS / "channel_open.toml", [*over, 'run.devices="all"'])
     n, walls = scene.particles.n, scene.spec.wall_rows
@@ -408,8 +406,8 @@ def even_reservoir():
                           int(np.sum(np.asarray(scene.particles.kind)
                                      == sphjax.Kind.PARKED))],
             "steps": [int(a.step), int(b.step)],
-            "told": [line for line in told.getvalue().splitlines() if "open.reservoir" in line],
-            "warned": [str(w.message) for w in caught if "do not divide" in str(w.message)],
+            "told": [line for line in told.splitlines() if "open.reservoir" in line],
+            "warned": warned,
             "same_kinds": bool((ka == kb).all()),
             "kinds_changed": int((kb != np.asarray(scene.particles.kind)).sum()),
             "extra_kinds": sorted(set(np.asarray(a.particles.kind)[n - walls:n - walls + extra]
