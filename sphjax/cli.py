@@ -504,7 +504,8 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
-    runner.check_split(state, resumed=resume is not None)  # before the progress bar
+    runner.check_split(state, resumed=resume is not None,  # before the progress bar
+                       config=sc.config)
     first_step = int(state.step)
     speed = RunProgress(first_step, float(state.time), t_end, runner.chunk_steps, max_steps)
     # the bar's own {remaining} would count the compile into the rate; ETA is in the postfix

@@ -572,10 +572,13 @@ class Runner:
         with sharding.using(self.mesh):
             return self._chunk.lower(*args).compile()
 
-    def check_split(self, state: SimState, resumed: bool = False) -> None:
+    def check_split(self, state: SimState, resumed: bool = False,
+                    config: dict | None = None) -> None:
         """Warn, once a runner (on the first process), where the devices do not divide
         the particles of ``state`` (``sharding.warn_uneven``); at step 0 of a run not
-        ``resumed`` its reservoir is ``open.reservoir``'s. Before the first chunk
+        ``resumed`` its reservoir is ``open.reservoir``'s. ``config``: the scene's
+        (``Scene.config``), for a closed scene's warning to name the nearest resolutions
+        that the devices divide (``scene.even_resolutions``). Before the first chunk
         (``place``), or earlier by hand."""
         if self.mesh is None or self._told_uneven:
             return
@@ -587,8 +590,12 @@ class Runner:
         reservoir = None
         if open_scene and not resumed and int(state.step) == 0:  # on every process: a
             reservoir = int(jnp.sum(state.particles.kind == Kind.PARKED))  # global state
+        resolutions = None
+        if config is not None and not open_scene:
+            from sphjax.scene import even_resolutions
+            resolutions = even_resolutions(config, self.mesh.size)
         if sharding.is_lead():
-            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir)
+            sharding.warn_uneven(n, self.mesh.size, open_scene, reservoir, resolutions)
 
     def _overflow_error(self, state: SimState, neighbors, tries: int,
                         order=None) -> SimulationError:

@@ -587,6 +587,52 @@ def even_reservoir(cfg: dict, devices: int) -> dict:
     return {**cfg, "open": {**op, "reservoir": parked + pad, "parking_spots": spots}}
 
 
+def even_resolutions(cfg: dict, devices: int, reach: int = 64) -> list[tuple[int, int]]:
+    """For a closed scene (no open boundaries), the nearest ``geometry.resolution`` below
+    and the nearest above the config's (within ``reach``, of the values the geometry
+    accepts) whose particle count ``devices`` divide, as ``(resolution, particles)``
+    pairs, nearest first: what ``sharding.warn_uneven`` names where they do not divide
+    the config's count. [] for an open scene (its reservoir takes the slots:
+    ``even_reservoir``) or one count on one device. Counted by ``particle_counts``,
+    without generating a particle."""
+    if devices <= 1 or cfg["scene"]["geometry"] in config_mod.OPEN_GEOMETRIES:
+        return []
+    g, kind = cfg["geometry"], cfg["scene"]["geometry"]
+    res = g["resolution"]
+    step = 2 if kind == "pipe_periodic" else 1  # even there
+    # the lengths the generators need whole multiples of dx along (the tank rounds)
+    # and the periodic axes (the channel's and pipe's length)
+    lengths = None
+    if kind == "periodic_box":
+        lengths = (g["size"][0], g["size"])  # dx = size[0] / resolution
+    elif kind in ("channel", "pipe_periodic"):
+        lengths = (g["width" if kind == "channel" else "diameter"], [g["length"]])
+
+    def count(r):
+        """The particles at resolution ``r``, None where ``build`` refuses it: a length
+        not a multiple of dx, a periodic one shorter than 2 h (those lengths are the
+        periodic ones), no fluid."""
+        if lengths is not None:
+            dx = lengths[0] / r
+            two_h = 2 * cfg["kernel"]["h_over_dx"] * dx * (1 - 1e-9)
+            if any(abs(round(s / dx) * dx - s) > 1e-9 * s or s < two_h for s in lengths[1]):
+                return None
+        counts = particle_counts({**cfg, "geometry": {**g, "resolution": r}})
+        return sum(counts.values()) if counts["fluid"] else None
+
+    found = []
+    for direction in (-1, 1):
+        for k in range(1, reach + 1):
+            r = res + direction * step * k
+            if r < 4:
+                break
+            n = count(r)
+            if n is not None and n % devices == 0:
+                found.append((k, r, n))
+                break
+    return [(r, n) for _, r, n in sorted(found)]
+
+
 def _open_reservoir(cfg: dict, zone_count: int) -> int:
     res = cfg["open"]["reservoir"]
     return 2 * zone_count if res is None else res

@@ -192,23 +192,40 @@ def warn_unsplit(spec, devices: int) -> None:
                       "split over the devices; the rates are", stacklevel=3)
 
 
-def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None
-                ) -> None:
+def warn_uneven(n: int, devices: int, open_scene: bool, reservoir: int | None = None,
+                resolutions=None, available: int | None = None) -> None:
     """Warn that ``devices`` do not divide the ``n`` particles, so the state and the list
-    are held whole on every device (JAX places
-    only even splits): its memory does not fall with the device count. An open scene's
-    reservoir (``open.reservoir``; ``reservoir``: its size at the start of a new run,
-    None where unknown or resumed) can take the slots that make the count divisible."""
+    are held whole on every device (JAX places only even splits): its memory does not
+    fall with the device count. The fix named: for an open scene, its reservoir
+    (``open.reservoir``; ``reservoir``: its size at the start of a new run, None where
+    unknown or resumed) can take the slots that make the count divisible; for a closed
+    scene, another resolution (``resolutions``: the ``(resolution, particles)`` pairs of
+    ``scene.even_resolutions``, None where not looked for). A resumed run's and a closed
+    scene's warning also names the device counts up to ``available`` (JAX's count by
+    default) that divide ``n``."""
     if devices <= 1 or n % devices == 0:
         return
     pad = -n % devices
     spots = "and open.parking_spots, if set, to at least the new reservoir"
+    available = jax.device_count() if available is None else available
+    counts = [d for d in range(1, max(available, devices) + 1) if n % d == 0]
+    fewer = "1 device" if len(counts) == 1 else (
+        ", ".join(map(str, counts[:-1])) + f" or {counts[-1]} devices, which divide it")
     if not open_scene:
-        fix = ("choose a resolution or a device count so that the devices divide the "
-               "particle count")
+        if resolutions:
+            named = " or ".join(f"{r} ({m:,} particles)" for r, m in resolutions)
+            fix = f"for a new run, set geometry.resolution = {named}"
+        elif resolutions is not None:  # looked for, and none near gives such a count
+            fix = ("no geometry.resolution near it gives a particle count that the "
+                   "devices divide (another size may)")
+        else:
+            fix = ("for a new run, choose a resolution that the devices divide "
+                   "(sphjax.scene.even_resolutions names the nearest)")
+        fix += f"; or run on {fewer}"
     elif reservoir is None:  # a resumed run: its checkpoint holds its own count
-        fix = (f"for a new run, raise open.reservoir by {pad} parked slots, {spots}; a "
-               "checkpoint resumes only into a scene of its own particle count")
+        fix = (f"resume on {fewer}; or, for a new run, raise open.reservoir by {pad} parked "
+               f"slots, {spots} (a checkpoint resumes only into a scene of its own particle "
+               "count)")
     else:
         fix = (f"set open.reservoir = {reservoir + pad} (it is {reservoir}), {spots}; or, "
                f"with open.reservoir unset, build the scene with run.devices = {devices}, "

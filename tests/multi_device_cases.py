@@ -109,6 +109,19 @@ def taylor_green():
         out[f"{name}_4_vs_1"] = spread(pos[(name, 4)], pos[(name, 1)], dx)
     out["float32_1_vs_float64"] = spread(pos[("float32", 1)], pos[("float64", 1)], dx)
     out["float32_4_vs_float64"] = spread(pos[("float32", 4)], pos[("float64", 1)], dx)
+    # told the scene's config (as ``sphjax run`` tells it), the uneven run's warning names
+    # resolutions: each with its count as stated and as generated
+    over = TG + ["geometry.resolution=31"]
+    scene = sphjax.load(CONFIGS / "taylor_green.toml", over)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sphjax.Runner(scene.spec, devices=4).check_split(scene.initial_state(),
+                                                         config=scene.config)
+    said = [str(w.message) for w in caught if "do not divide" in str(w.message)]
+    out["named_warned"] = said
+    out["named"] = [[int(r), int(m.replace(",", "")), sphjax.load(
+        CONFIGS / "taylor_green.toml", [*over, f"geometry.resolution={r}"]).particles.n]
+        for r, m in re.findall(r"(\d+) \(([\d,]+) particles\)", said[0] if said else "")]
     return out
 
 

@@ -87,3 +87,45 @@ def test_a_checkpoint_resumes_into_its_own_particle_count_on_any_device_count(tm
                 assert got.particles.n == ck.state.particles.n == n, (devices, resumed_on,
                                                                       path)
                 assert got.config["open"]["reservoir"] == sc.config["open"]["reservoir"]
+
+
+# closed scenes at resolutions whose particles 4 devices do not divide: the periodic
+# boxes (2D, 3D), the walled channel (its length takes every fifth resolution) and tank
+# (2D), the periodic pipe (even only); and the nearest that 4 divide (generated below)
+CLOSED = {"taylor_green": (31, [(30, 900), (32, 1024)]),
+          "shear_les": (5, [(4, 64), (6, 216)]),
+          # 15 is the least the geometry takes: 2 h = 6 dx within the periodic length
+          "couette": (15, [(20, 208)]),
+          "hydrostatic": (4, [(7, 196)]),  # none below 4, the least resolution
+          "pipe_periodic": (6, [(8, 1232)]),  # 6: as the couette
+          "dam_break": (4, [])}  # 151, 190, 231, 274, ...: odd or 2 mod 4 at each
+
+
+@pytest.mark.parametrize("name", sorted(CLOSED))
+def test_a_closed_scene_names_the_nearest_resolutions_the_devices_divide(name):
+    """``scene.even_resolutions``, which the uneven-split warning names (``sphjax run``):
+    the nearest resolution below and above that the geometry takes and whose particles 4
+    devices divide, with that count, nearest first; every resolution nearer is refused
+    by the geometry or not divisible (each generated). The dam break's tank has none
+    within reach (64): its counts alternate 3 and 2 mod 4 (checked here to 24)."""
+    from sphjax.config import ConfigError
+    from sphjax.scene import even_resolutions
+
+    res, expected = CLOSED[name]
+    sc = load(name, f"geometry.resolution={res}")
+    assert sc.particles.n % 4, sc.particles.n  # the case is uneven
+    found = even_resolutions(sc.config, 4)
+    assert found == expected, found
+    for r, count in found:
+        generated = load(name, f"geometry.resolution={r}").particles.n
+        assert count == generated and generated % 4 == 0, (r, count, generated)
+    lo = min([r for r, _ in found if r < res], default=3)
+    hi = max([r for r, _ in found if r > res], default=24)
+    for r in [*range(max(lo + 1, 4), res), *range(res + 1, hi)]:
+        try:
+            n = load(name, f"geometry.resolution={r}").particles.n
+        except ConfigError:  # the geometry does not take it
+            continue
+        assert n % 4, (r, n)  # none nearer divides
+    assert even_resolutions(sc.config, 1) == []
+    assert even_resolutions(load("channel_open").config, 4) == []  # open: its reservoir

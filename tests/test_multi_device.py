@@ -50,6 +50,11 @@ def test_taylor_green_on_4_devices_equals_1_device():
                                                                "whole", "blocked_both")
                    for d in (1, 4))
     assert not got["warned_uneven_uneven_1"]
+    # told the config (``sphjax run`` tells it), it names the nearest resolutions that 4
+    # devices divide, 30 and 32 (30^2 = 900, 32^2 = 1,024), with the counts generated
+    assert len(got["named_warned"]) == 1, got["named_warned"]
+    assert got["named"] == [[30, 900, 900], [32, 1024, 1024]], got["named"]
+    assert "run on 1 device" in got["named_warned"][0]  # 961 = 31^2: no other count
     # the list too, also where blocked rates walk a list holding each pair once (each
     # device walks the rows it holds: ``strategy.by_local_blocks_once``)
     assert got["list_split_whole_4"] and got["list_split_blocked_both_4"]
@@ -84,8 +89,15 @@ def test_devices_that_do_not_divide_the_particles_warn_with_the_fix():
     with pytest.warns(UserWarning, match=r"for a new run, raise open.reservoir by 4 .*"
                       r"resumes only into a scene of its own particle count"):
         sharding.warn_uneven(16_303_772, 8, True)
-    with pytest.warns(UserWarning, match=r"choose a resolution"):
-        sharding.warn_uneven(961, 4, False)
+    # or resume on the device counts that divide it (16,303,772 = 4 x 4,075,943, odd)
+    with pytest.warns(UserWarning, match=r"device; resume on 1, 2 or 4 devices, which "
+                      r"divide it; or, for a new run"):
+        sharding.warn_uneven(16_303_772, 8, True, available=8)
+    with pytest.warns(UserWarning, match=r"choose a resolution .*; or run on 1 device$"):
+        sharding.warn_uneven(961, 4, False, available=4)
+    with pytest.warns(UserWarning, match=r"set geometry.resolution = 30 \(900 particles\) "
+                      r"or 32 \(1,024 particles\); or run on 1, 2 or 3 devices"):
+        sharding.warn_uneven(1_002, 4, False, None, [(30, 900), (32, 1024)], available=4)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sharding.warn_uneven(4_062_144, 8, True, 1000)
@@ -110,6 +122,10 @@ def test_open_channel_on_4_devices_keeps_kinds_and_bookings(name):
         # a state past its start (a resumed run): the fix is for a new run
         assert len(got["later_warned"]) == 1 and "for a new run" in got["later_warned"][0]
         assert "(it is" not in got["later_warned"][0]
+        # and it names the device counts up to 4 that divide the particles
+        fewer = got["later_warned"][0].split("resume on ")[1].split(" device")[0]
+        counts = [int(c) for c in fewer.replace(" or ", ", ").split(", ")]
+        assert counts == [d for d in range(1, 5) if got["odd_n"] % d == 0], fewer
     if name == "channel_blocked":  # the list's rows: each device's mobile, then wall rows
         assert got["layout"] == [1436, 1088, 4] and got["by_slot_equal"]
         assert "laid out for 4 devices" in got["off_mesh"]
