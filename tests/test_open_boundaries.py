@@ -276,6 +276,30 @@ def test_wall_rows_must_hold_walls():
         Runner(sc.spec, chunk_steps=5).run(sc.params, SimState.create(shuffled), 0.01)
 
 
+def test_simulate_checks_a_state_it_closes_over_when_traced():
+    """As calibration differentiates it: ``simulate`` under ``jax.jit`` with the state a
+    constant of the trace. The wall-row check reads the concrete state on the host (it
+    sliced it with a jax operation, which the trace staged: ``sphjax calibrate`` on any
+    walled scene failed with a TracerArrayConversionError); a shuffled state is still
+    refused there."""
+    sc = small_channel()
+    nf = sphjax.neighbors.neighbor_fn(sc.spec.domain, sc.spec.neighbors)
+    state = sc.initial_state()
+    nbrs = nf.allocate(state.particles.position)
+    assert sc.spec.wall_rows and sc.spec.neighbors.wall_rows  # both checks run
+
+    def mean_speed(nu, start):
+        end, _ = simulate(sc.spec, nf, sc.params._replace(nu=nu), start, nbrs, 2)
+        return jnp.mean(jnp.abs(end.particles.velocity))
+
+    value = jax.jit(lambda nu: mean_speed(nu, state))(sc.params.nu)
+    assert np.isfinite(float(value)) and float(value) > 0
+    order = np.random.default_rng(0).permutation(sc.particles.n)
+    shuffled = SimState.create(jax.tree.map(lambda a: a[order], sc.particles))
+    with pytest.raises(ValueError, match="wall_rows"):
+        jax.jit(lambda nu: mean_speed(nu, shuffled))(sc.params.nu)
+
+
 def test_particle_through_a_wall_is_a_clear_error():
     sc = small_channel()
     p = sc.particles
