@@ -98,17 +98,9 @@ def clear_outputs(paths) -> None:
             path.unlink(missing_ok=True)
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C."""
-
-
-def _raise_terminated(signum, frame):
-    raise _Terminated()
-
-
 class _StopAgreed(KeyboardInterrupt):
-    """Every process of a distributed run stops at the end of this chunk: one of them
-    heard a signal (``heard``: this one's, or None)."""
+    """The run stops at the end of this chunk (every process of a distributed run): a
+    signal was heard (``heard``: this process's, or None where another one heard it)."""
 
     def __init__(self, heard):
         super().__init__()
@@ -116,12 +108,17 @@ class _StopAgreed(KeyboardInterrupt):
 
 
 class _Signals:
-    """Ctrl-C and SIGTERM in a run over several processes: a signal only sets a flag,
-    the processes agree at the end of each chunk (``sharding.all_agree``) and stop there
-    together, saving the same state. An interrupt raised wherever one process happens to
-    be would leave the others waiting for it at a collective, or saving another chunk. A
-    second signal to a process stops it (its default action), saving nothing, as soon as
-    Python runs there again: a handler waits while XLA runs a chunk."""
+    """Ctrl-C and SIGTERM during ``sphjax run``: a signal only sets a flag, and the run
+    stops at the end of the chunk it is in (with several processes, they agree there,
+    ``sharding.all_agree``, and stop together), saving that chunk's state with the list
+    it ended with, so the run resumes as if never stopped. Raised wherever the process
+    happens to be, an interrupt would find the chunk's neighbour list given to the chunk
+    (the saved list rebuilt, so a resume that is not bit for bit), could be lost inside a
+    callback that ignores exceptions (XLA's garbage-collection hook), would break the
+    first writes (a run with no checkpoint), and would leave other processes waiting at
+    a collective. Python runs a handler only between chunks anyway: it waits while XLA
+    runs one. A second signal stops the process at once (its default action), saving
+    nothing beyond the last checkpoint."""
 
     def __init__(self):
         self.heard = None
@@ -133,6 +130,9 @@ class _Signals:
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
         self.heard = signum
+        print(f"\nsphjax: {signal.Signals(signum).name} heard: stopping at the end of this "
+              "chunk, which is then saved (a second one stops at once, saving nothing "
+              "since the last checkpoint)", file=sys.stderr, flush=True)
 
     def check(self) -> None:
         from sphjax import sharding
@@ -383,8 +383,10 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     ``out`` must not hold an earlier run unless ``overwrite`` (or it is ``resume``).
     Before any particle is generated it prints the particle count and memory estimate and
     refuses (``scene.SceneTooLarge``) a scene that does not fit the machine.
-    Ctrl-C or SIGTERM saves the last good state as a snapshot and a checkpoint, prints how
-    to resume, and returns 130.
+    Ctrl-C or SIGTERM stops the run at the end of the chunk it is in, saves that state as
+    a snapshot and a checkpoint (a resume goes on bit for bit), prints how to resume, and
+    returns 130; before the first write it stops with nothing written; a second signal
+    stops at once, saving nothing since the last checkpoint (``_Signals``).
 
     ``distributed``: one of several processes running this same command after
     ``sharding.initialize`` (``--distributed``), over all their devices. Every process
@@ -394,12 +396,10 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     processes have joined to the last save a signal only sets a flag (``_Signals``),
     compared before the first write and at the end of each chunk, where every process
     stops together."""
-    if not distributed:
-        return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite)
     signals = _Signals()
     try:
         return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
-                          signals=signals)
+                          signals, distributed)
     except _StopAgreed:  # a signal before the run began
         print("sphjax: stopped by a signal before the run began; nothing was written",
               file=sys.stderr)
@@ -437,16 +437,14 @@ class _Together:
 
 
 def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
-               signals: _Signals | None = None) -> int:
-    distributed = signals is not None
+               signals: _Signals, distributed: bool = False) -> int:
     together = _Together(distributed)
     out = out if out is not None else checkpoint_dir(resume)
     prepared = together(_prepare, path, out, overrides, resume, overwrite,
                         devices="all" if distributed else None,
                         other="another process of this run could not start, nothing was "
                               "written")
-    if distributed:
-        signals.check()  # a signal while the scene was built: stop before writing
+    signals.check()  # a signal while the scene was built: stop before writing
     sc, ck, state, stored_overrides, runner, replaced = prepared
     from tqdm import tqdm
 
@@ -531,10 +529,8 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         if ck_every and step // ck_every > last["step"] // ck_every:
             save_checkpoint(s)
         last["step"] = step
-        if signals is not None:
-            signals.check()  # a signal any process heard stops them all here
+        signals.check()  # a signal (any process heard) stops the run here
 
-    old_term = signal.signal(signal.SIGTERM, _raise_terminated) if signals is None else None
     stop_ticker = threading.Event()
     if progress and lead:
         _ticker(bar, stop_ticker)
@@ -546,8 +542,7 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
     except KeyboardInterrupt as exc:
         stop_ticker.set()
         bar.close()
-        heard = signal.SIGTERM if isinstance(exc, _Terminated) else getattr(
-            exc, "heard", signal.SIGINT)
+        heard = getattr(exc, "heard", signal.SIGINT)
         what = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted"}.get(
             heard, "stopped with the other processes (one of them was signalled)")
         return _save_interrupted(last["state"], runner, out, writer, save,
@@ -555,15 +550,16 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
     except SimulationError as err:
         stop_ticker.set()
         bar.close()
-        return _save_failed(err, save, together, writer,
-                            checkpoint.path_in(out) if ck_every else None)
+        kept = checkpoint.path_in(out)
+        return _save_failed(err, save, together, writer, kept if kept.exists() else None)
     finally:
         stop_ticker.set()
-        if signals is None:
-            signal.signal(signal.SIGTERM, old_term)
     bar.close()
     save(state)  # a signal heard from here on is left to the end of the run
-    save_checkpoint(state)
+    # with checkpoints off (output.checkpoint_every_steps = 0) one an interrupt wrote is
+    # brought to the end too: a later --resume (a longer end_time) goes on from here
+    # (agreed: the save gathers on every process)
+    save_checkpoint(state, always=not sharding.all_agree(not checkpoint.path_in(out).exists()))
     wall = time.perf_counter() - start
     where = f"output {writer.path}" if lead else \
         f"process {sharding.process_index()}: the first process wrote the output"
@@ -638,7 +634,8 @@ def _save_interrupted(state, runner, out, writer, save, save_checkpoint, what) -
     old_term = signal.signal(signal.SIGTERM, signal.SIG_IGN)  # cut the save
     try:
         if runner.neighbors is None or runner.neighbors.idx.is_deleted():
-            # the interrupted chunk had taken the list; rebuild it for the saved state
+            # the interrupted chunk had taken the list (a KeyboardInterrupt raised inside
+            # it, not through _Signals): rebuild it for the saved state
             runner.neighbors = None
             runner.allocate(state)
         name = save(state)
@@ -655,6 +652,20 @@ def _save_interrupted(state, runner, out, writer, save, save_checkpoint, what) -
     return 130
 
 
+def _count(least: int):
+    """An argparse type: an integer of at least ``least``, or a one-line error saying so."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < least:
+            raise argparse.ArgumentTypeError(f"{text!r}; accepted: an integer of at least "
+                                             f"{least}")
+        return value
+    return parse
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="sphjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -669,7 +680,8 @@ def main(argv=None) -> int:
                      help="override a config key, e.g. --set time.end_time=0.1")
     run.add_argument("--overwrite", action="store_true",
                      help="replace an earlier run in --out (run.h5, checkpoint, report/)")
-    run.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    run.add_argument("--max-steps", type=_count(1), default=None,
+                     help="stop after this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     run.add_argument("--distributed", action="store_true",
                      help="one of several processes (hosts, or GPUs) running this same "
@@ -695,12 +707,14 @@ def main(argv=None) -> int:
     cal.add_argument("--params", default="les_cs,les_ci", help="Params fields to fit")
     cal.add_argument("--start", default=None, metavar="FIELD=VALUE,...",
                      help="initial values, e.g. les_cs=0.2,les_ci=0.002")
-    cal.add_argument("--steps", type=int, default=20, help="differentiated horizon (steps)")
-    cal.add_argument("--spinup-steps", type=int, default=0,
+    cal.add_argument("--steps", type=_count(1), default=20,
+                     help="differentiated horizon (steps)")
+    cal.add_argument("--spinup-steps", type=_count(0), default=0,
                      help="undifferentiated steps before the horizon")
-    cal.add_argument("--checkpoint-every", type=int, default=None,
+    cal.add_argument("--checkpoint-every", type=_count(1), default=None,
                      help="steps per checkpointed chunk (memory ~ sqrt of the horizon)")
-    cal.add_argument("--iterations", type=int, default=30, help="optimiser iterations")
+    cal.add_argument("--iterations", type=_count(1), default=30,
+                     help="optimiser iterations")
     cal.add_argument("--lr", type=float, default=0.15, help="initial Adam rate (log space)")
     cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     keys = sub.add_parser("keys", help="print the documented config keys (markdown)")

@@ -39,6 +39,28 @@ def test_failed_run_saves_last_good_state_and_exits_nonzero(tmp_path):
     assert np.all(np.isfinite(run["snapshots"][-1]["position"]))
 
 
+def test_failed_run_names_a_checkpoint_only_where_there_is_one(tmp_path, capsys):
+    """The guard fires in the first chunk, before any checkpoint: the message names
+    none (it named one that did not exist); a later failure names the one kept."""
+    argv = ["run", str(CONFIGS / "taylor_green.toml"), "--set", "geometry.resolution=16",
+            "--set", "run.chunk_steps=10", "--no-progress"]
+    assert cli.main([*argv, "--out", str(tmp_path / "a"), "--set", "time.dt_floor=1.0"]) == 2
+    assert "checkpoint" not in capsys.readouterr().err
+    assert not checkpoint.path_in(tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "ten"])
+def test_max_steps_below_one_is_refused_before_anything_is_written(tmp_path, capsys, value):
+    """It crashed saving a checkpoint with no list, leaving a run.h5 that then blocked
+    the folder."""
+    with pytest.raises(SystemExit) as stop:
+        _run_tg(tmp_path / "run", "--max-steps", value)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--max-steps" in err and "accepted: an integer of at least 1" in err
+    assert not (tmp_path / "run").exists()
+
+
 def test_invalid_scene_exits_with_message(tmp_path, capsys):
     code = cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(tmp_path),
                      "--set", "fluid.nu=-1.0"])
@@ -110,15 +132,24 @@ def test_unwritable_out_is_one_line_before_the_scene_is_built(tmp_path, capsys):
 
 
 def _interrupt_after(monkeypatch, chunks, signum):
-    """Deliver ``signum`` to this process during the run's chunk number ``chunks + 1``."""
+    """Deliver ``signum`` to this process inside the run's chunk number ``chunks + 1``,
+    once it has been dispatched (it has taken the neighbour list) and while it runs."""
     calls = {"n": 0}
     advance = cli.Runner.advance
 
     def interrupted(self, params, state, t_end):
         calls["n"] += 1
-        if calls["n"] > chunks:
-            os.kill(os.getpid(), signum)
-            time.sleep(1.0)  # the handler raises here, as inside a real chunk
+        if calls["n"] == chunks + 1:
+            chunk = self._chunk
+
+            def signalled(*args):
+                self._chunk = chunk  # once
+                out = chunk(*args)  # dispatched: the list is the chunk's
+                os.kill(os.getpid(), signum)
+                time.sleep(1.0)  # a handler runs here, as once the chunk is done
+                return out
+
+            self._chunk = signalled
         return advance(self, params, state, t_end)
 
     monkeypatch.setattr(cli.Runner, "advance", interrupted)
@@ -139,21 +170,25 @@ def shell_sigint():
                                              (signal.SIGINT, True)])
 def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
         tmp_path, monkeypatch, capsys, signum, reorder, shell_sigint):
-    """Interrupted between chunks: the last chunk's state is saved and resumes. With
-    ``neighbors.reorder`` the runner's list is then in cell order and the checkpoint
-    writes it by original slot: every particle within half the skin (dx/4) of its saved
-    reference position."""
+    """A signal during the third chunk: the run finishes that chunk and saves it, with
+    the neighbour list it ended with, and its resume reaches the end state of an
+    uninterrupted run bit for bit. (Raised inside a chunk, an interrupt found the list
+    given to the chunk; the saved list, rebuilt, put a resume's rebuilds at other steps.)
+    With ``neighbors.reorder`` the runner's list is then in cell order and the
+    checkpoint writes it by original slot: every particle within half the skin (dx/4)
+    of its saved reference position."""
     order = ["--set", "neighbors.reorder=true"] if reorder else []
     _interrupt_after(monkeypatch, 2, signum)
     code = _run_tg(tmp_path, "--set", "output.every_steps=1000", *order)
     assert code == 130
     err = capsys.readouterr().err
+    assert "heard: stopping at the end of this chunk" in err
     assert f"continue with: sphjax run --resume {tmp_path}" in err
     assert "Traceback" not in err
     ck = checkpoint.load(tmp_path)
-    assert int(ck.state.step) == 20  # two whole chunks of 10 steps
+    assert int(ck.state.step) == 30  # the chunk it came in, finished: 3 x 10 steps
     snaps = io.read_run(tmp_path)["snapshots"]
-    assert snaps[-1]["step"] == 20
+    assert snaps[-1]["step"] == 30
     np.testing.assert_array_equal(snaps[-1]["position"], np.asarray(ck.state.particles.position))
     moved = np.asarray(ck.state.particles.position) - ck.neighbors["reference_position"]
     moved = (moved + 0.5) % 1.0 - 0.5  # the unit periodic box
@@ -166,9 +201,67 @@ def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
     resumed = io.read_run(tmp_path)["snapshots"][-1]
     whole = io.read_run(tmp_path / "whole")["snapshots"][-1]
     assert resumed["step"] == whole["step"]
-    # float32 on the CPU: the restored list gives the same pairs, so the same numbers up
-    # to the order of summation in a rebuilt list (1e-6 m is 1e-4 dx at 16 across)
-    np.testing.assert_allclose(resumed["position"], whole["position"], atol=1e-6)
+    np.testing.assert_array_equal(resumed["position"], whole["position"])
+    np.testing.assert_array_equal(resumed["velocity"], whole["velocity"])
+
+
+def test_an_interrupt_checkpoint_is_brought_to_the_end_with_checkpoints_off(
+        tmp_path, monkeypatch, shell_sigint):
+    """``output.checkpoint_every_steps = 0``: an interrupt still writes a checkpoint; the
+    resumed run, at its end, brings it to its end state, so a later --resume (a longer
+    end_time) goes on from there (it went back to the interrupt's step, dropping and
+    recomputing the snapshots after it)."""
+    off = ["--set", "output.checkpoint_every_steps=0"]
+    _interrupt_after(monkeypatch, 1, signal.SIGINT)
+    assert _run_tg(tmp_path, *off) == 130
+    assert int(checkpoint.load(tmp_path).state.step) == 20
+    monkeypatch.undo()
+    assert cli.main(["run", "--resume", str(tmp_path), "--no-progress", *off]) == 0
+    end = io.read_run(tmp_path)["snapshots"][-1]["step"]
+    assert end > 20 and int(checkpoint.load(tmp_path).state.step) == end
+    assert _run_tg(tmp_path / "never", *off) == 0  # and a run without one writes none
+    assert not checkpoint.path_in(tmp_path / "never").exists()
+
+
+def test_a_signal_before_the_first_chunk_ends_keeps_a_resumable_run(tmp_path, monkeypatch,
+                                                                    capsys, shell_sigint):
+    """Ctrl-C during the first snapshot's write (before any chunk; compiling comes
+    next): nothing breaks off half written; the run stops after its first chunk, with a
+    checkpoint to resume (it left a run.h5 and no checkpoint, and a traceback)."""
+    write = io.RunWriter.write
+    calls = {"n": 0}
+
+    def interrupted(self, state, params):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)  # the handler runs here
+        return write(self, state, params)
+
+    monkeypatch.setattr(io.RunWriter, "write", interrupted)
+    assert _run_tg(tmp_path) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "continue with: sphjax run --resume" in err
+    assert int(checkpoint.load(tmp_path).state.step) == 10
+    monkeypatch.undo()
+    assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 0
+
+
+def test_a_signal_while_the_scene_is_built_stops_before_anything_is_written(
+        tmp_path, monkeypatch, capsys, shell_sigint):
+    prepare = cli._prepare
+
+    def interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)
+        return prepare(*args, **kwargs)
+
+    monkeypatch.setattr(cli, "_prepare", interrupted)
+    assert _run_tg(tmp_path / "run") == 130
+    assert "before the run began; nothing was written" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "run.h5").exists()
+    monkeypatch.undo()
+    assert _run_tg(tmp_path / "run") == 0  # the same command then runs: nothing to refuse
 
 
 @pytest.mark.parametrize("with_scene", [False, True])
