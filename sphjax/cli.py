@@ -70,6 +70,7 @@ def check_out(out, resume=None, overwrite: bool = False) -> list[Path]:
     continuing = resume is not None and out.exists() and \
         checkpoint_dir(resume).resolve() == out.resolve()
     held = [out / name for name in RUN_OUTPUTS if (out / name).exists()]
+    held += sorted(out.glob(f"{RUN_OUTPUTS[2]}.*"))  # the older ones kept (io.UNREADABLE)
     if held and not continuing and not overwrite:
         names = ", ".join(p.name for p in held)
         raise OutputError(f"--out {out} already holds a run ({names}); nothing was changed. "

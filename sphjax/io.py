@@ -46,6 +46,7 @@ import json
 import os
 import stat
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 from importlib import metadata
 from pathlib import Path
@@ -94,6 +95,10 @@ def _ensure_polyvertex(f, n: int):
     _put(f, "polyvertex", np.arange(n, dtype=np.int32), "1")
 
 
+#: what ``RunWriter`` renames a ``run.h5`` it cannot continue to (``.1``, ``.2``, ... after)
+UNREADABLE = "run.h5.unreadable"
+
+
 class RunWriter:
     """Append snapshots of one run to ``out_dir/run.h5`` and keep ``out_dir/run.xdmf``
     in step with it. In a run over several processes (``sphjax.sharding.initialize``)
@@ -126,8 +131,10 @@ class RunWriter:
         write_xdmf(self.path)
 
     def _continue(self, resume_step: int) -> bool:
+        if not self.path.exists():  # resumed into another --out: a new file there
+            return False
         try:
-            with h5py.File(self.path, "a") as f:
+            with h5py.File(self.path, "r+") as f:
                 snaps = f["snapshots"]
                 for name in list(snaps):
                     if int(snaps[name].attrs["step"]) > resume_step:
@@ -136,9 +143,16 @@ class RunWriter:
                     del f["failure"]
                 _ensure_polyvertex(f, int(self.scene.particles.position.shape[0]))
                 f.flush()
-        except (OSError, KeyError):
-            if self.path.exists():  # keep what is there, start a fresh file
-                self.path.replace(self.path.with_name("run.h5.unreadable"))
+        except (OSError, KeyError) as exc:  # keep what is there, start a fresh file
+            kept = self.path.with_name(UNREADABLE)
+            for k in range(1, 1000):  # never over one kept before
+                if not kept.exists():
+                    break
+                kept = self.path.with_name(f"{UNREADABLE}.{k}")
+            self.path.replace(kept)
+            warnings.warn(f"{self.path}: cannot continue it ({exc}); kept as {kept.name}, "
+                          f"and a new run.h5 holds the snapshots from step {resume_step} "
+                          "on", stacklevel=3)
             return False
         return True
 

@@ -61,6 +61,32 @@ def test_max_steps_below_one_is_refused_before_anything_is_written(tmp_path, cap
     assert not (tmp_path / "run").exists()
 
 
+def test_a_run_h5_that_cannot_be_continued_is_kept_and_said(tmp_path):
+    """Resuming where run.h5 is cut short: it is kept under a name never used before
+    (it was replaced silently, over the one kept the time before), the warning names it;
+    resuming into a fresh --out makes no such file there (it made an empty one)."""
+    run = tmp_path / "run"
+    assert _run_tg(run, "--max-steps", "10") == 0  # of the 30 to its end
+    assert cli.main(["run", "--resume", str(run), "--out", str(tmp_path / "b"),
+                     "--max-steps", "10", "--no-progress"]) == 0
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [
+        "checkpoint.npz", "run.h5", "run.xdmf"]
+    kept = []
+    for k in range(2):
+        cut = (run / "run.h5").read_bytes()[:6000]
+        (run / "run.h5").write_bytes(cut)
+        kept.append(cut)
+        with pytest.warns(UserWarning, match=r"run.h5: cannot continue it .*; kept as "
+                          rf"run.h5.unreadable{'.1' if k else ''}, and a new run.h5"):
+            assert cli.main(["run", "--resume", str(run), "--max-steps", "10",
+                             "--no-progress"]) == 0
+    assert (run / "run.h5.unreadable").read_bytes() == kept[0]
+    assert (run / "run.h5.unreadable.1").read_bytes() == kept[1]
+    assert io.read_run(run)["snapshots"][-1]["step"] == 30
+    # and both are part of the run that --out refuses without --overwrite
+    assert _run_tg(run) == 1
+
+
 def test_invalid_scene_exits_with_message(tmp_path, capsys):
     code = cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(tmp_path),
                      "--set", "fluid.nu=-1.0"])
