@@ -147,6 +147,14 @@ def _capacity(cap):
     return int(cap)
 
 
+def why_unreadable(exc: Exception) -> str:
+    """What ``np.load`` of an ``.npz`` sphjax did not write says, less its advice to
+    load pickled objects (which sphjax never writes, and which would run code)."""
+    text = str(exc)
+    return "it holds pickled objects, not arrays: not a file sphjax wrote" \
+        if "pickle" in text else text
+
+
 def load(directory: str | Path) -> Checkpoint:
     """Read a checkpoint (a run directory or the ``.npz`` itself)."""
     path = path_in(directory)
@@ -157,7 +165,8 @@ def load(directory: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: no checkpoint here (was the run started with "
                               "output.checkpoint_every_steps > 0?)") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from None
+        raise CheckpointError(f"{path}: unreadable checkpoint ({why_unreadable(exc)})"
+                              ) from None
     try:
         meta = json.loads(str(arrays.pop("meta")))
         if meta.get("format") != FORMAT:

@@ -754,6 +754,9 @@ def main(argv=None) -> int:
             print(f"sphjax: bad profile data: {err}", file=sys.stderr)
         except (ValueError, RuntimeError) as err:
             print(f"sphjax: calibrate: {err}", file=sys.stderr)
+        except OSError as err:  # --out a file, or not writable
+            print(f"sphjax: calibrate: --out {args.out}: {err.strerror or err}",
+                  file=sys.stderr)
         return 1
     if args.config is None and args.resume is None:
         parser.error("run: give a scene file, --resume DIR, or both")

@@ -154,6 +154,41 @@ def test_resumed_calibration_matches_uninterrupted(problem, twin, tmp_path):
     np.testing.assert_allclose(res.theta, expected, rtol=1e-12)
 
 
+def test_a_checkpoint_of_another_problem_is_refused_naming_what_differs(problem, twin,
+                                                                       tmp_path):
+    """More iterations of the same problem continue it (above); one that changes the
+    data, the horizon, the start values or the learning rate is refused before anything
+    runs, naming what differs (it resumed silently, mixing two objectives in the
+    history), and the checkpoint is left as it was."""
+    import shutil
+
+    out = tmp_path / "cal"
+    shutil.copytree(twin[0], out)
+    saved = (out / cal.CHECKPOINT).read_bytes()
+    other = dataclasses.replace(problem, data=dataclasses.replace(
+        problem.data, v=problem.data.v * 1.01))
+    cases = [(dict(problem=other), r"the data \(--data\) differs"),
+             (dict(problem=dataclasses.replace(problem, n_steps=N_STEPS + 2)),
+              r"the horizon \(--steps\) differs"),
+             (dict(start=dict(les_cs=0.3, les_ci=0.002)),
+              r"the start values \(--start\) differs"),
+             (dict(learning_rate=0.5), r"the learning rate \(--lr\) differs")]
+    for change, message in cases:
+        args = dict(dict(problem=problem, start=START), **change)
+        with pytest.raises(ValueError, match=rf"calibration.npz: the calibration there is "
+                           rf"of another problem \({message}\); give another --out"):
+            cal.calibrate(args.pop("problem"), NAMES, iterations=12, out=out,
+                          progress=False, **args)
+        assert (out / cal.CHECKPOINT).read_bytes() == saved
+    # a file that is no calibration checkpoint: its path, and no advice to unpickle it
+    np.save(out / "junk.npy", np.array([object()], dtype=object), allow_pickle=True)
+    (out / "junk.npy").replace(out / cal.CHECKPOINT)
+    with pytest.raises(ValueError, match=r"calibration.npz: unreadable calibration "
+                       r"checkpoint \(.*\); move it away") as err:
+        cal.calibrate(problem, NAMES, start=START, iterations=12, out=out, progress=False)
+    assert "allow_pickle" not in str(err.value)
+
+
 def _like():
     import jax.numpy as jnp
     return cal.default_optimizer().init(jnp.zeros(2))
@@ -178,6 +213,28 @@ def test_cli_calibrate_reports_bad_data(tmp_path, capsys):
                      "--out", str(tmp_path / "cal"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 1 and "unknown station 'S1'" in err and "line 2" in err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--start", "les_cs=abc"], "--start 'les_cs=abc': 'abc' is not a number"),
+    (["--start", "les_cs=-0.1"], "--start les_cs=-0.1: a fitted value must be > 0"),
+    (["--params", "rho0"], "--params: ['rho0'] have no bounds to fit within"),
+    (["--out", "FILE"], "--out FILE: File exists"),
+])
+def test_cli_calibrate_mistakes_are_one_line_naming_the_option(tmp_path, capsys, args,
+                                                                message):
+    """They were a ValueError's bare text, a guard firing in the horizon, a hint for
+    Python callers and a FileExistsError traceback."""
+    from sphjax import cli
+    data = write(tmp_path, "station,direction,r_over_D,v_over_vB\nmid,horizontal,0.1,1\n")
+    blocker = write(tmp_path, "", "a_file")
+    args = [str(blocker) if a == "FILE" else a for a in args]
+    out = [] if "--out" in args else ["--out", str(tmp_path / "cal")]
+    code = cli.main(["calibrate", str(CONFIGS / "shear_les.toml"), "--data", str(data),
+                     *out, *args, "--steps", "2", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1, err
+    assert message.replace("FILE", str(blocker)) in err[0], err
 
 
 @pytest.mark.slow

@@ -17,7 +17,10 @@ def parse_assignments(text: str | None) -> dict:
             if key.strip() not in Params._fields or not value:
                 raise ValueError(f"--start {part!r}: expected FIELD=VALUE with FIELD one of "
                                  f"{', '.join(Params._fields)}")
-            out[key.strip()] = float(value)
+            try:
+                out[key.strip()] = float(value)
+            except ValueError:
+                raise ValueError(f"--start {part!r}: {value!r} is not a number") from None
     return out
 
 
@@ -29,6 +32,18 @@ def main(args) -> int:
     unknown = [n for n in names if n not in Params._fields]
     if unknown:
         raise ValueError(f"--params: {unknown} are not Params fields")
+    from sphjax.calibrate.loop import DEFAULT_BOUNDS
+
+    unbounded = [n for n in names if n not in DEFAULT_BOUNDS]
+    if unbounded:
+        raise ValueError(f"--params: {unbounded} have no bounds to fit within; the command "
+                         f"fits {', '.join(DEFAULT_BOUNDS)} (from Python, "
+                         "calibrate(..., bounds={name: (low, high)}) fits others)")
+    start = parse_assignments(args.start)
+    for n in names:
+        if n in start and not start[n] > 0:
+            raise ValueError(f"--start {n}={start[n]:g}: a fitted value must be > 0 (the "
+                             f"fit is on its logarithm, within {DEFAULT_BOUNDS[n]})")
     stations = scene_stations(sc)
     data = read_profiles(args.data, stations.names)
     state = spin_up(sc, args.spinup_steps)
@@ -36,7 +51,7 @@ def main(args) -> int:
     print(f"{sc.name}: {sc.particles.n} particles, {len(data)} data points at "
           f"{len(set(data.station.tolist()))} station(s), horizon {args.steps} steps "
           f"after {args.spinup_steps} spin-up steps, calibrating {', '.join(names)}")
-    res = calibrate(problem, names, start=parse_assignments(args.start),
+    res = calibrate(problem, names, start=start,
                     iterations=args.iterations, learning_rate=args.lr, out=args.out,
                     progress=not args.no_progress)
     last = res.history[-1] if res.history else {}

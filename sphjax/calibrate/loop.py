@@ -9,6 +9,7 @@ import dataclasses
 import os
 import tempfile
 import time
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -79,9 +80,11 @@ class Result:
     theta: np.ndarray
 
 
-def save_state(path: Path, theta, opt_state, history: list, names: Sequence[str]):
-    """Atomic npz with theta, the optax state leaves and the history (write, then
-    rename in the same directory)."""
+def save_state(path: Path, theta, opt_state, history: list, names: Sequence[str],
+               problem: dict | None = None):
+    """Atomic npz with theta, the optax state leaves, the history and ``problem``
+    (``problem_digest``) (write, then rename in the same directory)."""
+    problem = problem or {}
     leaves = jax.tree.leaves(opt_state)
     arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
     keys = sorted({k for row in history for k in row}) if history else []
@@ -91,30 +94,87 @@ def save_state(path: Path, theta, opt_state, history: list, names: Sequence[str]
     try:
         np.savez(tmp, theta=np.asarray(theta), names=np.asarray(list(names)),
                  history=table.reshape(len(history), len(keys)),
-                 history_keys=np.asarray(keys), n_leaves=len(leaves), **arrays)
+                 history_keys=np.asarray(keys), n_leaves=len(leaves),
+                 problem_keys=np.asarray(list(problem), dtype=str),
+                 problem=np.asarray(list(problem.values()), dtype=str), **arrays)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
 
 
-def load_state(path: Path, names: Sequence[str], opt_state_like):
-    """(theta, opt_state, history) from ``save_state``; the names must match."""
-    with np.load(path) as z:
-        saved = tuple(str(n) for n in z["names"])
-        if saved != tuple(names):
-            raise ValueError(f"{path}: calibrates {saved}, this run {tuple(names)}")
-        leaves = [z[f"opt_{i}"] for i in range(int(z["n_leaves"]))]
-        keys = [str(k) for k in z["history_keys"]]
-        history = [dict(zip(keys, map(float, row), strict=True)) for row in z["history"]]
-        for row in history:
-            row["iteration"] = int(row["iteration"])
-        theta = z["theta"]
+def load_state(path: Path, names: Sequence[str], opt_state_like, problem=None):
+    """(theta, opt_state, history) from ``save_state``; the names must match, and so
+    must ``problem`` (``problem_digest``) the problem saved, where both are known."""
+    from sphjax.checkpoint import why_unreadable
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            saved = tuple(str(n) for n in z["names"])
+            if saved != tuple(names):
+                raise ValueError(f"{path}: calibrates {saved}, this run {tuple(names)}")
+            leaves = [z[f"opt_{i}"] for i in range(int(z["n_leaves"]))]
+            keys = [str(k) for k in z["history_keys"]]
+            history = [dict(zip(keys, map(float, row), strict=True)) for row in z["history"]]
+            for row in history:
+                row["iteration"] = int(row["iteration"])
+            theta = z["theta"]
+            saved_problem = {str(k): str(v) for k, v in zip(
+                z["problem_keys"], z["problem"], strict=True)} \
+                if "problem" in z.files else None  # none before they were saved
+    except (OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: unreadable calibration checkpoint ("
+                         f"{why_unreadable(exc)}); move it away to start afresh") from None
+    except ValueError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise ValueError(f"{path}: unreadable calibration checkpoint ("
+                         f"{why_unreadable(exc)}); move it away to start afresh") from None
+    differ = [part for part, value in (problem or {}).items()
+              if saved_problem is not None and saved_problem.get(part) != value]
+    if differ:
+        raise ValueError(f"{path}: the calibration there is of another problem ("
+                         f"{', '.join(differ)} differ{'s' if len(differ) == 1 else ''}); "
+                         f"give another --out, or move {path.name} away to start afresh")
     treedef = jax.tree.structure(opt_state_like)
     like = jax.tree.leaves(opt_state_like)
     opt_state = jax.tree.unflatten(treedef, [jnp.asarray(a, b.dtype)
                                              for a, b in zip(leaves, like, strict=True)])
     return jnp.asarray(theta), opt_state, history
+
+
+def problem_digest(problem: Problem, start: dict | None, learning_rate: float,
+                   optimizer=None) -> dict[str, str]:
+    """What a calibration's checkpoint resumes only into, by part (a short digest each,
+    named as ``sphjax calibrate`` sets it): the scene (its config, less where outputs go
+    and how the run is split), the data, the horizon, its start state (after the
+    spin-up), the start values and the learning rate. Not the iterations (more of them
+    continue a calibration) or the checkpointing of the horizon."""
+    import hashlib
+    import json
+
+    def digest(*parts) -> str:
+        h = hashlib.sha256()
+        for part in parts:
+            h.update(part.encode() if isinstance(part, str) else
+                     np.ascontiguousarray(np.asarray(part)).tobytes())
+        return h.hexdigest()[:16]
+
+    cfg = {k: v for k, v in problem.scene.config.items() if k != "output"}
+    cfg["run"] = {k: v for k, v in cfg.get("run", {}).items()
+                  if k not in ("devices", "chunk_steps")}
+    d, p = problem.data, problem.state.particles
+    data = () if d is None else (json.dumps(list(d.names)), d.station, d.direction, d.r,
+                                 d.v, *(() if d.vrms is None else (d.vrms,)))
+    return {
+        "the scene (its file, --set)": digest(json.dumps(cfg, sort_keys=True, default=str)),
+        "the data (--data)": digest(*data),
+        "the horizon (--steps)": f"{problem.n_steps} steps, rms weight {problem.rms_weight}",
+        "the start state (--spinup-steps)": digest(p.position, p.velocity, p.density),
+        "the start values (--start)": json.dumps(sorted((start or {}).items()), default=float),
+        "the learning rate (--lr)": repr(float(learning_rate)) if optimizer is None
+        else "an optimiser of the caller's",
+    }
 
 
 def default_optimizer(learning_rate: float = 0.15, decay: float = 0.85):
@@ -190,8 +250,9 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
     names = tuple(names)
     opt = optimizer or default_optimizer(learning_rate)
     out = None if out is None else Path(out)
+    digest = problem_digest(problem, start, learning_rate, optimizer)
     base, (lo, hi), theta, opt_state, history = _start(problem, names, start, bounds, opt,
-                                                       out, resume)
+                                                       out, resume, digest)
     value_and_grad = problem.value_and_grad(names)
     target = jnp.asarray(problem.data.v)
 
@@ -221,7 +282,7 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
             f"{n}={values[k]:.5g}" for k, n in enumerate(names)))
         theta, opt_state = update(theta, g, opt_state)
         if out is not None:
-            save_state(out / CHECKPOINT, theta, opt_state, history, names)
+            save_state(out / CHECKPOINT, theta, opt_state, history, names, digest)
     bar.close()
     if out is not None and history:
         write_history(out, history, names)
@@ -230,7 +291,7 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
 
 
 def _start(problem: Problem, names: tuple, start: dict | None, bounds: dict | None, opt,
-           out: Path | None, resume: bool):
+           out: Path | None, resume: bool, digest: dict | None = None):
     """Where ``calibrate`` starts: (base params, (lower, upper) log bounds, theta,
     optimiser state, history), from the scene's parameters updated by ``start`` or from
     ``out``'s checkpoint (``resume``); creates ``out``."""
@@ -245,7 +306,8 @@ def _start(problem: Problem, names: tuple, start: dict | None, bounds: dict | No
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         if resume and (out / CHECKPOINT).exists():
-            theta, opt_state, history = load_state(out / CHECKPOINT, names, opt_state)
+            theta, opt_state, history = load_state(out / CHECKPOINT, names, opt_state,
+                                                   digest)
     return base, (lo, hi), theta, opt_state, history
 
 
