@@ -358,7 +358,29 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
     resume), its start state and its ``Runner`` (over ``devices``, else the scene's
     ``run.devices``). Returns (scene, checkpoint or None, state, overrides to store,
     runner, the earlier outputs ``--overwrite`` replaces)."""
+    made = _missing_above(Path(out))
     replaced = check_out(out, resume, overwrite)
+    try:
+        return _prepare_in(path, out, overrides, resume, devices, replaced)
+    except BaseException:  # nothing was written: leave no empty --out behind
+        for folder in made:
+            try:
+                folder.rmdir()  # only an empty one
+            except OSError:
+                break
+        raise
+
+
+def _missing_above(path: Path) -> list[Path]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def _prepare_in(path, out, overrides, resume, devices, replaced):
     if resume is None:
         cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
         _size_check(cfg)
@@ -503,6 +525,10 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
+    if resume is not None and float(state.time) >= float(t_end) and lead:
+        print(f"nothing to run: the checkpoint is at t = {float(state.time):.6g} s, at or "
+              f"past time.end_time = {float(t_end):.6g} s (--set time.end_time=T with a "
+              "later T goes on)", file=sys.stderr)
     runner.check_split(state, resumed=resume is not None,  # before the progress bar
                        config=sc.config)
     first_step = int(state.step)

@@ -440,6 +440,9 @@ def _check_consistency(cfg: dict, raw: dict):
         if v is not None and len(v) != dim:
             raise ConfigError(f"{section}.{name}: needs {dim} components (dimension = {dim}), "
                               f"got {len(v)}")
+    size = cfg["geometry"]["size"]
+    if size is not None and not all(s > 0 for s in size):
+        raise ConfigError(f"geometry.size: {size}; accepted: side lengths > 0 (m)")
     if geom in ("channel", "tank", "channel_open") and dim != 2:
         raise ConfigError(f"scene.dimension: geometry '{geom}' is 2D only (got {dim})")
     if geom in ("pipe", "pipe_bend", "pipe_periodic") and dim != 3:

@@ -94,6 +94,29 @@ def test_invalid_scene_exits_with_message(tmp_path, capsys):
     assert "fluid.nu: must be >= 0" in capsys.readouterr().err
 
 
+def test_a_run_that_cannot_start_leaves_no_empty_out_behind(tmp_path, capsys):
+    """An invalid scene, a checkpoint that is not there: nothing to write, and the --out
+    folders it made for the check are gone again (one there before stays)."""
+    out = tmp_path / "new" / "deeper"
+    code = cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(out),
+                     "--set", "fluid.nu=-1.0"])
+    assert code == 1 and not (tmp_path / "new").exists()
+    assert cli.main(["run", "--resume", str(tmp_path / "nothere"), "--out", str(out)]) == 1
+    assert "no checkpoint here" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists() and not (tmp_path / "nothere").exists()
+    assert cli.main(["run", str(CONFIGS / "taylor_green.toml"), "--out", str(tmp_path),
+                     "--set", "fluid.nu=-1.0"]) == 1
+    assert tmp_path.is_dir()
+
+
+def test_a_resume_already_at_its_end_says_so(tmp_path, capsys):
+    assert _run_tg(tmp_path) == 0
+    capsys.readouterr()
+    assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 0
+    assert "nothing to run: the checkpoint is at t = 0.1 s, at or past time.end_time = " \
+        "0.1 s" in capsys.readouterr().err
+
+
 def test_open_channel_runs_from_the_cli_and_records_fluxes(tmp_path):
     code = cli.main(["run", str(CONFIGS / "channel_open.toml"), "--out", str(tmp_path),
                      "--set", "geometry.length=1.0", "--set", "geometry.resolution=8",

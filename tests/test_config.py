@@ -138,6 +138,8 @@ def test_shipped_configs_are_valid(name):
     ("taylor_green", 'scene.effects="viscosity"', "scene.effects: expected list"),
     ("taylor_green", "scene.effects=[1, 2]", "scene.effects: entries must be strings"),
     ("taylor_green", "geometry.size=[1.0, \"a\"]", "geometry.size: entries must be numbers"),
+    ("taylor_green", "geometry.size=[1.0, -1.0]", "geometry.size: [1.0, -1.0]; accepted: side "
+     "lengths > 0"),
     ("taylor_green", "time.end_time=0.0", "time.end_time: must be > 0"),
     ("taylor_green", "time.end_time=inf", "time.end_time: must be finite"),
     ("taylor_green", "initial.jitter=0.9", "initial.jitter: must be <= 0.45"),
