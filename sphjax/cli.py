@@ -118,8 +118,9 @@ class _Signals:
     callback that ignores exceptions (XLA's garbage-collection hook), would break the
     first writes (a run with no checkpoint), and would leave other processes waiting at
     a collective. Python runs a handler only between chunks anyway: it waits while XLA
-    runs one. A second signal stops the process at once (its default action), saving
-    nothing beyond the last checkpoint."""
+    runs one, and signals meanwhile count as one. A second signal after the first was
+    heard (its message) stops the process at once (its default action), saving nothing
+    beyond the last checkpoint."""
 
     def __init__(self):
         self.heard = None
@@ -131,9 +132,11 @@ class _Signals:
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
         self.heard = signum
-        print(f"\nsphjax: {signal.Signals(signum).name} heard: stopping at the end of this "
-              "chunk, which is then saved (a second one stops at once, saving nothing "
-              "since the last checkpoint)", file=sys.stderr, flush=True)
+        # os.write: a print here could land inside another write to stderr (the bar's)
+        os.write(2, f"\nsphjax: {signal.Signals(signum).name} heard: the run stops at the end "
+                 "of the chunk in progress and saves it (before anything is written, while "
+                 "the scene is built); a second signal now stops it at once, saving nothing "
+                 "since the last checkpoint\n".encode())
 
     def check(self) -> None:
         from sphjax import sharding
@@ -358,29 +361,7 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
     resume), its start state and its ``Runner`` (over ``devices``, else the scene's
     ``run.devices``). Returns (scene, checkpoint or None, state, overrides to store,
     runner, the earlier outputs ``--overwrite`` replaces)."""
-    made = _missing_above(Path(out))
     replaced = check_out(out, resume, overwrite)
-    try:
-        return _prepare_in(path, out, overrides, resume, devices, replaced)
-    except BaseException:  # nothing was written: leave no empty --out behind
-        for folder in made:
-            try:
-                folder.rmdir()  # only an empty one
-            except OSError:
-                break
-        raise
-
-
-def _missing_above(path: Path) -> list[Path]:
-    """``path`` and those of its parents that do not exist yet, deepest first."""
-    missing = []
-    while not path.exists() and path != path.parent:
-        missing.append(path)
-        path = path.parent
-    return missing
-
-
-def _prepare_in(path, out, overrides, resume, devices, replaced):
     if resume is None:
         cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
         _size_check(cfg)
@@ -397,6 +378,26 @@ def _prepare_in(path, out, overrides, resume, devices, replaced):
     if resume is None:
         _tell_even_reservoir(cfg, sc)
     return sc, ck, state, stored_overrides, runner, replaced
+
+
+def _missing_above(path: Path) -> list[Path]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def _remove_empty(folders) -> None:
+    """Remove ``folders`` (deepest first) while they are empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()  # only an empty one; another process may have removed it
+        except FileNotFoundError:
+            continue
+        except OSError:
+            break
 
 
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
@@ -463,12 +464,18 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
                signals: _Signals, distributed: bool = False) -> int:
     together = _Together(distributed)
     out = out if out is not None else checkpoint_dir(resume)
-    prepared = together(_prepare, path, out, overrides, resume, overwrite,
-                        devices="all" if distributed else None,
-                        other="another process of this run could not start, nothing was "
-                              "written")
-    signals.check()  # a signal while the scene was built: stop before writing
+    made = _missing_above(Path(out))  # what the --out check makes
+    try:
+        prepared = together(_prepare, path, out, overrides, resume, overwrite,
+                            devices="all" if distributed else None,
+                            other="another process of this run could not start, nothing "
+                                  "was written")
+        signals.check()  # a signal while the scene was built: stop before writing
+    except BaseException:  # nothing was written: leave no empty --out behind
+        _remove_empty(made)
+        raise
     sc, ck, state, stored_overrides, runner, replaced = prepared
+    import jax.numpy as jnp
     from tqdm import tqdm
 
     from sphjax import checkpoint, io, sharding
@@ -525,7 +532,8 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
 
     t_end = sc.end_time
     _announce(sc, state, resumed=resume is not None, mesh=runner.mesh)
-    if resume is not None and float(state.time) >= float(t_end) and lead:
+    t_stop = float(jnp.asarray(t_end, state.time.dtype))  # as Runner.run compares
+    if resume is not None and float(state.time) >= t_stop and lead:
         print(f"nothing to run: the checkpoint is at t = {float(state.time):.6g} s, at or "
               f"past time.end_time = {float(t_end):.6g} s (--set time.end_time=T with a "
               "later T goes on)", file=sys.stderr)
@@ -556,7 +564,9 @@ def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
         if ck_every and step // ck_every > last["step"] // ck_every:
             save_checkpoint(s)
         last["step"] = step
-        signals.check()  # a signal (any process heard) stops the run here
+        done = t >= t_stop or (max_steps is not None and step - first_step >= max_steps)
+        if not done:  # the same on every process
+            signals.check()  # a signal (any process heard) stops the run here
 
     stop_ticker = threading.Event()
     if progress and lead:

@@ -99,6 +99,19 @@ def _ensure_polyvertex(f, n: int):
 UNREADABLE = "run.h5.unreadable"
 
 
+class RunFileBusy(OSError):
+    """``run.h5`` reads whole but cannot be opened to write (another program holds it)."""
+
+
+def _readable(path: Path) -> bool:
+    """Whether ``path`` opens read-only, without a lock, as a run file."""
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            return "snapshots" in f
+    except (OSError, KeyError, ValueError):
+        return False
+
+
 class RunWriter:
     """Append snapshots of one run to ``out_dir/run.h5`` and keep ``out_dir/run.xdmf``
     in step with it. In a run over several processes (``sphjax.sharding.initialize``)
@@ -144,6 +157,10 @@ class RunWriter:
                 _ensure_polyvertex(f, int(self.scene.particles.position.shape[0]))
                 f.flush()
         except (OSError, KeyError) as exc:  # keep what is there, start a fresh file
+            if _readable(self.path):  # whole, but another program holds it open
+                raise RunFileBusy(f"{self.path}: cannot open it to continue ({exc}); is it "
+                                  "open in another program (ParaView, a notebook, sphjax "
+                                  "plot)? Close it and resume again") from None
             kept = self.path.with_name(UNREADABLE)
             for k in range(1, 1000):  # never over one kept before
                 if not kept.exists():

@@ -41,7 +41,7 @@ def test_failed_run_saves_last_good_state_and_exits_nonzero(tmp_path):
 
 def test_failed_run_names_a_checkpoint_only_where_there_is_one(tmp_path, capsys):
     """The guard fires in the first chunk, before any checkpoint: the message names
-    none (it named one that did not exist); a later failure names the one kept."""
+    none (it named one that did not exist)."""
     argv = ["run", str(CONFIGS / "taylor_green.toml"), "--set", "geometry.resolution=16",
             "--set", "run.chunk_steps=10", "--no-progress"]
     assert cli.main([*argv, "--out", str(tmp_path / "a"), "--set", "time.dt_floor=1.0"]) == 2
@@ -85,6 +85,32 @@ def test_a_run_h5_that_cannot_be_continued_is_kept_and_said(tmp_path):
     assert io.read_run(run)["snapshots"][-1]["step"] == 30
     # and both are part of the run that --out refuses without --overwrite
     assert _run_tg(run) == 1
+
+
+def test_a_run_h5_another_program_holds_is_left_as_it_is(tmp_path, capsys):
+    """A whole run.h5 that another process holds open (a viewer): the resume stops,
+    saying so, and renames nothing (it was kept as unreadable and a new one begun)."""
+    import subprocess
+    import sys
+
+    assert _run_tg(tmp_path, "--max-steps", "10") == 0
+    before = (tmp_path / "run.h5").read_bytes()
+    holder = subprocess.Popen([sys.executable, "-c", "import h5py, sys, time; f = h5py.File("
+                               "sys.argv[1], 'r'); print('open', flush=True); time.sleep(60)",
+                               str(tmp_path / "run.h5")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        capsys.readouterr()
+        assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 1
+        err = capsys.readouterr().err
+        assert "is it open in another program" in err and "run.h5" in err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.npz", "run.h5",
+                                                          "run.xdmf"]
+    assert (tmp_path / "run.h5").read_bytes() == before
+    assert cli.main(["run", "--resume", str(tmp_path), "--no-progress"]) == 0
 
 
 def test_invalid_scene_exits_with_message(tmp_path, capsys):
@@ -218,26 +244,28 @@ def shell_sigint():
 @pytest.mark.parametrize("signum, reorder", [(signal.SIGINT, False), (signal.SIGTERM, False),
                                              (signal.SIGINT, True)])
 def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
-        tmp_path, monkeypatch, capsys, signum, reorder, shell_sigint):
-    """A signal during the third chunk: the run finishes that chunk and saves it, with
-    the neighbour list it ended with, and its resume reaches the end state of an
-    uninterrupted run bit for bit. (Raised inside a chunk, an interrupt found the list
+        tmp_path, monkeypatch, capfd, signum, reorder, shell_sigint):
+    """A signal during the second chunk of three: the run finishes that chunk and saves
+    it, with the neighbour list it ended with, and its resume reaches the end state of an
+    uninterrupted run bit for bit (in cell order, to round-off). (Raised inside a chunk,
+    an interrupt found the list
     given to the chunk; the saved list, rebuilt, put a resume's rebuilds at other steps.)
     With ``neighbors.reorder`` the runner's list is then in cell order and the
     checkpoint writes it by original slot: every particle within half the skin (dx/4)
     of its saved reference position."""
     order = ["--set", "neighbors.reorder=true"] if reorder else []
-    _interrupt_after(monkeypatch, 2, signum)
+    _interrupt_after(monkeypatch, 1, signum)
     code = _run_tg(tmp_path, "--set", "output.every_steps=1000", *order)
     assert code == 130
-    err = capsys.readouterr().err
-    assert "heard: stopping at the end of this chunk" in err
+    err = capfd.readouterr().err  # the handler writes to the file descriptor
+    assert "INT heard: the run stops at the end of the chunk in progress" in err \
+        or "TERM heard: the run stops at the end of the chunk in progress" in err
     assert f"continue with: sphjax run --resume {tmp_path}" in err
     assert "Traceback" not in err
     ck = checkpoint.load(tmp_path)
-    assert int(ck.state.step) == 30  # the chunk it came in, finished: 3 x 10 steps
+    assert int(ck.state.step) == 20  # the chunk it came in, finished: 2 x 10 steps
     snaps = io.read_run(tmp_path)["snapshots"]
-    assert snaps[-1]["step"] == 30
+    assert snaps[-1]["step"] == 20
     np.testing.assert_array_equal(snaps[-1]["position"], np.asarray(ck.state.particles.position))
     moved = np.asarray(ck.state.particles.position) - ck.neighbors["reference_position"]
     moved = (moved + 0.5) % 1.0 - 0.5  # the unit periodic box
@@ -249,9 +277,13 @@ def test_interrupt_keeps_the_last_good_state_and_says_how_to_resume(
     assert _run_tg(tmp_path / "whole", *order) == 0
     resumed = io.read_run(tmp_path)["snapshots"][-1]
     whole = io.read_run(tmp_path / "whole")["snapshots"][-1]
-    assert resumed["step"] == whole["step"]
-    np.testing.assert_array_equal(resumed["position"], whole["position"])
-    np.testing.assert_array_equal(resumed["velocity"], whole["velocity"])
+    assert resumed["step"] == whole["step"] > 20  # steps after the resume
+    if not reorder:
+        np.testing.assert_array_equal(resumed["position"], whole["position"])
+        np.testing.assert_array_equal(resumed["velocity"], whole["velocity"])
+    else:  # the resume enters the cell order afresh: the same pairs, summed in another
+        # order (neighbors.reorder: results equal to round-off); 1e-6 m is 1e-4 dx here
+        np.testing.assert_allclose(resumed["position"], whole["position"], atol=1e-6)
 
 
 def test_an_interrupt_checkpoint_is_brought_to_the_end_with_checkpoints_off(
@@ -270,6 +302,17 @@ def test_an_interrupt_checkpoint_is_brought_to_the_end_with_checkpoints_off(
     assert end > 20 and int(checkpoint.load(tmp_path).state.step) == end
     assert _run_tg(tmp_path / "never", *off) == 0  # and a run without one writes none
     assert not checkpoint.path_in(tmp_path / "never").exists()
+
+
+def test_a_signal_in_the_last_chunk_lets_the_run_finish(tmp_path, monkeypatch, capfd,
+                                                       shell_sigint):
+    """The chunk in progress is the run's last: it ends done (status 0), not as
+    interrupted with a resume to make."""
+    _interrupt_after(monkeypatch, 2, signal.SIGINT)  # 3 chunks of 10 steps to t = 0.1
+    assert _run_tg(tmp_path) == 0
+    err = capfd.readouterr().err
+    assert "SIGINT heard" in err and "continue with" not in err
+    assert io.read_run(tmp_path)["snapshots"][-1]["step"] == 30
 
 
 def test_a_signal_before_the_first_chunk_ends_keeps_a_resumable_run(tmp_path, monkeypatch,
@@ -308,7 +351,7 @@ def test_a_signal_while_the_scene_is_built_stops_before_anything_is_written(
     monkeypatch.setattr(cli, "_prepare", interrupted)
     assert _run_tg(tmp_path / "run") == 130
     assert "before the run began; nothing was written" in capsys.readouterr().err
-    assert not (tmp_path / "run" / "run.h5").exists()
+    assert not (tmp_path / "run").exists()  # the folder the --out check made, too
     monkeypatch.undo()
     assert _run_tg(tmp_path / "run") == 0  # the same command then runs: nothing to refuse
 

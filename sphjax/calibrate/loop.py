@@ -130,8 +130,8 @@ def load_state(path: Path, names: Sequence[str], opt_state_like, problem=None):
             raise
         raise ValueError(f"{path}: unreadable calibration checkpoint ("
                          f"{why_unreadable(exc)}); move it away to start afresh") from None
-    differ = [part for part, value in (problem or {}).items()
-              if saved_problem is not None and saved_problem.get(part) != value]
+    differ = [part for part, value in (problem or {}).items()  # the parts both record
+              if part in (saved_problem or {}) and saved_problem[part] != value]
     if differ:
         raise ValueError(f"{path}: the calibration there is of another problem ("
                          f"{', '.join(differ)} differ{'s' if len(differ) == 1 else ''}); "
@@ -147,9 +147,9 @@ def problem_digest(problem: Problem, start: dict | None, learning_rate: float,
                    optimizer=None) -> dict[str, str]:
     """What a calibration's checkpoint resumes only into, by part (a short digest each,
     named as ``sphjax calibrate`` sets it): the scene (its config, less where outputs go
-    and how the run is split), the data, the horizon, its start state (after the
-    spin-up), the start values and the learning rate. Not the iterations (more of them
-    continue a calibration) or the checkpointing of the horizon."""
+    and how the run is split), the data, the horizon, its start state (the step it
+    starts at: the spin-up), the start values and the learning rate. Not the iterations
+    (more of them continue a calibration) or the checkpointing of the horizon."""
     import hashlib
     import json
 
@@ -163,14 +163,15 @@ def problem_digest(problem: Problem, start: dict | None, learning_rate: float,
     cfg = {k: v for k, v in problem.scene.config.items() if k != "output"}
     cfg["run"] = {k: v for k, v in cfg.get("run", {}).items()
                   if k not in ("devices", "chunk_steps")}
-    d, p = problem.data, problem.state.particles
+    d = problem.data
     data = () if d is None else (json.dumps(list(d.names)), d.station, d.direction, d.r,
                                  d.v, *(() if d.vrms is None else (d.vrms,)))
     return {
         "the scene (its file, --set)": digest(json.dumps(cfg, sort_keys=True, default=str)),
         "the data (--data)": digest(*data),
         "the horizon (--steps)": f"{problem.n_steps} steps, rms weight {problem.rms_weight}",
-        "the start state (--spinup-steps)": digest(p.position, p.velocity, p.density),
+        # its step, not its bits: a spin-up's round-off follows the devices it ran on
+        "the start state (--spinup-steps)": f"step {int(problem.state.step)}",
         "the start values (--start)": json.dumps(sorted((start or {}).items()), default=float),
         "the learning rate (--lr)": repr(float(learning_rate)) if optimizer is None
         else "an optimiser of the caller's",
