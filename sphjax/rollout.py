@@ -92,7 +92,9 @@ def check_wall_rows(spec: Spec, particles) -> None:
     """``Spec.wall_rows``: the rates give the last slots wall treatment only, so they must
     hold walls (``Scene`` puts them there; a permuted state would be silently wrong)."""
     if spec.wall_rows:
-        tail = np.asarray(particles.kind)[particles.n - spec.wall_rows:]  # on the host
+        # sliced on the host: a jax slice of a state closed over by a traced function
+        # (calibration's) would be staged into the trace
+        tail = np.asarray(particles.kind)[particles.n - spec.wall_rows:]
         if not np.all(tail == Kind.WALL):
             raise ValueError(f"Spec.wall_rows = {spec.wall_rows}, but the last "
                              f"{spec.wall_rows} particle slots are not all walls: keep "
@@ -107,8 +109,7 @@ def check_wall_rows(spec: Spec, particles) -> None:
 
 def walls_move_alike(spec: Spec, particles) -> bool:
     """Whether the wall particles (the last ``Spec.wall_rows`` slots) all have one velocity."""
-    v = np.asarray(particles.velocity)[particles.n - spec.wall_rows:]  # (a slice
-    # of a jax array inside a trace, as calibration's, would be traced)
+    v = np.asarray(particles.velocity)[particles.n - spec.wall_rows:]  # on the host too
     return bool(np.all(v == v[:1]))
 
 
@@ -260,8 +261,7 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     ...     return 0.5 * jnp.sum(end.particles.mass * jnp.sum(v**2, -1))
     >>> dke_dnu = jax.grad(kinetic_energy)(scene.params.nu)
     """
-    if not any(isinstance(a, jax.core.Tracer) for a in  # a concrete state (calibration
-               (state.particles.kind, state.particles.velocity)):  # traces its kinds)
+    if not isinstance(state.particles.velocity, jax.core.Tracer):  # a concrete state
         check_wall_rows(spec, state.particles)
     step = make_step(spec, neighbor_fn)
     t_end = jnp.asarray(t_end, state.time.dtype)

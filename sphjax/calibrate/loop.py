@@ -111,8 +111,6 @@ def load_state(path: Path, names: Sequence[str], opt_state_like, problem=None):
     try:
         with np.load(path, allow_pickle=False) as z:
             saved = tuple(str(n) for n in z["names"])
-            if saved != tuple(names):
-                raise ValueError(f"{path}: calibrates {saved}, this run {tuple(names)}")
             leaves = [z[f"opt_{i}"] for i in range(int(z["n_leaves"]))]
             keys = [str(k) for k in z["history_keys"]]
             history = [dict(zip(keys, map(float, row), strict=True)) for row in z["history"]]
@@ -122,14 +120,11 @@ def load_state(path: Path, names: Sequence[str], opt_state_like, problem=None):
             saved_problem = {str(k): str(v) for k, v in zip(
                 z["problem_keys"], z["problem"], strict=True)} \
                 if "problem" in z.files else None  # none before they were saved
-    except (OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise ValueError(f"{path}: unreadable calibration checkpoint ("
                          f"{why_unreadable(exc)}); move it away to start afresh") from None
-    except ValueError as exc:
-        if str(exc).startswith(str(path)):
-            raise
-        raise ValueError(f"{path}: unreadable calibration checkpoint ("
-                         f"{why_unreadable(exc)}); move it away to start afresh") from None
+    if saved != tuple(names):
+        raise ValueError(f"{path}: calibrates {saved}, this run {tuple(names)}")
     differ = [part for part, value in (problem or {}).items()  # the parts both record
               if part in (saved_problem or {}) and saved_problem[part] != value]
     if differ:
