@@ -41,6 +41,7 @@ with the "XDMF Reader" (Xdmf3ReaderS or Xdmf3ReaderT).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -315,7 +316,75 @@ def _h5_path(path: str | Path) -> Path:
     return path / "run.h5" if path.is_dir() else path
 
 
+class RunFileError(ValueError):
+    """A run file that is missing, is not HDF5, is cut short, or lacks what ``sphjax run``
+    writes. The message is one line naming the file."""
+
+
+#: what a snapshot group needs to be read (``mass`` is optional: files written before it
+#: was have none)
+SNAPSHOT_DATASETS = ("position", "velocity", "density", "pressure", "kind")
+SNAPSHOT_ATTRS = ("time", "step")
+ROOT_ATTRS = ("config", "dx", "h", "dim")
+
+
+def _why_not_open(err: OSError) -> str:
+    """h5py's reason for not opening a file, in words a user can act on."""
+    text = str(err)
+    if "file signature not found" in text:
+        return "not an HDF5 file"
+    if "truncated file" in text:
+        return ("cut short (a copy not finished, or a disk that filled while it was "
+                "written?)")
+    if "lock" in text:
+        return ("held open by another program (a run still writing it? Wait for it, or "
+                "close the program)")
+    inner = text[text.find("(") + 1:text.rfind(")")] if "(" in text else text
+    return inner or type(err).__name__
+
+
+@contextlib.contextmanager
+def _open_run(path: str | Path):
+    """``path`` (a run directory or its ``run.h5``) open read-only, with its root checked:
+    every failure to read it is a ``RunFileError`` naming the file and what is wrong."""
+    given = Path(path)
+    path = _h5_path(given)
+    if not path.exists():
+        where = (f"{given}: no run.h5 in this directory" if given.is_dir() else
+                 f"{path}: no such file")
+        raise RunFileError(f"{where} (give a directory `sphjax run --out` wrote, or its "
+                           "run.h5)")
+    if path.is_dir():
+        raise RunFileError(f"{path}: a directory, not a run file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise RunFileError(f"{path}: unreadable: {_why_not_open(err)}") from None
+    with f:
+        missing = [a for a in ROOT_ATTRS if a not in f.attrs]
+        missing = ([f"root attribute{'s' * (len(missing) > 1)} "
+                    + ", ".join(map(repr, missing))] if missing else [])
+        if "snapshots" not in f:
+            missing.append("group 'snapshots'")
+        if missing:
+            raise RunFileError(f"{path}: not a run file sphjax wrote (no "
+                               f"{' and no '.join(missing)})")
+        try:
+            yield f
+        except (KeyError, json.JSONDecodeError) as err:
+            raise RunFileError(f"{path}: damaged run file ({err})") from None
+
+
+def _check_snapshot(g) -> None:
+    missing = ([f"dataset {k!r}" for k in SNAPSHOT_DATASETS if k not in g]
+               + [f"attribute {k!r}" for k in SNAPSHOT_ATTRS if k not in g.attrs])
+    if missing:
+        raise RunFileError(f"{g.file.filename}: snapshot {g.name} is incomplete (no "
+                           f"{', '.join(missing)})")
+
+
 def _snapshot(g) -> dict:
+    _check_snapshot(g)
     snap = {k: g[k][()] for k in g if k not in DERIVED}
     snap.update(time=float(g.attrs["time"]), step=int(g.attrs["step"]),
                 mass_in=float(g.attrs.get("mass_in", 0.0)),
@@ -325,40 +394,46 @@ def _snapshot(g) -> dict:
 
 def snapshot_index(path: str | Path) -> list[dict]:
     """[dict(name, time, step)] of a run's snapshots in step order, without their data."""
-    with h5py.File(_h5_path(path), "r") as f:
+    with _open_run(path) as f:
         snaps = f["snapshots"]
+        for k in snaps:
+            _check_snapshot(snaps[k])
         return [dict(name=k, time=float(snaps[k].attrs["time"]),
                      step=int(snaps[k].attrs["step"])) for k in sorted(snaps)]
 
 
 def read_snapshot(path: str | Path, name: str) -> dict:
     """One snapshot (``name`` as in ``snapshot_index``), as in ``read_run``."""
-    with h5py.File(_h5_path(path), "r") as f:
+    with _open_run(path) as f:
+        if name not in f["snapshots"]:
+            raise RunFileError(f"{f.filename}: no snapshot {name!r} (it has "
+                               f"{len(f['snapshots'])}: see io.snapshot_index)")
         return _snapshot(f["snapshots"][name])
 
 
 def read_attrs(path: str | Path) -> dict:
     """The root attributes of a run file: {'config', 'dx', 'h', 'dim'} (no snapshots)."""
-    with h5py.File(_h5_path(path), "r") as f:
+    with _open_run(path) as f:
         return {"config": json.loads(f.attrs["config"]), "dx": float(f.attrs["dx"]),
                 "h": float(f.attrs["h"]), "dim": int(f.attrs["dim"])}
 
 
 def read_diagnostics(path: str | Path) -> dict | None:
     """The ``/diagnostics`` group as in ``read_run`` (None without one), no snapshots."""
-    with h5py.File(_h5_path(path), "r") as f:
+    with _open_run(path) as f:
         return _read_diagnostics(f)
 
 
 def read_run(path: str | Path) -> dict:
     """Load a run file: {'config', 'versions', 'snapshots': [dict(time, step, position,
     velocity, density, pressure, kind, mass, ...)], 'failure', 'diagnostics'} (``mass``
-    is absent in files written before it was; units in the module docstring)."""
-    with h5py.File(_h5_path(path), "r") as f:
+    is absent in files written before it was; units in the module docstring). A file that
+    cannot be read is a ``RunFileError`` (a ``ValueError``) naming it and what is wrong."""
+    with _open_run(path) as f:
         snaps = [_snapshot(f["snapshots"][name]) for name in sorted(f["snapshots"])]
         return {
             "config": json.loads(f.attrs["config"]),
-            "versions": json.loads(f.attrs["versions"]),
+            "versions": json.loads(f.attrs.get("versions", "{}")),
             "snapshots": snaps,
             "failure": f["failure"].attrs["report"] if "failure" in f else None,
             "diagnostics": _read_diagnostics(f),

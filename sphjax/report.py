@@ -323,8 +323,10 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
                  out: str | Path | None = None, snapshots=None) -> Path:
     """Write the particle figures of ``snapshots`` (see ``select_snapshots``) and, for a
     bend run, profiles.csv, the station figures and summary.md; for any other run a
-    short summary.md. Returns the report directory."""
+    short summary.md. Returns the report directory. A run file that cannot be read is an
+    ``io.RunFileError``, raised before anything is written."""
     out = _report_dir(run_dir, out)
+    io.snapshot_index(run_dir)  # every snapshot complete, before the report directory
     if io.read_diagnostics(run_dir) is None:
         if data_path:
             raise ValueError(f"{run_dir}: --data needs a bend run (this run has no "

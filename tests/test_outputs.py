@@ -163,6 +163,50 @@ def test_plot_draws_particles_of_a_run_without_diagnostics(tg_run, tmp_path, cap
     assert "needs a bend run" in capsys.readouterr().err
 
 
+def _not_hdf5(path):
+    path.write_text("station,direction\n")
+
+
+def _cut_short(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _no_root_attributes(path):
+    with h5py.File(path, "a") as f:
+        for a in list(f.attrs):
+            del f.attrs[a]
+
+
+def _snapshot_without_positions(path):
+    with h5py.File(path, "a") as f:
+        del f["snapshots/00000010/position"]
+
+
+@pytest.mark.parametrize("damage, says", [
+    (None, "no run.h5 in this directory"),
+    (_not_hdf5, "unreadable: not an HDF5 file"),
+    (_cut_short, "unreadable: cut short"),
+    (_no_root_attributes, "not a run file sphjax wrote (no root attributes 'config', 'dx'"),
+    (_snapshot_without_positions,
+     "snapshot /snapshots/00000010 is incomplete (no dataset 'position')"),
+])
+def test_plot_of_a_damaged_run_file_is_one_line_naming_it(tg_run, tmp_path, capsys, damage,
+                                                          says):
+    run = tmp_path / "run"
+    run.mkdir()
+    if damage is not None:
+        shutil.copy(tg_run / "run.h5", run / "run.h5")
+        damage(run / "run.h5")
+    assert cli.main(["plot", str(run)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"sphjax plot: {run}") and says in err, err
+    assert len(err.splitlines()) == 1
+    assert not (run / "report").exists()  # nothing written for a file that cannot be read
+    if damage is not None:
+        with pytest.raises(io.RunFileError, match="run.h5"):
+            io.read_run(run)
+
+
 def test_select_snapshots():
     from sphjax.report import select_snapshots
 
