@@ -336,7 +336,7 @@ def _why_not_open(err: OSError) -> str:
     if "truncated file" in text:
         return ("cut short (a copy not finished, or a disk that filled while it was "
                 "written?)")
-    if "lock" in text:
+    if "unable to lock file" in text:
         return ("held open by another program (a run still writing it? Wait for it, or "
                 "close the program)")
     inner = text[text.find("(") + 1:text.rfind(")")] if "(" in text else text

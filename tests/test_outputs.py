@@ -3,6 +3,8 @@ every dataset, particle masses, and ``sphjax plot`` on a run that is not a bend.
 
 import json
 import shutil
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 
 import h5py
@@ -205,6 +207,25 @@ def test_plot_of_a_damaged_run_file_is_one_line_naming_it(tg_run, tmp_path, caps
     if damage is not None:
         with pytest.raises(io.RunFileError, match="run.h5"):
             io.read_run(run)
+
+
+def test_plot_of_a_run_file_another_program_holds_open_says_so(tg_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(tg_run / "run.h5", run / "run.h5")
+    holder = subprocess.Popen(  # h5py locks a file opened to write
+        [sys.executable, "-c", "import h5py, sys; f = h5py.File(sys.argv[1], 'a'); "
+         "print('open', flush=True); sys.stdin.read()", str(run / "run.h5")],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        assert cli.main(["plot", str(run)]) == 1
+    finally:
+        holder.communicate("", timeout=60)
+    err = capsys.readouterr().err.strip()
+    assert err == (f"sphjax plot: {run / 'run.h5'}: unreadable: held open by another "
+                   "program (a run still writing it? Wait for it, or close the program)")
+    assert cli.main(["plot", str(run)]) == 0  # and once it is closed, it reads
 
 
 def test_select_snapshots():
