@@ -13,6 +13,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sphjax.effects import EFFECTS  # jax-free: validating a scene imports no JAX
 
 REQUIRED = object()
@@ -609,7 +611,7 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return parts[0], parts[1], value
 
 
-def load(path: str | Path, overrides: list[str] = ()) -> tuple[dict, str]:
+def load(path: str | Path, overrides=()) -> tuple[dict, str]:
     """Read, override and validate a scene file. Returns (resolved config, source text)."""
     path = Path(path)
     try:
@@ -626,10 +628,49 @@ def load(path: str | Path, overrides: list[str] = ()) -> tuple[dict, str]:
     return resolve(raw, overrides), text
 
 
-def resolve(raw: dict, overrides: list[str] = ()) -> dict:
-    raw = copy.deepcopy(raw)
-    for item in overrides:
-        section, name, value = parse_override(item)
+def _plain(value):
+    """NumPy scalars and arrays, and tuples, as the Python numbers and lists TOML gives
+    (a config built in Python holds them: ``from_dict``)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _overrides(overrides) -> list[tuple[str, str, Any]]:
+    """(section, key, value) of each override: ``"section.key=value"`` strings (one
+    string is one override), or a ``{"section.key": value}`` mapping of Python values;
+    None is none."""
+    if overrides is None:
+        return []
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    if isinstance(overrides, dict):
+        out = []
+        for path, value in overrides.items():
+            parts = str(path).split(".")
+            if len(parts) != 2 or not all(parts):
+                raise ConfigError(f"override {path!r}: key must look like section.key "
+                                  "(e.g. time.end_time)")
+            out.append((parts[0], parts[1], value))
+        return out
+    bad = [item for item in overrides if not isinstance(item, str)]
+    if bad:
+        raise ConfigError(f"overrides: expected 'section.key=value' strings or a "
+                          f"{{'section.key': value}} dict, got {bad[0]!r}")
+    return [parse_override(item) for item in overrides]
+
+
+def resolve(raw: dict, overrides=()) -> dict:
+    """``raw`` with ``overrides`` applied (``_overrides``), validated."""
+    raw = _plain(copy.deepcopy(raw))
+    for section, name, value in _overrides(overrides):
+        value = _plain(value)
         raw.setdefault(section, {})
         if not isinstance(raw[section], dict):
             raise ConfigError(f"[{section}]: must be a table")

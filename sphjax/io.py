@@ -402,12 +402,22 @@ def snapshot_index(path: str | Path) -> list[dict]:
                      step=int(snaps[k].attrs["step"])) for k in sorted(snaps)]
 
 
-def read_snapshot(path: str | Path, name: str) -> dict:
-    """One snapshot (``name`` as in ``snapshot_index``), as in ``read_run``."""
+def read_snapshot(path: str | Path, name: str | int | dict) -> dict:
+    """One snapshot, as in ``read_run``: ``name`` as in ``snapshot_index`` (its entry,
+    or the entry's ``name``), or its place in step order (0 the first, -1 the last)."""
     with _open_run(path) as f:
-        if name not in f["snapshots"]:
-            raise RunFileError(f"{f.filename}: no snapshot {name!r} (it has "
-                               f"{len(f['snapshots'])}: see io.snapshot_index)")
+        names = sorted(f["snapshots"])
+        if isinstance(name, dict):
+            name = name.get("name")
+        if isinstance(name, (int, np.integer)) and not isinstance(name, bool):
+            if not -len(names) <= name < len(names):
+                raise RunFileError(f"{f.filename}: no snapshot {name} (it has "
+                                   f"{len(names)}: 0 to {len(names) - 1}, or -1 the last)")
+            name = names[name]
+        if name not in names:
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            raise RunFileError(f"{f.filename}: no snapshot {name!r} (it has {len(names)}: "
+                               f"{shown}, or give its place, 0 to {len(names) - 1})")
         return _snapshot(f["snapshots"][name])
 
 

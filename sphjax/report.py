@@ -209,11 +209,14 @@ QUANTITIES = {
 
 def select_snapshots(count: int, which=None) -> list[int]:
     """Indices into a run's ``count`` snapshots: None (the first, the middle and the
-    last), "all", or comma-separated indices ("0,3,-1"; negative from the end)."""
+    last), "all", comma-separated indices ("0,3,-1"; negative from the end), or an index
+    or a list of them."""
     if count == 0:
         return []
     if which is None:
         return sorted({0, (count - 1) // 2, count - 1})
+    if isinstance(which, (int, np.integer)) and not isinstance(which, bool):
+        which = [int(which)]
     if isinstance(which, str):
         if which.strip().lower() == "all":
             return list(range(count))
@@ -299,12 +302,13 @@ def plot_particles(snap: dict, quantity: str, path, dim: int, dx: float, name: s
 def write_particle_figures(run_dir, out, snapshots=None) -> list[Path]:
     """The scatter figures of ``snapshots`` (see ``select_snapshots``) in ``out``."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     attrs = io.read_attrs(run_dir)
     index = io.snapshot_index(run_dir)
+    chosen = select_snapshots(len(index), snapshots)
+    out.mkdir(parents=True, exist_ok=True)
     name = attrs["config"].get("scene", {}).get("name", "")
     paths = []
-    for i in select_snapshots(len(index), snapshots):
+    for i in chosen:
         snap = io.read_snapshot(run_dir, index[i]["name"])
         for quantity in QUANTITIES:
             path = out / f"particles_{quantity}_{index[i]['name']}.png"
@@ -315,8 +319,11 @@ def write_particle_figures(run_dir, out, snapshots=None) -> list[Path]:
 
 def _report_dir(run_dir, out) -> Path:
     run_dir = Path(run_dir)
-    return Path(out) if out is not None else (run_dir if run_dir.is_dir() else
-                                              run_dir.parent) / "report"
+    out = Path(out) if out is not None else (run_dir if run_dir.is_dir() else
+                                             run_dir.parent) / "report"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} is a file, not a directory (the report's)")
+    return out
 
 
 def write_report(run_dir: str | Path, data_path: str | Path | None = None,
@@ -326,7 +333,8 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
     short summary.md. Returns the report directory. A run file that cannot be read is an
     ``io.RunFileError``, raised before anything is written."""
     out = _report_dir(run_dir, out)
-    io.snapshot_index(run_dir)  # every snapshot complete, before the report directory
+    # every snapshot complete, and those asked for there, before the report directory
+    select_snapshots(len(io.snapshot_index(run_dir)), snapshots)
     if io.read_diagnostics(run_dir) is None:
         if data_path:
             raise ValueError(f"{run_dir}: --data needs a bend run (this run has no "

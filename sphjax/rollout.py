@@ -13,6 +13,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -86,6 +88,55 @@ def describe_failure(spec: Spec, state: SimState) -> str:
         lines.append(f"more outflow particles than the {spec.open.outflow_capacity} rows "
                      "kept for the outflow equations; raise open.outflow_capacity")
     return "\n".join(lines)
+
+
+def check_state(spec: Spec, particles) -> None:
+    """That a state is one ``spec`` has rates for, with a one-line ``ValueError`` naming
+    what differs: its dimension and float type are the spec's, it holds no kind of slot
+    the spec has no rates for (walls without the ``walls`` effect; inflow, outflow or
+    parked slots without ``open_boundaries``), and its wall rows are last
+    (``check_wall_rows``). Read on the host: for a concrete state only."""
+    check_state_type(spec, particles)
+    kinds = set(np.unique(np.asarray(particles.kind)).tolist())
+    found = {Kind(k).name.lower() for k in kinds
+             if (k == Kind.WALL and not spec.has("walls"))
+             or (k in (Kind.INFLOW, Kind.OUTFLOW, Kind.PARKED) and spec.open is None)}
+    if found:
+        raise ValueError(f"the state has {', '.join(sorted(found))} slots, which this "
+                         "spec's scene has no rates for (effects: "
+                         f"{', '.join(sorted(spec.effects))}): give the state of the scene "
+                         "the spec is from (Scene.initial_state())")
+    check_wall_rows(spec, particles)
+
+
+def check_state_type(spec: Spec, particles) -> None:
+    """The static part of ``check_state`` (shapes and dtypes: a traced state too)."""
+    d = particles.position.shape[-1]
+    if d != spec.dim:
+        raise ValueError(f"the state's positions are {d}D and the spec's scene is "
+                         f"{spec.dim}D: give the state of the scene the spec is from "
+                         "(Scene.initial_state())")
+    wrong = sorted({str(x.dtype) for x in (particles.position, particles.velocity,
+                                            particles.density, particles.mass)}
+                   - {spec.dtype})
+    if wrong:
+        raise ValueError(f"the state holds {', '.join(wrong)} arrays and the spec is "
+                         f"{spec.dtype} (run.dtype): give the state of a scene built with "
+                         f"run.dtype = \"{spec.dtype}\" (Scene.initial_state())")
+
+
+def cast_params(spec: Spec, params):
+    """``params`` with its floating leaves in the spec's float type: a value given as a
+    Python or NumPy float (float64 where x64 is on) would otherwise turn the scan's
+    float32 carry into float64."""
+    dtype = jnp.dtype(spec.dtype)
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(
+        jnp.result_type(x), jnp.floating) else x, params)
+
+
+def _check_count(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 def check_wall_rows(spec: Spec, particles) -> None:
@@ -261,8 +312,11 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     ...     return 0.5 * jnp.sum(end.particles.mass * jnp.sum(v**2, -1))
     >>> dke_dnu = jax.grad(kinetic_energy)(scene.params.nu)
     """
+    _check_count("n_steps", n_steps)
+    check_state_type(spec, state.particles)
     if not isinstance(state.particles.velocity, jax.core.Tracer):  # a concrete state
-        check_wall_rows(spec, state.particles)
+        check_state(spec, state.particles)
+    params = cast_params(spec, params)
     step = make_step(spec, neighbor_fn)
     t_end = jnp.asarray(t_end, state.time.dtype)
     every = sample_every if observe is not None else 1
@@ -358,6 +412,10 @@ class Runner:
     devices: int | str = 1
 
     def __post_init__(self):
+        _check_count("Runner.chunk_steps", self.chunk_steps)
+        if self.observe is not None and isinstance(self.acc, tuple) and not self.acc:
+            raise ValueError("Runner(observe=...) needs the running sums it updates: "
+                             "acc=diagnostics.Accumulators.zeros(stations)")
         self.mesh = sharding.mesh_for(self.devices)
         self._told_uneven = False  # sharding.warn_uneven, before the first chunk
         sharding.warn_unsplit(self.spec, 1 if self.mesh is None else self.mesh.size)
@@ -384,7 +442,7 @@ class Runner:
 
     def allocate(self, state: SimState):
         particles = sharding.to_host(state.particles)
-        check_wall_rows(self.spec, particles)
+        check_state(self.spec, particles)
         self._carry = None  # the list is for ``state``, in its slot order
         nbrs = self._allocate(particles.position, self.extra_capacity)
         # the chunk donates the list: its buffers must not be the state's own
@@ -472,8 +530,16 @@ class Runner:
             with sharding.using(self.mesh):  # another state: the list back in the slot
                 self.neighbors = self._leave(carry.state, self.neighbors, carry.order)
         self._carry = carry if carried else None
+        check_state_type(self.spec, state.particles)
+        params = cast_params(self.spec, params)
         if self.neighbors is None:
             self.allocate(state)
+        elif self.neighbors.reference_position.shape[0] != state.particles.n:
+            raise ValueError(f"this Runner ran a state of "
+                             f"{self.neighbors.reference_position.shape[0]:,} particles and "
+                             f"is given one of {state.particles.n:,}: a Runner runs one "
+                             "scene (its spec's resolution and size); make one for the "
+                             "other scene, Runner(scene.spec, ...)")
         t_end = jnp.asarray(t_end, state.time.dtype)
         tries = 0
         state = self.place(state)
@@ -655,6 +721,12 @@ class Runner:
             A guard fired or the list kept overflowing; ``.state`` is the last good
             state and ``.report`` says what, where and when.
         """
+        if (isinstance(t_end, bool) or not isinstance(t_end, numbers.Real | np.ndarray | jax.Array)
+                or np.ndim(t_end) or math.isnan(float(t_end))):
+            raise ValueError(f"t_end must be a number of seconds (inf: until max_steps), "
+                             f"got {t_end!r}")
+        if max_steps is not None:
+            _check_count("max_steps", max_steps)
         start = int(state.step)
         t_stop = float(jnp.asarray(t_end, state.time.dtype))  # t_end as the state sees it
         while float(state.time) < t_stop:

@@ -108,16 +108,18 @@ def enable_float64_if(dtype: str):
         jax.config.update("jax_enable_x64", True)
 
 
-def load(path: str | Path, overrides: list[str] = ()) -> Scene:
+def load(path: str | Path, overrides: list[str] | dict | str = ()) -> Scene:
     """Read a scene file, validate it and build the particles.
 
     Parameters
     ----------
     path : str or Path
         A TOML scene file (the files in ``configs/``).
-    overrides : list of str
+    overrides : list of str, or dict
         ``"section.key=value"`` assignments applied after the file, each value a TOML
-        literal: the ``--set`` arguments of ``sphjax run``.
+        literal: the ``--set`` arguments of ``sphjax run`` (one string is one
+        assignment); or a ``{"section.key": value}`` dict of Python values (NumPy
+        scalars and tuples are taken as the numbers and lists they hold).
 
     Returns
     -------
@@ -130,6 +132,13 @@ def load(path: str | Path, overrides: list[str] = ()) -> Scene:
     ConfigError
         An unknown key, a wrong type or a non-physical value; the message names the key.
 
+    Notes
+    -----
+    A scene with ``run.dtype = "float64"`` turns on JAX's float64 (``jax_enable_x64``)
+    for the whole process, as JAX has no other way to hold float64 arrays. float32 scenes
+    built before or after it keep running in float32: ``Runner`` and ``simulate`` cast
+    the parameters to the spec's float type, and refuse a state of another float type.
+
     Examples
     --------
     >>> import sphjax
@@ -140,7 +149,7 @@ def load(path: str | Path, overrides: list[str] = ()) -> Scene:
     return build(cfg, text)
 
 
-def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
+def from_dict(raw: dict, overrides: list[str] | dict | str = ()) -> Scene:
     """Build a scene from a config dict instead of a file (what ``load`` does after
     reading the TOML).
 
@@ -149,8 +158,8 @@ def from_dict(raw: dict, overrides: list[str] = ()) -> Scene:
     raw : dict
         ``{section: {key: value}}`` as a parsed scene file; missing keys take their
         defaults (``sphjax keys``).
-    overrides : list of str
-        ``"section.key=value"`` assignments applied on top, as in ``load``.
+    overrides : list of str, or dict
+        Assignments applied on top, as in ``load``.
 
     Returns
     -------
