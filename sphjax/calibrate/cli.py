@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sphjax.calibrate.data import read_profiles
-from sphjax.calibrate.loop import calibrate
+from sphjax.calibrate.loop import calibrate, check_arguments
 from sphjax.calibrate.loss import Problem, scene_stations, spin_up
 from sphjax.state import Params
 
@@ -29,21 +29,9 @@ def main(args) -> int:
     from sphjax import scene as scene_mod
     sc = scene_mod.load(args.config, list(args.set))
     names = tuple(n.strip() for n in args.params.split(",") if n.strip())
-    unknown = [n for n in names if n not in Params._fields]
-    if unknown:
-        raise ValueError(f"--params: {unknown} are not Params fields")
-    from sphjax.calibrate.loop import DEFAULT_BOUNDS
-
-    unbounded = [n for n in names if n not in DEFAULT_BOUNDS]
-    if unbounded:
-        raise ValueError(f"--params: {unbounded} have no bounds to fit within; the command "
-                         f"fits {', '.join(DEFAULT_BOUNDS)} (from Python, "
-                         "calibrate(..., bounds={name: (low, high)}) fits others)")
-    start = parse_assignments(args.start)
-    for n in names:
-        if n in start and not start[n] > 0:
-            raise ValueError(f"--start {n}={start[n]:g}: a fitted value must be > 0 (the "
-                             f"fit is on its logarithm, within {DEFAULT_BOUNDS[n]})")
+    # calibrate's own checks, before the spin-up, in the words of the options
+    names, start = check_arguments(names, parse_assignments(args.start), out=args.out,
+                                   cli=True)
     stations = scene_stations(sc)
     data = read_profiles(args.data, stations.names)
     state = spin_up(sc, args.spinup_steps)

@@ -6,11 +6,12 @@ loss or gradient reaches the optimiser."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tempfile
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sphjax.calibrate.outputs import plot_history, write_history
+from sphjax.calibrate.outputs import HISTORY, PLOT, plot_history, write_history
 from sphjax.state import Params
 
 if TYPE_CHECKING:
@@ -179,11 +180,12 @@ def default_optimizer(learning_rate: float = 0.15, decay: float = 0.85):
     return optax.adam(optax.exponential_decay(learning_rate, 1, decay), b1=0.5)
 
 
-def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
+def calibrate(problem: Problem, names: Sequence[str] | str = ("les_cs", "les_ci"),
               start: dict | None = None, iterations: int = 50, optimizer=None,
               learning_rate: float = 0.15, bounds: dict | None = None,
               out: str | Path | None = None, resume: bool = True, progress: bool = True,
-              stop_after: int | None = None, truth: dict | None = None) -> Result:
+              stop_after: int | None = None, truth: dict | None = None,
+              overwrite: bool = False) -> Result:
     """Fit ``names`` (Params fields) to ``problem.data`` by gradient descent on log values.
 
     The Python side of ``sphjax calibrate``. The optimiser works on theta = log(value);
@@ -199,11 +201,14 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
     Parameters
     ----------
     problem : Problem
-        Scene, stations, data and horizon.
-    names : sequence of str
-        ``Params`` fields to fit (default the LES constants ``les_cs``, ``les_ci``).
+        Scene, stations, data and horizon; its ``data`` must be set (``read_profiles``,
+        or ``synthetic_data`` for a twin experiment).
+    names : sequence of str, or str
+        ``Params`` fields to fit (default the LES constants ``les_cs``, ``les_ci``); a
+        string is one field. Each needs bounds (``DEFAULT_BOUNDS`` or ``bounds``).
     start : dict, optional
-        ``{field: value}`` to start from (default: the scene's values).
+        ``{field: value}`` to start from (default: the scene's values). A fitted field's
+        value must be > 0 and within its bounds; other fields are set as given.
     iterations : int
         Total iterations, resumed ones included.
     optimizer : optax.GradientTransformation, optional
@@ -211,17 +216,23 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
     learning_rate : float
         Initial rate of the default optimiser, in log space.
     bounds : dict, optional
-        ``{field: (low, high)}`` updating ``DEFAULT_BOUNDS``.
+        ``{field: (low, high)}`` updating ``DEFAULT_BOUNDS``, 0 < low < high.
     out : str or Path, optional
-        Output directory (``calibration.npz``, ``history.csv``, ``history.png``).
+        Output directory (``calibration.npz``, ``history.csv``, ``history.png``); made
+        if missing.
     resume : bool
-        Continue from ``out``'s checkpoint if there is one.
+        Continue from ``out``'s checkpoint if there is one. With False, a checkpoint in
+        ``out`` is refused unless ``overwrite``.
     progress : bool
         Show a progress bar.
     stop_after : int, optional
         Stop after this many iterations of this call.
     truth : dict, optional
         Known values, drawn as lines in ``history.png`` (twin experiments).
+    overwrite : bool
+        Start over in an ``out`` that holds a calibration (whatever ``resume`` says),
+        removing its checkpoint, ``history.csv`` and ``history.png`` first; without it,
+        ``resume=False`` on such an ``out`` is refused and nothing is written.
 
     Returns
     -------
@@ -230,6 +241,11 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
 
     Raises
     ------
+    ValueError
+        Before anything is compiled or written: an argument is not one ``calibrate``
+        accepts (the message names it and what it accepts), ``problem.data`` is None,
+        ``out`` is a file or holds a calibration not to be resumed or overwritten, or
+        the checkpoint there is of another problem.
     NonFiniteGradient
         The loss or a gradient is NaN or inf; nothing was updated with it, and the
         history and checkpoint of the iterations before are kept in ``out``.
@@ -243,12 +259,12 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
     import optax
     from tqdm import tqdm
 
-    names = tuple(names)
+    names, start = check_arguments(names, start, bounds, out, resume, overwrite, problem)
     opt = optimizer or default_optimizer(learning_rate)
     out = None if out is None else Path(out)
     digest = problem_digest(problem, start, learning_rate, optimizer)
     base, (lo, hi), theta, opt_state, history = _start(problem, names, start, bounds, opt,
-                                                       out, resume, digest)
+                                                       out, resume, digest, overwrite)
     value_and_grad = problem.value_and_grad(names)
     target = jnp.asarray(problem.data.v)
 
@@ -287,10 +303,12 @@ def calibrate(problem: Problem, names: Sequence[str] = ("les_cs", "les_ci"),
 
 
 def _start(problem: Problem, names: tuple, start: dict | None, bounds: dict | None, opt,
-           out: Path | None, resume: bool, digest: dict | None = None):
+           out: Path | None, resume: bool, digest: dict | None = None,
+           overwrite: bool = False):
     """Where ``calibrate`` starts: (base params, (lower, upper) log bounds, theta,
     optimiser state, history), from the scene's parameters updated by ``start`` or from
-    ``out``'s checkpoint (``resume``); creates ``out``."""
+    ``out``'s checkpoint (``resume``); creates ``out`` (and empties it of an earlier
+    calibration with ``overwrite``)."""
     base = problem.scene.params
     if start:
         base = base._replace(**{k: jnp.asarray(v, getattr(base, k).dtype)
@@ -301,10 +319,122 @@ def _start(problem: Problem, names: tuple, start: dict | None, bounds: dict | No
     history: list = []
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        if resume and (out / CHECKPOINT).exists():
+        if resume and not overwrite and (out / CHECKPOINT).exists():
             theta, opt_state, history = load_state(out / CHECKPOINT, names, opt_state,
                                                    digest)
+        elif overwrite:  # no file of the calibration before stays beside the new one's
+            for name in (CHECKPOINT, HISTORY, PLOT):
+                (out / name).unlink(missing_ok=True)
     return base, (lo, hi), theta, opt_state, history
+
+
+#: what ``calibrate`` says of a problem without data
+NO_DATA = ("problem.data is None: give measured data (calibrate.read_profiles) or a twin "
+           "experiment's (dataclasses.replace(problem, data=calibrate.synthetic_data("
+           "problem, truth)))")
+
+
+def check_arguments(names, start=None, bounds=None, out=None, resume: bool = True,
+                    overwrite: bool = False, problem: Problem | None = None,
+                    cli: bool = False) -> tuple[tuple, dict]:
+    """``calibrate``'s arguments checked before anything is compiled or written, also
+    by ``sphjax calibrate`` (``cli``: the messages name its options). Returns (names as
+    a tuple, start as a dict); raises ValueError naming the argument and what it
+    accepts."""
+    opt = dict(names="--params", start="--start", out="--out") if cli else \
+        dict(names="names", start="start", out="out")
+    fields = ", ".join(Params._fields)
+    if problem is not None and problem.data is None:
+        raise ValueError(NO_DATA)
+    names = (names,) if isinstance(names, str) else tuple(names)  # a name, not its letters
+    if not names:
+        raise ValueError(f"{opt['names']}: none given; fit one or more of {fields}")
+    unknown = [n for n in names if n not in Params._fields]
+    if unknown:
+        raise ValueError(f"{opt['names']}: {unknown} are not Params fields (one of {fields})")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"{opt['names']}: {twice} given more than once")
+    if not isinstance(bounds or {}, Mapping):
+        raise ValueError(f"bounds: expected a dict {{field: (low, high)}}, not "
+                         f"{type(bounds).__name__}")
+    bounds = dict(bounds or {})
+    unknown = [k for k in bounds if k not in Params._fields]
+    if unknown:
+        raise ValueError(f"bounds: {unknown} are not Params fields (one of {fields})")
+    for k, b in bounds.items():
+        try:
+            low, high = map(float, b)
+        except (TypeError, ValueError):
+            low = high = math.nan
+        if not 0 < low < high:  # NaN fails too
+            raise ValueError(f"bounds {k}={b!r}: expected (low, high) with 0 < low < high")
+        bounds[k] = (low, high)
+    b = dict(DEFAULT_BOUNDS, **bounds)
+    unbounded = [n for n in names if n not in b]
+    if unbounded and cli:
+        raise ValueError(f"--params: {unbounded} have no bounds to fit within; the command "
+                         f"fits {', '.join(DEFAULT_BOUNDS)} (from Python, "
+                         "calibrate(..., bounds={name: (low, high)}) fits others)")
+    if unbounded:
+        raise ValueError(f"names: {unbounded} have no bounds to fit within (defaults: "
+                         f"{', '.join(DEFAULT_BOUNDS)}); pass bounds={{name: (low, high)}}")
+    if not isinstance(start or {}, Mapping):
+        raise ValueError(f"start: expected a dict {{field: value}}, not "
+                         f"{type(start).__name__}")
+    start = dict(start or {})
+    unknown = [k for k in start if k not in Params._fields]
+    if unknown:
+        raise ValueError(f"{opt['start']}: {unknown} are not Params fields (one of {fields})")
+    if problem is not None:  # the scene's values of those not started elsewhere
+        for n in names:
+            value = np.asarray(getattr(problem.scene.params, n))
+            low, high = b[n]
+            if n not in start and not (value.ndim == 0 and low <= float(value) <= high):
+                raise ValueError(f"names: the scene's {n} = {value} is outside the bounds "
+                                 f"({low:g}, {high:g}) of the fit (it would be clipped to "
+                                 f"them); start={{{n!r}: value}} within them, or "
+                                 f"bounds={{{n!r}: (low, high)}} around it")
+    for n in names:
+        if n not in start:
+            continue
+        try:
+            v = float(start[n])
+        except (TypeError, ValueError):
+            raise ValueError(f"{opt['start']} {n}={start[n]!r}: expected a number") from None
+        low, high = b[n]
+        if not v > 0:  # the fit is on log(v); 0 became the lower bound, < 0 NaN
+            raise ValueError(f"{opt['start']} {n}={v:g}: a fitted value must be > 0 (the "
+                             f"fit is on its logarithm, within ({low:g}, {high:g}))")
+        if not low <= v <= high:  # it was clipped to them silently
+            wider = f"bounds={{{n!r}: (low, high)}}"
+            raise ValueError(f"{opt['start']} {n}={v:g}: outside the bounds ({low:g}, "
+                             f"{high:g}) of the fit; " + (
+                                 f"from Python, calibrate(..., {wider}) widens them" if cli
+                                 else f"{wider} widens them"))
+    if out is not None:
+        out = Path(out)
+        there = next((p for p in (out, *out.parents) if p.exists()), None)
+        if there is not None and not there.is_dir():
+            if there != out:
+                raise ValueError(f"{opt['out']}: {out}: {there} is a file, not a directory")
+            raise ValueError(f"--out {out}: File exists, not a directory" if cli
+                             else f"out: {out} is a file, not a directory")
+        if not resume and not overwrite and (out / CHECKPOINT).exists():
+            raise ValueError(f"{out / CHECKPOINT} holds {_what_is(out / CHECKPOINT)}; "
+                             f"resume=True continues it, overwrite=True starts over in "
+                             f"{out}, or give another out")
+    return names, start
+
+
+def _what_is(path: Path) -> str:
+    """'a calibration of N iterations', or what else the checkpoint file is."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            n = len(z["history"])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
+        return "a file that is no readable calibration checkpoint"
+    return f"a calibration of {n} iteration{'' if n == 1 else 's'}"
 
 
 class NonFiniteGradient(RuntimeError):

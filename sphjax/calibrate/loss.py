@@ -25,7 +25,7 @@ import numpy as np
 
 from sphjax import diagnostics, neighbors, rollout, sharding
 from sphjax.calibrate.data import ProfileData, data_from_profiles
-from sphjax.calibrate.loop import _check_aux, from_theta, to_theta
+from sphjax.calibrate.loop import NO_DATA, _check_aux, from_theta, to_theta
 from sphjax.diagnostics import Accumulators, StationSpec
 from sphjax.state import Params
 
@@ -205,15 +205,30 @@ class Problem:
         = log of the fields ``names`` of ``base`` and the data values ``target`` (K,);
         compiled once per problem and names (the data points' positions are baked in),
         and reused by the problems ``dataclasses.replace`` makes with the same positions
-        and horizon."""
-        names = tuple(names)
+        and horizon. A theta or target of another shape is refused (ValueError) before
+        anything is compiled, and so is a problem without data."""
+        names = (names,) if isinstance(names, str) else tuple(names)
+        if self.data is None:
+            raise ValueError(NO_DATA)
         key = self._baked(names)
         if key not in self._compiled:
             loss = make_loss(self)
             self._compiled[key] = on_devices(self.scene, jax.jit(jax.value_and_grad(
                 lambda th, base, target: loss(from_theta(th, base, names), target),
                 has_aux=True)))
-        return self._compiled[key]
+        fn, k = self._compiled[key], len(self.data)
+
+        def checked(theta, base, target):
+            # shapes are static; JAX's clamped indexing would set the wrong fields
+            if jnp.shape(theta) != (len(names),):
+                raise ValueError(f"theta has shape {jnp.shape(theta)}, expected "
+                                 f"{(len(names),)} for names {names}")
+            if jnp.shape(target) != (k,):
+                raise ValueError(f"target has shape {jnp.shape(target)}, expected {(k,)} "
+                                 f"for the {k} points of problem.data")
+            return fn(theta, base, target)
+
+        return checked
 
     def _baked(self, names: tuple) -> tuple:
         """What the value-and-grad of ``names`` holds as constants: all but the data
