@@ -659,6 +659,7 @@ def _overrides(overrides) -> list[tuple[str, str, Any]]:
                                   "(e.g. time.end_time)")
             out.append((parts[0], parts[1], value))
         return out
+    overrides = list(overrides)  # a generator is walked twice below
     bad = [item for item in overrides if not isinstance(item, str)]
     if bad:
         raise ConfigError(f"overrides: expected 'section.key=value' strings or a "

@@ -372,7 +372,8 @@ def _open_run(path: str | Path):
         try:
             yield f
         except (KeyError, json.JSONDecodeError) as err:
-            raise RunFileError(f"{path}: damaged run file ({err})") from None
+            raise RunFileError(f"{path}: cannot read it (no {err}): a damaged file, or "
+                               "one another sphjax version wrote") from None
 
 
 def _check_snapshot(g) -> None:

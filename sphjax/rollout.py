@@ -97,7 +97,13 @@ def check_state(spec: Spec, particles) -> None:
     parked slots without ``open_boundaries``), and its wall rows are last
     (``check_wall_rows``). Read on the host: for a concrete state only."""
     check_state_type(spec, particles)
-    kinds = set(np.unique(np.asarray(particles.kind)).tolist())
+    if spec.has("walls") and spec.open is not None:
+        kinds = set()  # every kind has rates
+    elif getattr(particles.kind, "is_fully_addressable", True):
+        kinds = set(np.unique(np.asarray(particles.kind)).tolist())
+    else:  # a global state of several processes: each process checks its own part
+        kinds = {int(k) for shard in particles.kind.addressable_shards
+                 for k in np.unique(np.asarray(shard.data))}
     found = {Kind(k).name.lower() for k in kinds
              if (k == Kind.WALL and not spec.has("walls"))
              or (k in (Kind.INFLOW, Kind.OUTFLOW, Kind.PARKED) and spec.open is None)}

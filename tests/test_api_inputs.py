@@ -103,6 +103,8 @@ def test_arguments_out_of_range_are_one_line_errors(tg, make, says):
 def test_overrides_in_the_forms_python_gives_them():
     assert sphjax.load(TG, "geometry.resolution=16").particles.n == 256  # one string
     assert sphjax.load(TG, None).particles.n == 2500  # the file's resolution, 50
+    assert sphjax.load(TG, (f"geometry.{k}={v}" for k, v in [("resolution", 16)])
+                       ).particles.n == 256  # a generator: walked once
     assert sphjax.load(TG, {"geometry.resolution": np.int64(16),
                             "fluid.nu": np.float32(0.02)}).particles.n == 256
     with pytest.raises(sphjax.ConfigError, match="overrides: expected 'section.key=value' "

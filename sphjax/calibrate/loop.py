@@ -390,7 +390,8 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
         for n in names:
             value = np.asarray(getattr(problem.scene.params, n))
             low, high = b[n]
-            if n not in start and not (value.ndim == 0 and low <= float(value) <= high):
+            inside = value.ndim == 0 and _within(float(value), low, high)
+            if n not in start and not inside:
                 raise ValueError(f"names: the scene's {n} = {value} is outside the bounds "
                                  f"({low:g}, {high:g}) of the fit (it would be clipped to "
                                  f"them); start={{{n!r}: value}} within them, or "
@@ -406,7 +407,7 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
         if not v > 0:  # the fit is on log(v); 0 became the lower bound, < 0 NaN
             raise ValueError(f"{opt['start']} {n}={v:g}: a fitted value must be > 0 (the "
                              f"fit is on its logarithm, within ({low:g}, {high:g}))")
-        if not low <= v <= high:  # it was clipped to them silently
+        if not _within(v, low, high):  # it was clipped to them silently
             wider = f"bounds={{{n!r}: (low, high)}}"
             raise ValueError(f"{opt['start']} {n}={v:g}: outside the bounds ({low:g}, "
                              f"{high:g}) of the fit; " + (
@@ -425,6 +426,12 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
                              f"resume=True continues it, overwrite=True starts over in "
                              f"{out}, or give another out")
     return names, start
+
+
+def _within(value: float, low: float, high: float) -> bool:
+    """``low <= value <= high`` to float32 round-off (a float32 scene value on a bound,
+    0.01 as float32 is 0.0099999998, is on it)."""
+    return low * (1 - 1e-6) <= value <= high * (1 + 1e-6)
 
 
 def _what_is(path: Path) -> str:
