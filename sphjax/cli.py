@@ -718,7 +718,8 @@ def main(argv=None) -> int:
     run.add_argument("--overwrite", action="store_true",
                      help="replace an earlier run in --out (run.h5, checkpoint, report/)")
     run.add_argument("--max-steps", type=_count(1), default=None,
-                     help="stop after this many steps")
+                     help="stop at the end of the first chunk (run.chunk_steps) at "
+                          "or past this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     run.add_argument("--distributed", action="store_true",
                      help="one of several processes (hosts, or GPUs) running this same "
