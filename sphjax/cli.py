@@ -149,18 +149,30 @@ class _Signals:
             signal.signal(sig, handler)
 
 
-def _size_check(cfg: dict):
+def _size_check(cfg: dict, memory_check: bool = True):
     """Print the scene's particle count and memory estimate before anything is generated;
-    ``scene.SceneTooLarge`` (a ConfigError) when it does not fit this machine."""
+    ``scene.SceneTooLarge`` (a ConfigError) when it does not fit this machine, unless not
+    ``memory_check`` (``--no-memory-check``: the estimate is a CPU run's host memory,
+    which a GPU run does not need)."""
     from sphjax import scene as scene_mod
 
-    est = scene_mod.check_size(cfg)
+    if not memory_check:
+        est = scene_mod.estimate_size(cfg)
+        print(f"{cfg['scene']['name']}: {est.describe()} (estimate, not checked: "
+              "--no-memory-check); generating the particles", flush=True)
+        return est
+    try:
+        est = scene_mod.check_size(cfg)
+    except scene_mod.SceneTooLarge as err:
+        raise scene_mod.SceneTooLarge(
+            f"{err}; the estimate is a CPU run's host memory: on a GPU, whose memory it "
+            "does not estimate, --no-memory-check runs it") from None
     print(f"{cfg['scene']['name']}: {est.describe()} (estimate); generating the particles",
           flush=True)
     return est
 
 
-def _resume_scene(resume, path, overrides):
+def _resume_scene(resume, path, overrides, memory_check: bool = True):
     """(scene, checkpoint, overrides to store) for ``--resume DIR``."""
     from sphjax import checkpoint
     from sphjax import scene as scene_mod
@@ -184,7 +196,7 @@ def _resume_scene(resume, path, overrides):
         raise config_mod.ConfigError(
             f"--resume: {', '.join(changed)} differ from the checkpointed run; a resumed run "
             f"may change only {', '.join(sorted('.'.join(k) for k in RESUME_MAY_CHANGE))}")
-    _size_check(cfg)
+    _size_check(cfg, memory_check)
     # the checkpoint's own particle count governs: a run whose reservoir was raised for
     # its devices holds that reservoir in its config; no other is raised on resuming
     sc = scene_mod.build(cfg, text, devices=1)
@@ -356,7 +368,8 @@ def _ticker(bar, stop: threading.Event, every: float = 1.0) -> threading.Thread:
     return thread
 
 
-def _prepare(path, out, overrides, resume, overwrite, devices=None):
+def _prepare(path, out, overrides, resume, overwrite, devices=None,
+             memory_check: bool = True):
     """Everything before a run writes: the --out check, the scene (and the checkpoint to
     resume), its start state and its ``Runner`` (over ``devices``, else the scene's
     ``run.devices``). Returns (scene, checkpoint or None, state, overrides to store,
@@ -364,7 +377,7 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
     replaced = check_out(out, resume, overwrite)
     if resume is None:
         cfg, text = config_mod.load(path, list(overrides))  # jax-free: errors come fast
-        _size_check(cfg)
+        _size_check(cfg, memory_check)
     from sphjax import scene as scene_mod
 
     if resume is None:
@@ -372,7 +385,7 @@ def _prepare(path, out, overrides, resume, overwrite, devices=None):
         stored_overrides, ck = list(overrides), None
         state = sc.initial_state()
     else:
-        sc, ck, stored_overrides = _resume_scene(resume, path, overrides)
+        sc, ck, stored_overrides = _resume_scene(resume, path, overrides, memory_check)
         state = ck.state
     runner = _runner_for(sc, ck, devices)  # first: a device count there is not fails here
     if resume is None:
@@ -401,7 +414,8 @@ def _remove_empty(folders) -> None:
 
 
 def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=None,
-              overwrite: bool = False, distributed: bool = False) -> int:
+              overwrite: bool = False, distributed: bool = False,
+              memory_check: bool = True) -> int:
     """Run a scene file (or continue the run checkpointed in ``resume``); exit status.
 
     ``out`` must not hold an earlier run unless ``overwrite`` (or it is ``resume``).
@@ -423,7 +437,7 @@ def run_scene(path, out, overrides=(), progress=True, max_steps=None, resume=Non
     signals = _Signals()
     try:
         return _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
-                          signals, distributed)
+                          signals, distributed, memory_check)
     except _StopAgreed:  # a signal before the run began
         print("sphjax: stopped by a signal before the run began; nothing was written",
               file=sys.stderr)
@@ -461,13 +475,15 @@ class _Together:
 
 
 def _run_scene(path, out, overrides, progress, max_steps, resume, overwrite,
-               signals: _Signals, distributed: bool = False) -> int:
+               signals: _Signals, distributed: bool = False,
+               memory_check: bool = True) -> int:
     together = _Together(distributed)
     out = out if out is not None else checkpoint_dir(resume)
     made = _missing_above(Path(out))  # what the --out check makes
     try:
         prepared = together(_prepare, path, out, overrides, resume, overwrite,
                             devices="all" if distributed else None,
+                            memory_check=memory_check,
                             other="another process of this run could not start, nothing "
                                   "was written")
         signals.check()  # a signal while the scene was built: stop before writing
@@ -721,6 +737,9 @@ def main(argv=None) -> int:
                      help="stop at the end of the first chunk (run.chunk_steps) at "
                           "or past this many steps")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    run.add_argument("--no-memory-check", action="store_true",
+                     help="run a scene whose estimated memory (a CPU run's host memory) "
+                          "exceeds what this machine has available, e.g. on a GPU")
     run.add_argument("--distributed", action="store_true",
                      help="one of several processes (hosts, or GPUs) running this same "
                           "command: join them (jax.distributed; under SLURM, one task a GPU, "
@@ -819,7 +838,8 @@ def main(argv=None) -> int:
             return 1
     try:
         return run_scene(args.config, args.out, args.set, not args.no_progress, args.max_steps,
-                         args.resume, args.overwrite, distributed=args.distributed)
+                         args.resume, args.overwrite, distributed=args.distributed,
+                         memory_check=not args.no_memory_check)
     except config_mod.ConfigError as err:  # a SceneTooLarge says so
         print(f"sphjax: {getattr(err, 'label', 'invalid scene')}: {err}", file=sys.stderr)
         return 1

@@ -104,6 +104,23 @@ def test_a_scene_beyond_memory_is_refused_in_a_second(tmp_path, name):
     assert not (tmp_path / "out" / "run.h5").exists()
 
 
+def test_no_memory_check_runs_a_scene_the_estimate_refuses(tmp_path, monkeypatch, capsys):
+    """The estimate is a CPU run's host memory; a GPU run, which holds the state on the
+    device, can be told to go on. Here the machine is made to look as if it had 1 MB."""
+    monkeypatch.setattr(scene, "available_memory", lambda: 1e6)
+    args = ["run", str(CONFIGS / "taylor_green.toml"), "--set", "geometry.resolution=16",
+            "--max-steps", "1", "--no-progress"]
+    assert cli.main([*args, "--out", str(tmp_path / "refused")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sphjax: scene too large: ") and len(err.splitlines()) == 1
+    assert err.endswith("on a GPU, whose memory it does not estimate, --no-memory-check "
+                        "runs it"), err
+    assert not (tmp_path / "refused").exists()
+    assert cli.main([*args, "--out", str(tmp_path / "ran"), "--no-memory-check"]) == 0
+    assert "(estimate, not checked: --no-memory-check)" in capsys.readouterr().out
+    assert (tmp_path / "ran" / "run.h5").exists()
+
+
 def test_the_refusal_names_a_resolution_that_fits():
     # whole-list rates (the default "auto" would block at this size and give no hint)
     cfg, _ = config.load(CONFIGS / "pipe_bend_coarse.toml", ["geometry.resolution=64",
