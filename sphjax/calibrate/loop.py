@@ -355,13 +355,7 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ValueError(f"{opt['names']}: {twice} given more than once")
-    if not isinstance(bounds or {}, Mapping):
-        raise ValueError(f"bounds: expected a dict {{field: (low, high)}}, not "
-                         f"{type(bounds).__name__}")
-    bounds = dict(bounds or {})
-    unknown = [k for k in bounds if k not in Params._fields]
-    if unknown:
-        raise ValueError(f"bounds: {unknown} are not Params fields (one of {fields})")
+    bounds = _by_field(bounds, "bounds", "bounds", "(low, high)")
     for k, b in bounds.items():
         try:
             low, high = map(float, b)
@@ -379,13 +373,7 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
     if unbounded:
         raise ValueError(f"names: {unbounded} have no bounds to fit within (defaults: "
                          f"{', '.join(DEFAULT_BOUNDS)}); pass bounds={{name: (low, high)}}")
-    if not isinstance(start or {}, Mapping):
-        raise ValueError(f"start: expected a dict {{field: value}}, not "
-                         f"{type(start).__name__}")
-    start = dict(start or {})
-    unknown = [k for k in start if k not in Params._fields]
-    if unknown:
-        raise ValueError(f"{opt['start']}: {unknown} are not Params fields (one of {fields})")
+    start = _by_field(start, "start", opt["start"], "value")
     if problem is not None:  # the scene's values of those not started elsewhere
         for n in names:
             value = np.asarray(getattr(problem.scene.params, n))
@@ -426,6 +414,19 @@ def check_arguments(names, start=None, bounds=None, out=None, resume: bool = Tru
                              f"resume=True continues it, overwrite=True starts over in "
                              f"{out}, or give another out")
     return names, start
+
+
+def _by_field(given, argument: str, named: str, value: str) -> dict:
+    """``given`` (None, or a ``{field: value}`` mapping) as a dict whose keys are
+    ``Params`` fields; ``named``: what the messages call the argument."""
+    if not isinstance(given or {}, Mapping):
+        raise ValueError(f"{argument}: expected a dict {{field: {value}}}, not "
+                         f"{type(given).__name__}")
+    unknown = [k for k in (given or {}) if k not in Params._fields]
+    if unknown:
+        raise ValueError(f"{named}: {unknown} are not Params fields (one of "
+                         f"{', '.join(Params._fields)})")
+    return dict(given or {})
 
 
 def _within(value: float, low: float, high: float) -> bool:
