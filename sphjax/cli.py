@@ -156,19 +156,15 @@ def _size_check(cfg: dict, memory_check: bool = True):
     which a GPU run does not need)."""
     from sphjax import scene as scene_mod
 
-    if not memory_check:
-        est = scene_mod.estimate_size(cfg)
-        print(f"{cfg['scene']['name']}: {est.describe()} (estimate, not checked: "
-              "--no-memory-check); generating the particles", flush=True)
-        return est
     try:
-        est = scene_mod.check_size(cfg)
+        est = (scene_mod.check_size if memory_check else scene_mod.estimate_size)(cfg)
     except scene_mod.SceneTooLarge as err:
         raise scene_mod.SceneTooLarge(
             f"{err}; the estimate is a CPU run's host memory: on a GPU, whose memory it "
             "does not estimate, --no-memory-check runs it") from None
-    print(f"{cfg['scene']['name']}: {est.describe()} (estimate); generating the particles",
-          flush=True)
+    checked = "" if memory_check else ", not checked: --no-memory-check"
+    print(f"{cfg['scene']['name']}: {est.describe()} (estimate{checked}); generating the "
+          "particles", flush=True)
     return est
 
 

@@ -334,7 +334,8 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
     ``io.RunFileError``, raised before anything is written."""
     out = _report_dir(run_dir, out)
     # every snapshot complete, and those asked for there, before the report directory
-    select_snapshots(len(io.snapshot_index(run_dir)), snapshots)
+    index = io.snapshot_index(run_dir)
+    select_snapshots(len(index), snapshots)
     if io.read_diagnostics(run_dir) is None:
         if data_path:
             raise ValueError(f"{run_dir}: --data needs a bend run (this run has no "
@@ -346,7 +347,7 @@ def write_report(run_dir: str | Path, data_path: str | Path | None = None,
                  f"dimension {attrs['dim']}, dx {attrs['dx']:.4g} m", "",
                  "| snapshot | step | t (s) |", "|---|---|---|"]
         lines += [f"| {k} | {s['step']} | {s['time']:.6g} |"
-                  for k, s in enumerate(io.snapshot_index(run_dir))]
+                  for k, s in enumerate(index)]
         lines += ["", "Figures: " + ", ".join(p.name for p in figures)]
         (out / "summary.md").write_text("\n".join(lines) + "\n")
         return out

@@ -319,8 +319,9 @@ def simulate(spec: Spec, neighbor_fn, params, state, neighbors, n_steps: int, t_
     >>> dke_dnu = jax.grad(kinetic_energy)(scene.params.nu)
     """
     _check_count("n_steps", n_steps)
-    check_state_type(spec, state.particles)
-    if not isinstance(state.particles.velocity, jax.core.Tracer):  # a concrete state
+    if isinstance(state.particles.velocity, jax.core.Tracer):
+        check_state_type(spec, state.particles)  # its shapes and dtypes only
+    else:
         check_state(spec, state.particles)
     params = cast_params(spec, params)
     step = make_step(spec, neighbor_fn)
